@@ -140,13 +140,76 @@ def _trajectory_log_likelihood(rewards, data, temperature, kind, min_probability
     n = scores.shape[-1]
     if data.budget == n:
         return jnp.zeros(scores.shape[0], scores.dtype)
-    logits = (scores - topk_threshold(scores, data.budget, temperature)[..., None]) / temperature
     # log p = log sigmoid(z): exact for any finite z; clamping p is clamping z
     bound = float(np.log((1 - min_probability) / min_probability))
-    logits = jnp.clip(logits, -bound, bound)
-    pulled = data.actions > 0
-    log_p = jnp.where(pulled, jax.nn.log_sigmoid(logits), jax.nn.log_sigmoid(-logits))
-    return jnp.sum(log_p, axis=(-2, -1))
+    temperature = jnp.asarray(temperature, scores.dtype)
+    return jnp.sum(_bernoulli_step_log_likelihood(scores, data.actions, data.budget, bound, temperature), axis=-1)
+
+
+# CPU blocking of the (J*H, N) rows: a block and its gradient stay in cache (2 MiB of L2 per core here)
+# through every Newton iteration of the threshold instead of re-reading a (J, H, N) array that has left
+# the cache; at least a few rows per block, because XLA's CPU reductions over a single long row are slow.
+_CPU_BLOCK_BYTES = 2**21
+_CPU_BLOCK_MIN_ROWS = 4
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _bernoulli_step_log_likelihood(scores, actions, budget, bound, temperature):
+    """Eq. 7 at every step: ``sum_i log P(a_i | soft top-k)``.  scores, actions: (..., N) -> (...,)."""
+    return _bernoulli_forward(scores, actions, budget, bound, temperature)[0]
+
+
+def _bernoulli_forward(scores, actions, budget, bound, temperature):
+    """Value and gradient, block by block of rows.  scores: (..., N) -> (...,), ((..., N), (...,))."""
+    batch, n = scores.shape[:-1], scores.shape[-1]
+    rows = scores.reshape(-1, n)
+    block = rows.shape[0]
+    if jax.default_backend() == "cpu":
+        block = min(block, max(_CPU_BLOCK_MIN_ROWS, _CPU_BLOCK_BYTES // (n * rows.dtype.itemsize)))
+    values, d_scores, d_temperature = jax.lax.map(
+        lambda row: _bernoulli_row(row[0], row[1], budget, bound, temperature),
+        (rows, actions.reshape(-1, n)),
+        batch_size=block,
+    )
+    values = values.reshape(batch)
+    return values, (d_scores.reshape(scores.shape), d_temperature.reshape(batch))
+
+
+def _bernoulli_row(scores, actions, budget, bound, temperature):
+    """One row's value, d/d scores and d/d temperature in closed form.  scores: (N,).
+
+    With ``z_i = (x_i - lam) / t`` and ``lam`` the threshold, ``dz_j/dx_i = (delta_ij - w_i / sum w) / t``
+    (implicit function theorem on ``sum_i sigmoid(z_i) = K``, ``w = p (1 - p)``), so the gradient of
+    ``sum_j f(z_j)`` is ``(g_i - w_i sum g / sum w) / t`` with ``g = f'(z)``: one pass, no transpose.
+    """
+    lam = topk_threshold(scores, budget, temperature)
+    z = (scores - lam[..., None]) / temperature
+    clipped = jnp.clip(z, -bound, bound)
+    pulled = actions > 0
+    values = jnp.sum(jnp.where(pulled, jax.nn.log_sigmoid(clipped), jax.nn.log_sigmoid(-clipped)), axis=-1)
+    p = jax.nn.sigmoid(z)
+    g = jnp.where(jnp.abs(z) < bound, pulled - p, 0)  # d log P / dz; zero where the clamp holds
+    w = p * (1 - p)
+    total_w = jnp.maximum(jnp.sum(w, axis=-1, keepdims=True), jnp.finfo(scores.dtype).tiny)
+    d_scores = (g - w * (jnp.sum(g, axis=-1, keepdims=True) / total_w)) / temperature
+    # dz_j/dt = (sum_i w_i z_i / sum w - z_j) / t
+    mean_z = jnp.sum(w * z, axis=-1, keepdims=True) / total_w
+    d_temperature = jnp.sum(g * (mean_z - z), axis=-1) / temperature
+    return values, d_scores, d_temperature
+
+
+def _bernoulli_fwd(scores, actions, budget, bound, temperature):
+    return _bernoulli_forward(scores, actions, budget, bound, temperature)
+
+
+def _bernoulli_bwd(budget, bound, residuals, cotangent):
+    d_scores, d_temperature = residuals
+    # actions are integers: their cotangent is float0 zeros
+    d_actions = np.zeros(d_scores.shape, jax.dtypes.float0)
+    return cotangent[..., None] * d_scores, d_actions, jnp.sum(cotangent * d_temperature)
+
+
+_bernoulli_step_log_likelihood.defvjp(_bernoulli_fwd, _bernoulli_bwd)
 
 
 def log_likelihood(rewards: Array, data: ExpertData, *, temperature, kind: str = "bernoulli", **options) -> Array:

@@ -72,7 +72,8 @@ def topk_threshold(scores: Array, k: int, temperature) -> Array:
     resolution = 4 * jnp.finfo(dtype).eps * (jnp.abs(low) + jnp.abs(high) + temperature)
 
     def excess(lam):
-        p = jax.nn.sigmoid((scores - lam[..., None]) / temperature)
+        # the tanh form is about twice as fast as the logistic on CPU; absolute accuracy is all a sum needs
+        p = 0.5 + 0.5 * jnp.tanh((scores - lam[..., None]) / (2 * temperature))
         return jnp.sum(p, axis=-1) - k, jnp.sum(p * (1 - p), axis=-1) / temperature
 
     def body(state):

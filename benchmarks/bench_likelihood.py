@@ -29,6 +29,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 TARGET_SECONDS = 1.0  # value and gradient at N = 100,000, K = 1,000, M = 2, J = 3, H = 10
 TARGET_SETTING = dict(N=100_000, M=2)
@@ -121,6 +123,17 @@ def _add_growth(rows):
         previous[key] = row
 
 
+def _growth_exponents(rows) -> dict:
+    """{(dtype, M): slope of log(seconds) on log(N)} where at least three sizes were timed."""
+    exponents = {}
+    for key in dict.fromkeys((row["dtype"], row["M"]) for row in rows):
+        points = [(row["N"], row["seconds"]) for row in rows if (row["dtype"], row["M"]) == key]
+        if len(points) >= 3:
+            arms, seconds = np.log(np.array(points, dtype=float)).T
+            exponents[key] = float(np.polyfit(arms, seconds, 1)[0])
+    return exponents
+
+
 def _target_verdict(rows) -> dict:
     verdict = {}
     for row in rows:
@@ -165,6 +178,11 @@ def _print_table(results, args):
                 f"note: {row['dtype']} M={row['M']} N={row['N']}: up to {row['redrawn_arms']} arm(s) per reward draw were not "
                 "indexable and had their rewards redrawn"
             )
+    for (dtype, m), exponent in _growth_exponents(rows).items():
+        print(
+            f"growth exponent {dtype} M={m}: time ~ N^{exponent:.2f} (least squares on log time vs log N over "
+            "every N above; 1 is linear)"
+        )
     for row in rows:
         if row["growth"] and row["growth"] > SUPERLINEAR * row["arms_growth"]:
             print(
@@ -215,7 +233,6 @@ def _worker(args) -> dict:
 def _measure(args, n_arms: int, n_states: int) -> dict:
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     from bayes_rmab.likelihood import expert_data, log_likelihood
     from bayes_rmab.simulate import random_rmab, rollout
@@ -280,7 +297,6 @@ def _indexable_rewards(key, problem, *, tries=20):
     here (`expert_data` has checked the two index tables).
     """
     import jax
-    import numpy as np
 
     from bayes_rmab.simulate import random_rewards
     from bayes_rmab.whittle import non_indexable_arms
@@ -302,7 +318,6 @@ def _indexable_rewards(key, problem, *, tries=20):
 def _time_calls(function, fresh_inputs, data, repeats, *, warmup=2):
     """Wall and CPU times of ``function(fresh_inputs(i), data)``, inputs made off the clock; and the last output."""
     import jax
-    import numpy as np
 
     for i in range(warmup):
         jax.block_until_ready(function(fresh_inputs(1000 + i), data))
@@ -321,7 +336,6 @@ def _profile(args, data, objective, fresh_rewards, budget) -> dict:
     """Time the pieces of one evaluation, each jitted on its own, on the same fresh rewards."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     from bayes_rmab.likelihood import index_scores
     from bayes_rmab.topk import topk_threshold

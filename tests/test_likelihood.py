@@ -298,6 +298,49 @@ def test_gradient_matches_finite_differences_of_brute_force(request, case_name, 
     np.testing.assert_allclose(gradient, want, rtol=1e-5, atol=1e-5)
 
 
+def test_temperature_gradient_matches_finite_differences(two_state_bernoulli):
+    """d loglik / d temperature (the closed-form gradient of the blocked Bernoulli path) against
+    central differences (step 1e-7) of the NumPy reference; rtol 1e-5."""
+    case = two_state_bernoulli
+    data = expert_data(case.problem, case.trajectories)
+    states, actions = case.trajectories.states, case.trajectories.actions
+
+    def reference_total(temperature):
+        return brute_force_bernoulli(case.indices, states, actions, case.problem.budget, float(temperature)).sum()
+
+    gradient = jax.grad(lambda t: log_likelihood(jnp.asarray(case.rewards), data, temperature=t))(TEMPERATURE)
+    want = central_difference(reference_total, TEMPERATURE, step=1e-7)
+    assert abs(want) > 1.0
+    np.testing.assert_allclose(gradient, want, rtol=1e-5)
+
+
+def test_blocked_rows_equal_all_rows_at_once(monkeypatch):
+    """With a block smaller than one row the likelihood runs row by row (lax.map); value and gradient
+    equal a plain all-rows-at-once autodiff of the same formula (threshold, clip, log-sigmoid) to 1e-12."""
+    from bayes_rmab import likelihood
+
+    case = make_case(3, 40, 2, 5, exactly_k=False, n_trajectories=2, horizon=3)
+    data = expert_data(case.problem, case.trajectories)
+    rewards = jnp.asarray(case.rewards)
+    bound = float(np.log((1 - MIN_PROBABILITY) / MIN_PROBABILITY))
+
+    def plain(r):
+        from bayes_rmab.topk import topk_threshold
+
+        scores = likelihood.index_scores(likelihood._indices(r, data), data.states)
+        z = jnp.clip((scores - topk_threshold(scores, 5, TEMPERATURE)[..., None]) / TEMPERATURE, -bound, bound)
+        return jnp.sum(jnp.where(data.actions > 0, jax.nn.log_sigmoid(z), jax.nn.log_sigmoid(-z)))
+
+    want_value, want_gradient = jax.value_and_grad(plain)(rewards)
+    monkeypatch.setattr(likelihood, "_CPU_BLOCK_BYTES", 8)  # less than one row
+    monkeypatch.setattr(likelihood, "_CPU_BLOCK_MIN_ROWS", 1)  # so one row per block
+    likelihood._trajectory_log_likelihood.clear_cache()
+    value, gradient = jax.value_and_grad(lambda r: log_likelihood(r, data, temperature=TEMPERATURE))(rewards)
+    likelihood._trajectory_log_likelihood.clear_cache()
+    np.testing.assert_allclose(value, want_value, rtol=1e-12)
+    np.testing.assert_allclose(gradient, want_gradient, rtol=1e-12, atol=1e-12)
+
+
 def test_jitted_value_and_gradient_compiles_once(two_state):
     """New rewards, a new temperature and new trajectories of the same shape reuse one compilation.
 
