@@ -8,6 +8,7 @@ sample statistics, the observed trajectories and the pointwise log-likelihood pe
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import warnings
 from functools import partial
@@ -200,11 +201,11 @@ def fit(
         if optimizer is None:
             # MAP: large steps with light momentum reach the optimum in about 10 epochs (see README)
             default_rate, momentum = (0.1, 0.5) if method == "map" else (0.02, 0.9)
-            optimizer = numpyro.optim.Adam(learning_rate or default_rate, b1=momentum)
+            optimizer = _adam(learning_rate or default_rate, momentum)
         steps = num_epochs if method == "map" else num_steps
         samples, history = _run_svi(
             spec, data, context, key, method, steps, optimizer, num_samples,
-            progress_bar, _metric_function(data, context, true_rewards, evaluation_states),
+            progress_bar, _evaluation(data, context, true_rewards, evaluation_states),
         )
         sample_stats = None
     coords = _coords(problem, trajectories, arm_ids, state_names, group_names, feature_names)
@@ -228,6 +229,12 @@ def fit(
     return FitResult(idata, method, spec.name, problems)
 
 
+@functools.lru_cache(maxsize=None)
+def _adam(learning_rate: float, momentum: float):
+    """One optimiser object per setting: it is a static argument of the compiled SVI programs."""
+    return numpyro.optim.Adam(learning_rate, b1=momentum)
+
+
 def _check_features(features, n_arms):
     if features is None:
         return None
@@ -240,65 +247,88 @@ def _check_features(features, n_arms):
     return features
 
 
-def _run_svi(spec: ModelSpec, data, context, key, method, steps, optimizer, num_samples, progress_bar, metric_of):
+def _run_svi(spec: ModelSpec, data, context, key, method, steps, optimizer, num_samples, progress_bar, evaluation):
     init_values = spec.init_values(data, context) if spec.init_values is not None else None
-    init = init_to_value(values=init_values) if init_values is not None else init_to_median
-    guide_class = AutoDelta if method == "map" else AutoNormal
-    guide = guide_class(spec.model, init_loc_fn=init)
-    svi = SVI(spec.model, guide, optimizer, Trace_ELBO())
     init_key, sample_key = jax.random.split(key)
-    rewards_of = _rewards_function(spec, guide, data, context)
-
-    def track(state):
-        return jnp.zeros(()) if metric_of is None else metric_of(rewards_of(svi.get_params(state)))
-
-    @jax.jit
-    def start(key):
-        state = svi.init(key, data, context)
-        return state, track(state)
-
-    @partial(jax.jit, static_argnums=1)
-    def advance(state, length):
-        def body(state, _):
-            state, loss = svi.update(state, data, context)
-            return state, (loss, track(state))
-
-        return jax.lax.scan(body, state, None, length=length)
-
-    state, initial_metric = start(init_key)
+    static = dict(model=spec.model, method=method, optimizer=optimizer)
+    state, initial_metric = _svi_start(init_key, data, context, init_values, evaluation, **static)
     losses, metrics = [], [np.asarray(initial_metric)[None]]
     chunk = steps if method == "map" else min(steps, 250)
     with _progress(steps, progress_bar and method == "vi", "vi") as bar:
         for done in range(0, steps, chunk):
             size = min(chunk, steps - done)
-            state, (chunk_losses, chunk_metrics) = advance(state, size)
+            state, (chunk_losses, chunk_metrics) = _svi_advance(state, data, context, evaluation, length=size, **static)
             losses.append(np.asarray(chunk_losses))
             metrics.append(np.asarray(chunk_metrics))
             bar.update(size)
-    params = svi.get_params(state)
-    if method == "map":
-        point = jax.jit(guide.median)(params)
-        samples = {name: np.asarray(value)[None, None] for name, value in point.items()}
-    else:
-        draw = jax.jit(lambda key, params: guide.sample_posterior(key, params, sample_shape=(num_samples,)))
-        samples = {name: np.asarray(value)[None] for name, value in draw(sample_key, params).items()}
+    samples = _svi_samples(sample_key, state, data, context, num_samples=num_samples, **static)
+    samples = {name: np.asarray(value)[None] for name, value in samples.items()}
     history = {"loss": np.concatenate(losses)}
-    if metric_of is not None:
+    if evaluation is not None:
         history["soft_k_l2"] = np.concatenate(metrics)
     return samples, history
 
 
-def _rewards_function(spec, guide, data, context):
-    def rewards_of(params):
-        latent = guide.median(params)
-        trace = numpyro.handlers.trace(numpyro.handlers.substitute(numpyro.handlers.seed(spec.model, 0), data=latent))
-        return trace.get_trace(data, context)["rewards"]["value"]
-
-    return rewards_of
+# The SVI programs are module-level jitted functions of (state, data, context): a second fit with data
+# of the same shapes reuses the compiled program.  Guides are rebuilt inside each trace (so no tracer
+# outlives it); ``svi.init`` there only sets up the guide's sites, the state comes from the caller.
+_SVI_STATIC = ("model", "method", "optimizer")
 
 
-def _metric_function(data: ExpertData, context, true_rewards, evaluation_states):
-    """Mean over joint states of ||pi_soft(R_true) - pi_soft(R)||_2 (the seed's soft-k L2), or None."""
+def _svi(model, method, optimizer, init_values=None):
+    init = init_to_value(values=init_values) if init_values is not None else init_to_median
+    guide = (AutoDelta if method == "map" else AutoNormal)(model, init_loc_fn=init)
+    return SVI(model, guide, optimizer, Trace_ELBO()), guide
+
+
+def _rewards_of(model, guide, params, data, context):
+    latent = guide.median(params)
+    trace = numpyro.handlers.trace(numpyro.handlers.substitute(numpyro.handlers.seed(model, 0), data=latent))
+    return trace.get_trace(data, context)["rewards"]["value"]
+
+
+def _track(model, guide, params, data, context, evaluation):
+    """The soft-k L2 metric at the guide's median, or 0 without true rewards."""
+    if evaluation is None:
+        return jnp.zeros(())
+    evaluation_data, true_probabilities = evaluation
+    learned = policy_probabilities(_rewards_of(model, guide, params, data, context), evaluation_data,
+                                   temperature=context.temperature)
+    return soft_k_l2_from_probabilities(true_probabilities, learned)
+
+
+@partial(jax.jit, static_argnames=_SVI_STATIC)
+def _svi_start(key, data, context, init_values, evaluation, *, model, method, optimizer):
+    svi, guide = _svi(model, method, optimizer, init_values)
+    state = svi.init(key, data, context)
+    return state, _track(model, guide, svi.get_params(state), data, context, evaluation)
+
+
+@partial(jax.jit, static_argnames=(*_SVI_STATIC, "length"))
+def _svi_advance(state, data, context, evaluation, *, model, method, optimizer, length):
+    svi, guide = _svi(model, method, optimizer)
+    svi.init(jax.random.key(0), data, context)
+
+    def body(state, _):
+        state, loss = svi.update(state, data, context)
+        return state, (loss, _track(model, guide, svi.get_params(state), data, context, evaluation))
+
+    return jax.lax.scan(body, state, None, length=length)
+
+
+@partial(jax.jit, static_argnames=(*_SVI_STATIC, "num_samples"))
+def _svi_samples(key, state, data, context, *, model, method, optimizer, num_samples):
+    """MAP: the point, with a draw axis of 1; VI: ``num_samples`` draws from the guide."""
+    svi, guide = _svi(model, method, optimizer)
+    svi.init(jax.random.key(0), data, context)
+    params = svi.get_params(state)
+    if method == "map":
+        return {name: value[None] for name, value in guide.median(params).items()}
+    return guide.sample_posterior(key, params, sample_shape=(num_samples,))
+
+
+def _evaluation(data: ExpertData, context, true_rewards, evaluation_states):
+    """(data at the evaluation states, true soft-top-k probabilities there) for the soft-k L2 metric, or None."""
     if true_rewards is None:
         return None
     if evaluation_states is not None:
@@ -307,12 +337,7 @@ def _metric_function(data: ExpertData, context, true_rewards, evaluation_states)
             raise ValueError(f"evaluation_states must end in the arm axis N={data.states.shape[-1]}; got {states.shape}")
         data = dataclasses.replace(data, states=states, actions=jnp.zeros_like(states))
     true_probabilities = policy_probabilities(jnp.asarray(true_rewards), data, temperature=context.temperature)
-
-    def metric(rewards):
-        learned = policy_probabilities(rewards, data, temperature=context.temperature)
-        return soft_k_l2_from_probabilities(true_probabilities, learned)
-
-    return metric
+    return data, true_probabilities
 
 
 def _posterior_extras(spec, data, context, samples):
@@ -323,34 +348,27 @@ def _posterior_extras(spec, data, context, samples):
     chains, draws = next(iter(samples.values())).shape[:2]
     flat = {name: jnp.asarray(value).reshape((chains * draws,) + value.shape[2:]) for name, value in samples.items()}
 
-    def deterministic(latent):
-        trace = numpyro.handlers.trace(numpyro.handlers.substitute(numpyro.handlers.seed(spec.model, 0), data=latent))
-        sites = trace.get_trace(data, context)
-        return {name: site["value"] for name, site in sites.items() if site["type"] == "deterministic"}
-
-    @jax.jit
-    def extras(flat):
-        return jax.vmap(deterministic)(flat), numpyro_log_likelihood(spec.model, flat, data, context)
-
     def unflatten(values):
         return {name: np.asarray(value).reshape((chains, draws) + value.shape[1:]) for name, value in values.items()}
 
-    sites, log_lik = extras(flat)
+    sites, log_lik = _extras(flat, data, context, model=spec.model)
     return {k: v for k, v in unflatten(sites).items() if k not in samples}, unflatten(log_lik)
+
+
+@partial(jax.jit, static_argnames="model")
+def _extras(flat, data, context, *, model):
+    def deterministic(latent):
+        trace = numpyro.handlers.trace(numpyro.handlers.substitute(numpyro.handlers.seed(model, 0), data=latent))
+        sites = trace.get_trace(data, context)
+        return {name: site["value"] for name, site in sites.items() if site["type"] == "deterministic"}
+
+    return jax.vmap(deterministic)(flat), numpyro_log_likelihood(model, flat, data, context)
 
 
 def _run_nuts(spec, data, context, key, num_chains, num_warmup, num_samples, chain_method, progress_bar):
     if chain_method is None:
         chain_method = "parallel" if jax.local_device_count() >= num_chains else "vectorized"
-    kernel = NUTS(spec.model, init_strategy=init_to_median(num_samples=15))
-    mcmc = MCMC(
-        kernel,
-        num_warmup=num_warmup,
-        num_samples=num_samples,
-        num_chains=num_chains,
-        chain_method=chain_method,
-        progress_bar=progress_bar,
-    )
+    mcmc = _mcmc(spec.model, num_chains, num_warmup, num_samples, chain_method, progress_bar, _signature(data, context))
     fields = ("diverging", "num_steps", "accept_prob", "energy", "potential_energy", "adapt_state.step_size")
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="There are not enough devices", category=UserWarning)
@@ -366,6 +384,28 @@ def _run_nuts(spec, data, context, key, num_chains, num_warmup, num_samples, cha
         "step_size": np.asarray(extra["adapt_state.step_size"]),
     }
     return samples, sample_stats
+
+
+@functools.lru_cache(maxsize=8)
+def _mcmc(model, num_chains, num_warmup, num_samples, chain_method, progress_bar, signature):
+    """One MCMC object per model, settings and data shapes: with ``jit_model_args`` its compiled
+    sampler takes the data as an argument, so a second fit of same-shaped data does not recompile."""
+    kernel = NUTS(model, init_strategy=init_to_median(num_samples=15))
+    return MCMC(
+        kernel,
+        num_warmup=num_warmup,
+        num_samples=num_samples,
+        num_chains=num_chains,
+        chain_method=chain_method,
+        progress_bar=progress_bar,
+        jit_model_args=True,
+    )
+
+
+def _signature(*trees):
+    """The structure, shapes and dtypes of some pytrees: what a compiled program depends on."""
+    leaves, structure = jax.tree_util.tree_flatten(trees)
+    return structure, tuple((np.shape(leaf), np.result_type(leaf).name) for leaf in leaves)
 
 
 def _coords(problem, trajectories, arm_ids, state_names, group_names, feature_names):

@@ -15,11 +15,13 @@ A model file (see ``models/monotone.py``) is a plain Python module that defines
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import types
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
+import jax
 import numpy as np
 
 __all__ = ["ModelContext", "ModelSpec", "load_model", "BUILTIN_MODELS"]
@@ -40,6 +42,30 @@ class ModelContext(NamedTuple):
 
     def option(self, name: str, default: Any) -> Any:
         return (self.options or {}).get(name, default)
+
+
+def _flatten_context(context: ModelContext):
+    options = tuple(sorted((context.options or {}).items()))
+    try:
+        hash(options)
+    except TypeError:
+        raise TypeError(f"model options must be hashable values (numbers, strings, tuples); got {context.options!r}") from None
+    return (context.temperature, context.reward_scale, context.groups, context.features), (
+        context.kind,
+        context.n_groups,
+        options,
+    )
+
+
+def _unflatten_context(static, leaves) -> ModelContext:
+    temperature, reward_scale, groups, features = leaves
+    kind, n_groups, options = static
+    return ModelContext(temperature, kind, reward_scale, groups, n_groups, features, dict(options) or None)
+
+
+# temperature, scale, groups and features are traced (a new value reuses a compiled fit); kind,
+# n_groups and options are structure
+jax.tree_util.register_pytree_node(ModelContext, _flatten_context, _unflatten_context)
 
 
 class ModelSpec(NamedTuple):
@@ -103,6 +129,14 @@ def _installed_models() -> bool:
 
 
 def _from_path(path: Path) -> types.ModuleType:
+    path = path.resolve()
+    return _load_file(path, path.stat().st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=64)
+def _load_file(path: Path, modified: int) -> types.ModuleType:
+    """One module object per file version: its ``model`` function is a static argument of the compiled
+    fits, so loading the same file again must give the same function (an edited file is reloaded)."""
     spec = importlib.util.spec_from_file_location(f"bayes_rmab_user_model_{path.stem}", path)
     if spec is None or spec.loader is None:
         raise ValueError(f"cannot load a model from {path}")

@@ -237,6 +237,34 @@ def test_load_fit_errors(tmp_path):
 # --- seeds and warnings -------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("method", ["map", "vi"])
+def test_second_fit_of_same_shaped_data_reuses_the_compiled_programs(method, problem, true_rewards):
+    """The model is traced only while compiling: a second fit of other data and another temperature with
+    the same shapes must not trace it at all (a trace counter in a wrapped model), and still gives a
+    different answer (the data really reached the compiled program)."""
+    import types
+
+    monotone = load_model("monotone")
+    traces = 0
+
+    def counted(data, context):
+        nonlocal traces
+        traces += 1
+        return monotone.model(data, context)
+
+    module = types.ModuleType("counted_monotone")
+    module.model, module.DIMS, module.UNIDENTIFIED = counted, monotone.dims, monotone.unidentified
+    module.init_values = monotone.init_values
+    options = dict(model=module, method=method, num_epochs=5, num_steps=20, num_samples=5, true_rewards=true_rewards)
+    results = []
+    for seed, temperature in ((3, 0.1), (4, 0.2)):
+        other = rollout(jax.random.key(seed), problem, true_rewards, n_trajectories=J, horizon=H, temperature=0.1)
+        before = traces
+        results.append(quiet_fit(problem, other, temperature=temperature, seed=seed, **options)[0])
+    assert before > 0 and traces == before  # the first fit traced; the second did not
+    assert not np.allclose(results[0].rewards(), results[1].rewards())
+
+
 def test_same_seed_same_result_other_seed_different(nuts_runs):
     (first, _), (again, _), (other, _) = nuts_runs
     for group in ("posterior", "sample_stats", "log_likelihood"):
