@@ -31,6 +31,7 @@ from bayes_rmab.likelihood import ExpertData, expert_data, policy_probabilities
 from bayes_rmab.metrics import soft_k_l2_from_probabilities
 from bayes_rmab.modelling import ModelContext, ModelSpec, encode_groups, load_model
 from bayes_rmab.problem import RMAB, Trajectories
+from bayes_rmab.sharding import arm_mesh, shard_along_arms, shard_expert_data, shard_leading_arms
 
 __all__ = ["fit", "FitResult", "FitWarning", "METHODS", "diagnose", "load_fit"]
 
@@ -135,6 +136,7 @@ def fit(
     evaluation_states=None,
     groups=None,
     features=None,
+    shard_arms: bool | None = None,
     arm_ids=None,
     state_names=None,
     group_names=None,
@@ -162,6 +164,9 @@ def fit(
     evaluation_states : (..., N) joint states at which that metric is taken (e.g. states of held-out
         expert trajectories); default the observed states
     groups : (N,) risk-group labels (hierarchical model); features : (N, F) (features model)
+    shard_arms : MAP and VI: split the arm axis of the data and of the per-arm parameters over the
+        devices (`bayes_rmab.sharding`); None (default) does so whenever more than one device is
+        present, False never.  NUTS instead runs its chains in parallel, one per device.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}; got {method!r}")
@@ -191,6 +196,7 @@ def fit(
         features=_check_features(features, problem.n_arms),
         options=model_options,
     )
+    mesh = _mesh(problem.n_arms, method, shard_arms)
     key = jax.random.key(seed)
     history = None
     if method == "nuts":
@@ -205,7 +211,7 @@ def fit(
         steps = num_epochs if method == "map" else num_steps
         samples, history = _run_svi(
             spec, data, context, key, method, steps, optimizer, num_samples,
-            progress_bar, _evaluation(data, context, true_rewards, evaluation_states),
+            progress_bar, _evaluation(data, context, true_rewards, evaluation_states), mesh,
         )
         sample_stats = None
     coords = _coords(problem, trajectories, arm_ids, state_names, group_names, feature_names)
@@ -229,6 +235,18 @@ def fit(
     return FitResult(idata, method, spec.name, problems)
 
 
+def _mesh(n_arms, method, shard_arms):
+    """The arm mesh MAP and VI run on, or None (one device, NUTS, or sharding switched off)."""
+    if shard_arms is False or (method == "nuts" and shard_arms is None):
+        return None
+    if method == "nuts":
+        raise ValueError("shard_arms=True applies to method='map' and 'vi'; NUTS runs its chains in parallel across devices instead")
+    mesh = arm_mesh(n_arms)
+    if shard_arms and mesh is None and jax.device_count() > 1:
+        raise ValueError(f"shard_arms=True, but no device count from 2 to {jax.device_count()} divides N={n_arms} arms")
+    return mesh
+
+
 @functools.lru_cache(maxsize=None)
 def _adam(learning_rate: float, momentum: float):
     """One optimiser object per setting: it is a static argument of the compiled SVI programs."""
@@ -247,11 +265,16 @@ def _check_features(features, n_arms):
     return features
 
 
-def _run_svi(spec: ModelSpec, data, context, key, method, steps, optimizer, num_samples, progress_bar, evaluation):
+def _run_svi(spec: ModelSpec, data, context, key, method, steps, optimizer, num_samples, progress_bar, evaluation, mesh):
     init_values = spec.init_values(data, context) if spec.init_values is not None else None
     init_key, sample_key = jax.random.split(key)
     static = dict(model=spec.model, method=method, optimizer=optimizer)
+    n_arms = data.shape[-1]
+    data, context, init_values = shard_expert_data(data, mesh), *shard_leading_arms((context, init_values), mesh, n_arms)
+    if evaluation is not None:
+        evaluation = shard_expert_data(evaluation[0], mesh), shard_along_arms(evaluation[1], mesh, -1)
     state, initial_metric = _svi_start(init_key, data, context, init_values, evaluation, **static)
+    state = shard_leading_arms(state, mesh, n_arms)
     losses, metrics = [], [np.asarray(initial_metric)[None]]
     chunk = steps if method == "map" else min(steps, 250)
     with _progress(steps, progress_bar and method == "vi", "vi") as bar:
@@ -362,7 +385,9 @@ def _extras(flat, data, context, *, model):
         sites = trace.get_trace(data, context)
         return {name: site["value"] for name, site in sites.items() if site["type"] == "deterministic"}
 
-    return jax.vmap(deterministic)(flat), numpyro_log_likelihood(model, flat, data, context)
+    # draws in batches (numpyro's log-likelihood goes one draw at a time): memory stays O(batch x J x H x N)
+    batch = min(64, next(iter(flat.values())).shape[0])
+    return jax.lax.map(deterministic, flat, batch_size=batch), numpyro_log_likelihood(model, flat, data, context)
 
 
 def _run_nuts(spec, data, context, key, num_chains, num_warmup, num_samples, chain_method, progress_bar):
