@@ -7,9 +7,11 @@ sample statistics, the observed trajectories and the pointwise log-likelihood pe
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
+import os
 import warnings
 from functools import partial
 from pathlib import Path
@@ -276,8 +278,8 @@ def _run_svi(spec: ModelSpec, data, context, key, method, steps, optimizer, num_
     state, initial_metric = _svi_start(init_key, data, context, init_values, evaluation, **static)
     state = shard_leading_arms(state, mesh, n_arms)
     losses, metrics = [], [np.asarray(initial_metric)[None]]
-    chunk = steps if method == "map" else min(steps, 250)
-    with _progress(steps, progress_bar and method == "vi", "vi") as bar:
+    chunk = min(steps, 10 if method == "map" else 250)  # equal chunks: one compilation, a moving bar
+    with _progress(steps, progress_bar, method) as bar:
         for done in range(0, steps, chunk):
             size = min(chunk, steps - done)
             state, (chunk_losses, chunk_metrics) = _svi_advance(state, data, context, evaluation, length=size, **static)
@@ -393,10 +395,15 @@ def _extras(flat, data, context, *, model):
 def _run_nuts(spec, data, context, key, num_chains, num_warmup, num_samples, chain_method, progress_bar):
     if chain_method is None:
         chain_method = "parallel" if jax.local_device_count() >= num_chains else "vectorized"
-    mcmc = _mcmc(spec.model, num_chains, num_warmup, num_samples, chain_method, progress_bar, _signature(data, context))
+    # numpyro's progress-bar loop reuses the compiled sampler across runs; its loop without a bar is
+    # recompiled on every run (seconds each, and the executables pile up over many fits), so the bar
+    # always runs and is sent to the null device when not wanted
+    mcmc = _mcmc(spec.model, num_chains, num_warmup, num_samples, chain_method, _signature(data, context))
     fields = ("diverging", "num_steps", "accept_prob", "energy", "potential_energy", "adapt_state.step_size")
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), contextlib.ExitStack() as stack:
         warnings.filterwarnings("ignore", message="There are not enough devices", category=UserWarning)
+        if not progress_bar:
+            stack.enter_context(contextlib.redirect_stderr(stack.enter_context(open(os.devnull, "w"))))
         mcmc.run(key, data, context, extra_fields=fields)
     samples = {name: np.asarray(value) for name, value in mcmc.get_samples(group_by_chain=True).items()}
     extra = mcmc.get_extra_fields(group_by_chain=True)
@@ -412,7 +419,7 @@ def _run_nuts(spec, data, context, key, num_chains, num_warmup, num_samples, cha
 
 
 @functools.lru_cache(maxsize=8)
-def _mcmc(model, num_chains, num_warmup, num_samples, chain_method, progress_bar, signature):
+def _mcmc(model, num_chains, num_warmup, num_samples, chain_method, signature):
     """One MCMC object per model, settings and data shapes: with ``jit_model_args`` its compiled
     sampler takes the data as an argument, so a second fit of same-shaped data does not recompile."""
     kernel = NUTS(model, init_strategy=init_to_median(num_samples=15))
@@ -422,7 +429,7 @@ def _mcmc(model, num_chains, num_warmup, num_samples, chain_method, progress_bar
         num_samples=num_samples,
         num_chains=num_chains,
         chain_method=chain_method,
-        progress_bar=progress_bar,
+        progress_bar=True,
         jit_model_args=True,
     )
 

@@ -72,3 +72,11 @@ def test_mesh_uses_the_largest_device_count_dividing_n():
     assert arm_mesh(12, devices).devices.size == 6
     assert arm_mesh(10, devices).devices.size == 5
     assert arm_mesh(7, devices) is None
+
+
+def test_nuts_refuses_sharded_arms():
+    from bayes_rmab.inference import _mesh
+
+    with pytest.raises(ValueError, match="NUTS runs its chains in parallel"):
+        _mesh(16, "nuts", True)
+    assert _mesh(16, "nuts", None) is None and _mesh(16, "map", False) is None
