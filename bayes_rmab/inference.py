@@ -437,7 +437,7 @@ def _mcmc(model, num_chains, num_warmup, num_samples, chain_method, signature):
 def _signature(*trees):
     """The structure, shapes and dtypes of some pytrees: what a compiled program depends on."""
     leaves, structure = jax.tree_util.tree_flatten(trees)
-    return structure, tuple((np.shape(leaf), np.result_type(leaf).name) for leaf in leaves)
+    return structure, tuple((np.shape(leaf), str(getattr(leaf, "dtype", type(leaf).__name__))) for leaf in leaves)
 
 
 def _coords(problem, trajectories, arm_ids, state_names, group_names, feature_names):
