@@ -88,9 +88,35 @@ def expert_data(problem: RMAB, trajectories: Trajectories, *, dtype=None) -> Exp
     )
 
 
+@jax.custom_vjp
 def index_scores(indices: Array, states: Array) -> Array:
     """Each arm's index in its current state.  indices: (N, M), states: (..., N) -> (..., N)."""
     return indices[jnp.arange(indices.shape[0]), states.astype(jnp.int32)]
+
+
+def _index_scores_fwd(indices, states):
+    return index_scores(indices, states), (states, jnp.zeros((0, indices.shape[1]), indices.dtype))  # M and dtype
+
+
+def _index_scores_bwd(residuals, cotangent):
+    # The transpose of the gather is a scatter-add, and a sum over the leading (J, H) axes is a
+    # reduction over major dimensions; both are slow on XLA's CPU backend at N = 100,000 (a sum of a
+    # (30, N) array took 35x the time of the same sum as a loop of row additions).  So: one loop
+    # over the rows, each adding its cotangent into the column of its arm's state.
+    states, template = residuals
+    n_arms, (n_states, dtype) = states.shape[-1], (template.shape[1], template.dtype)
+    rows = states.reshape(-1, n_arms)
+    cotangent = cotangent.reshape(-1, n_arms).astype(dtype)
+    columns = jnp.arange(n_states, dtype=rows.dtype)
+
+    def add_row(row, total):
+        return total + jnp.where(rows[row][:, None] == columns, cotangent[row][:, None], 0)
+
+    total = jax.lax.fori_loop(0, rows.shape[0], add_row, jnp.zeros((n_arms, n_states), dtype))
+    return total, np.zeros(states.shape, jax.dtypes.float0)
+
+
+index_scores.defvjp(_index_scores_fwd, _index_scores_bwd)
 
 
 def _indices(rewards: Array, data: ExpertData) -> Array:
