@@ -91,7 +91,13 @@ def expert_data(problem: RMAB, trajectories: Trajectories, *, dtype=None) -> Exp
 @jax.custom_vjp
 def index_scores(indices: Array, states: Array) -> Array:
     """Each arm's index in its current state.  indices: (N, M), states: (..., N) -> (..., N)."""
-    return indices[jnp.arange(indices.shape[0]), states.astype(jnp.int32)]
+    if indices.shape[1] > 16:
+        return indices[jnp.arange(indices.shape[0]), states.astype(jnp.int32)]
+    # a select per state: XLA's CPU gather took 25x longer at N = 1e6 than at 1e5
+    scores = jnp.broadcast_to(indices[:, 0], states.shape)
+    for state in range(1, indices.shape[1]):
+        scores = jnp.where(states == state, indices[:, state], scores)
+    return scores
 
 
 def _index_scores_fwd(indices, states):
@@ -224,10 +230,6 @@ def _bernoulli_row(scores, actions, budget, bound, temperature):
     return values, d_scores, d_temperature
 
 
-def _bernoulli_fwd(scores, actions, budget, bound, temperature):
-    return _bernoulli_forward(scores, actions, budget, bound, temperature)
-
-
 def _bernoulli_bwd(budget, bound, residuals, cotangent):
     d_scores, d_temperature = residuals
     # actions are integers: their cotangent is float0 zeros
@@ -235,7 +237,7 @@ def _bernoulli_bwd(budget, bound, residuals, cotangent):
     return cotangent[..., None] * d_scores, d_actions, jnp.sum(cotangent * d_temperature)
 
 
-_bernoulli_step_log_likelihood.defvjp(_bernoulli_fwd, _bernoulli_bwd)
+_bernoulli_step_log_likelihood.defvjp(_bernoulli_forward, _bernoulli_bwd)
 
 
 def log_likelihood(rewards: Array, data: ExpertData, *, temperature, kind: str = "bernoulli", **options) -> Array:
