@@ -329,10 +329,16 @@ def _svi_start(key, data, context, init_values, evaluation, *, model, method, op
     return state, _track(model, guide, svi.get_params(state), data, context, evaluation)
 
 
-@partial(jax.jit, static_argnames=(*_SVI_STATIC, "length"))
-def _svi_advance(state, data, context, evaluation, *, model, method, optimizer, length):
+def _svi_with_sites(model, method, optimizer, data, context):
+    """An SVI whose guide knows its sites (``svi.init``'s state is discarded: the caller holds the state)."""
     svi, guide = _svi(model, method, optimizer)
     svi.init(jax.random.key(0), data, context)
+    return svi, guide
+
+
+@partial(jax.jit, static_argnames=(*_SVI_STATIC, "length"))
+def _svi_advance(state, data, context, evaluation, *, model, method, optimizer, length):
+    svi, guide = _svi_with_sites(model, method, optimizer, data, context)
 
     def body(state, _):
         state, loss = svi.update(state, data, context)
@@ -344,8 +350,7 @@ def _svi_advance(state, data, context, evaluation, *, model, method, optimizer, 
 @partial(jax.jit, static_argnames=(*_SVI_STATIC, "num_samples"))
 def _svi_samples(key, state, data, context, *, model, method, optimizer, num_samples):
     """MAP: the point, with a draw axis of 1; VI: ``num_samples`` draws from the guide."""
-    svi, guide = _svi(model, method, optimizer)
-    svi.init(jax.random.key(0), data, context)
+    svi, guide = _svi_with_sites(model, method, optimizer, data, context)
     params = svi.get_params(state)
     if method == "map":
         return {name: value[None] for name, value in guide.median(params).items()}

@@ -46,12 +46,11 @@ def shard_along_arms(array, mesh: Mesh | None, axis: int = 0):
     """
     if mesh is None or array is None:
         return array
-    array = np.asarray(array) if not isinstance(array, jax.Array) else array
-    axis = axis % array.ndim
-    spec = PartitionSpec(*([None] * axis + [ARM_AXIS]))
-    sharding = NamedSharding(mesh, spec)
+    axis = axis % np.ndim(array)
+    sharding = NamedSharding(mesh, PartitionSpec(*([None] * axis + [ARM_AXIS])))
     if isinstance(array, jax.Array):
         return jax.device_put(array, sharding)
+    array = np.asarray(array)
     return jax.make_array_from_callback(array.shape, sharding, lambda index: array[index])
 
 
