@@ -1,23 +1,63 @@
-"""bayes-rmab: a posterior over per-beneficiary rewards of a restless multi-armed bandit from expert trajectories."""
+"""bayes-rmab: a posterior over per-beneficiary rewards of a restless multi-armed bandit from expert trajectories.
 
-from bayes_rmab.data import RMABDataset, load_dataset, save_dataset
-from bayes_rmab.inference import FitResult, FitWarning, fit, load_fit
-from bayes_rmab.likelihood import ExpertData, expert_data, expert_factor, log_likelihood, trajectory_log_likelihood
-from bayes_rmab.maxent import MaxEntResult, maxent_irl
-from bayes_rmab.metrics import (
-    PolicyValue,
-    inverted_fraction,
-    normalised_value,
-    policy_value,
-    reward_difference_error,
-    soft_k_l2,
-)
-from bayes_rmab.modelling import ModelContext, load_model
-from bayes_rmab.ppc import PPCResult, posterior_predictive_check
-from bayes_rmab.problem import RMAB, Trajectories
-from bayes_rmab.simulate import random_rewards, random_rmab, rollout
-from bayes_rmab.topk import k_subset_log_prob, soft_topk
-from bayes_rmab.whittle import WhittleResult, non_indexable_arms, whittle, whittle_indices
+The public names are imported on first use (PEP 562), not with the package, so that ``bayes-rmab --help``
+and the command line's input errors answer without importing JAX, NumPyro and ArviZ (seconds of start-up).
+"""
+
+import importlib
+import sys
+import types
+
+# module -> the public names it defines; every name here is in __all__ and the other way round
+_DEFINED_IN = {
+    "bayes_rmab.data": ("RMABDataset", "load_dataset", "save_dataset"),
+    "bayes_rmab.dfirl": ("DFIRLInfo", "DFIRLState", "STOP_REASONS", "dfirl_init", "dfirl_rewards", "dfirl_run", "dfirl_step"),
+    "bayes_rmab.inference": ("FitResult", "FitWarning", "fit", "load_fit"),
+    "bayes_rmab.likelihood": ("ExpertData", "expert_data", "expert_factor", "log_likelihood", "trajectory_log_likelihood"),
+    "bayes_rmab.maxent": ("MaxEntResult", "maxent_irl"),
+    "bayes_rmab.methods": ("MAP", "NUTS", "VI"),
+    "bayes_rmab.metrics": (
+        "PolicyValue", "inverted_fraction", "normalised_value", "policy_value", "reward_difference_error", "soft_k_l2",
+        "soft_k_l2_callback",
+    ),
+    "bayes_rmab.modelling": ("ModelContext", "load_model"),
+    "bayes_rmab.ppc": ("PPCResult", "posterior_predictive_check"),
+    "bayes_rmab.problem": ("RMAB", "Trajectories"),
+    "bayes_rmab.simulate": ("random_rewards", "random_rmab", "rollout", "simulate_call_logs"),
+    "bayes_rmab.uncertain_transitions": ("CutTransitions",),
+    "bayes_rmab.topk": ("k_subset_log_prob", "soft_topk"),
+    "bayes_rmab.whittle": ("WhittleResult", "non_indexable_arms", "whittle", "whittle_indices"),
+}
+_MODULE_OF = {name: module for module, names in _DEFINED_IN.items() for name in names}
+
+
+def __getattr__(name):
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module 'bayes_rmab' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # once: later look-ups do not come here
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_MODULE_OF))
+
+
+class _Package(types.ModuleType):
+    """Keeps a public function ahead of the submodule of the same name (``whittle``), as eager imports did.
+
+    Importing ``bayes_rmab.whittle`` binds the submodule as the package's attribute ``whittle``; that
+    would hide the function from ``from bayes_rmab import whittle``.
+    """
+
+    def __setattr__(self, name, value):
+        if isinstance(value, types.ModuleType) and name in _MODULE_OF:
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
 
 __version__ = "0.1.0"
 
@@ -42,6 +82,10 @@ __all__ = [
     "expert_factor",
     # inference
     "fit",
+    "MAP",
+    "VI",
+    "NUTS",
+    "CutTransitions",
     "FitResult",
     "FitWarning",
     "load_fit",
@@ -49,6 +93,14 @@ __all__ = [
     "load_model",
     "posterior_predictive_check",
     "PPCResult",
+    # the DF-IRL kernel (what MAP runs), for loops of one's own
+    "dfirl_init",
+    "dfirl_step",
+    "dfirl_run",
+    "dfirl_rewards",
+    "DFIRLState",
+    "DFIRLInfo",
+    "STOP_REASONS",
     # the Max-Entropy IRL baseline
     "maxent_irl",
     "MaxEntResult",
@@ -56,7 +108,9 @@ __all__ = [
     "random_rmab",
     "random_rewards",
     "rollout",
+    "simulate_call_logs",
     "soft_k_l2",
+    "soft_k_l2_callback",
     "reward_difference_error",
     "inverted_fraction",
     "policy_value",

@@ -2,15 +2,22 @@
 
 Every subcommand is a thin layer over the library: ``demo`` (the whole path on the built-in cohort),
 ``simulate``, ``ingest``, ``fit``, ``summary``, ``report`` and ``plan``.  `main` returns the exit
-code (`EXIT_OK`, `EXIT_BAD_INPUT`, `EXIT_UNTRUSTED`, `EXIT_ERROR`); heavy modules (JAX, NumPyro) are
-imported inside the commands, after ``--chains`` has set the number of CPU devices.
+code (`EXIT_OK`, `EXIT_BAD_INPUT`, `EXIT_UNTRUSTED`, `EXIT_ERROR`, `EXIT_INTERRUPTED`).  Arguments
+are parsed and the input and output files checked (`_preflight`) before any heavy module is imported:
+JAX, NumPyro and ArviZ come inside the commands, after ``--chains`` has set the number of CPU devices,
+so ``--help`` and a mistyped path answer at once and a fit never fails at its end for its output.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+import re
+import signal
 import sys
+import threading
 import time
 import traceback
 import warnings
@@ -24,7 +31,7 @@ EXIT_INTERRUPTED = 130
 
 _EPILOG = """\
 the path, step by step:
-  bayes-rmab ingest logs.csv beneficiaries.csv --out data.nc --budget 10
+  bayes-rmab ingest logs.csv beneficiaries.csv --out data.nc --budget 10 --state-names non-adherent,adherent
   bayes-rmab fit data.nc --out posterior.nc            (MAP; --method nuts for intervals)
   bayes-rmab summary posterior.nc
   bayes-rmab report data.nc posterior.nc --out report.html
@@ -37,9 +44,11 @@ exit codes:
   2  bad input or usage: unreadable or invalid file (the message names file, row and column),
      missing file, or an output that exists without --force
   3  the fit is not trustworthy by its diagnostics (only with --strict; the outputs are still written)
-  130 interrupted (outputs are written atomically: no half-written file is left)
+  130 interrupted by Ctrl-C (outputs are written atomically: no half-written file is left)
 
-Inputs are never modified. Outputs are written atomically and never overwritten without --force.
+Inputs are never modified, even with --force (an output path that is an input is refused). Outputs are
+written atomically and never overwritten without --force; a missing or read-only output folder is found
+before any work starts.
 """
 
 _STATE_NAMES_HELP = "comma-separated names of the states, least engaged first (e.g. 'non-adherent,adherent')"
@@ -75,10 +84,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"bayes-rmab {__version__}")
     parser.add_argument("--traceback", action="store_true", help="show the full traceback of an unexpected error")
+    parser.add_argument("--quiet", "-q", action="store_true", help="print only results and errors, no progress")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--quiet", "-q", action="store_true", help="print only results and errors, no progress")
+    # SUPPRESS: absent after the command, it leaves the value given before it (bayes-rmab -q fit ...)
+    common.add_argument("--quiet", "-q", action="store_true", default=argparse.SUPPRESS,
+                        help="print only results and errors, no progress")
     seeded = argparse.ArgumentParser(add_help=False)
     seeded.add_argument("--seed", type=int, default=0, help="seed of every random choice in this step")
     forced = argparse.ArgumentParser(add_help=False)
@@ -93,11 +105,18 @@ def build_parser() -> argparse.ArgumentParser:
     fitting.add_argument("--temperature", type=float, default=0.1,
                          help="how consistently experts follow their priorities (smaller: more consistent); "
                          "fixes the scale of the rewards")
-    fitting.add_argument("--epochs", type=int, default=30, help="MAP optimisation steps")
+    fitting.add_argument("--epochs", type=int, default=1000,
+                         help="MAP: most optimisation steps (it stops earlier, at convergence)")
     fitting.add_argument("--steps", type=int, default=2000, help="VI optimisation steps")
     fitting.add_argument("--chains", type=int, default=4, help="NUTS chains (run in parallel on CPU cores)")
     fitting.add_argument("--warmup", type=int, default=500, help="NUTS warm-up draws per chain")
     fitting.add_argument("--samples", type=int, default=500, help="NUTS / VI posterior draws (per chain)")
+    fitting.add_argument("--transitions", choices=("joint", "cut", "fixed"), default=None,
+                         help="how to treat transitions estimated from call logs: joint (infer them with the rewards), "
+                         "cut (a fit per draw of the transitions from the logs alone, pooled; --imputations fits), "
+                         "fixed (taken as known: intervals too narrow); default: joint when the dataset records "
+                         "the logs (ingest, demo), else fixed")
+    fitting.add_argument("--imputations", type=int, default=8, help="cut: draws of the transitions, one fit each")
     fitting.add_argument("--strict", action="store_true",
                          help="exit with code 3 when the fit's diagnostics say it is not trustworthy")
 
@@ -139,7 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
         "groups), build expert trajectories, and write everything to one dataset file.\n\n"
         "Expert trajectories: --expert edit (default) edits the real weeks, moving each call from a --move-from "
         "beneficiary to an uncalled --move-to one with probability --rate; --expert ideal simulates an expert who "
-        "calls by a priority per (risk group, state), given with --pattern GROUP=P0,P1,... for every group.",
+        "calls by a priority per (risk group, state), given with --pattern GROUP=P0,P1,... for every group; "
+        "--expert file --experts-file EXPERTS.csv reads whom the experts would have called on logged weeks.\n\n"
+        "The dataset records the transition counts and their Dirichlet posterior, so that 'fit' can carry "
+        "what the logs leave unknown into the credible intervals.",
     )
     ingest.add_argument("logs", help="call-log CSV")
     ingest.add_argument("beneficiaries", help="beneficiary CSV")
@@ -150,9 +172,14 @@ def build_parser() -> argparse.ArgumentParser:
     ingest.add_argument("--discount", type=float, default=0.95, help="gamma, weight of next week against this one")
     ingest.add_argument("--states", type=int, default=2, help="M, number of engagement states (0..M-1)")
     ingest.add_argument("--state-names", default=None, help=_STATE_NAMES_HELP)
-    ingest.add_argument("--prior-strength", type=float, default=10.0,
-                        help="pseudo-observations pulling a beneficiary's transitions toward their group's")
-    ingest.add_argument("--expert", choices=("edit", "ideal"), default="edit", help="how expert trajectories are made")
+    ingest.add_argument("--prior-strength", type=_prior_strength, default="estimate",
+                        help="pseudo-observations pulling a beneficiary's transitions toward their group's, or "
+                        "'estimate' (default): learnt from how much the beneficiaries' logs differ")
+    ingest.add_argument("--expert", choices=("edit", "ideal", "file"), default="edit",
+                        help="how expert trajectories are made; file: read from --experts-file")
+    ingest.add_argument("--experts-file", default=None, metavar="EXPERTS.csv",
+                        help="file: the experts' decisions on logged weeks, columns id, week, called and optionally "
+                        "trajectory; one row per beneficiary per week (the states come from the logs)")
     ingest.add_argument("--move-from", default="low", help="edit: risk group whose calls are moved")
     ingest.add_argument("--move-to", default="high", help="edit: risk group that receives them")
     ingest.add_argument("--rate", type=float, default=0.5, help="edit: probability that each such call is moved")
@@ -217,8 +244,15 @@ def build_parser() -> argparse.ArgumentParser:
 # entry point
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run ``bayes-rmab`` with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
+def main(argv: list[str] | None = None, *, exit_on_interrupt: bool | None = None) -> int:
+    """Run ``bayes-rmab`` with ``argv`` (default ``sys.argv[1:]``); returns the exit code.
+
+    ``exit_on_interrupt`` (default: when ``argv`` is None, i.e. run as the program) makes Ctrl-C end the
+    process at once with exit code 130 (`_exit_on_interrupt`); otherwise it is a KeyboardInterrupt,
+    reported and returned as 130.
+    """
+    if argv is None if exit_on_interrupt is None else exit_on_interrupt:
+        _exit_on_interrupt()
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     try:
@@ -228,16 +262,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return EXIT_OK
-    if getattr(args, "method", None) == "nuts" and getattr(args, "chains", 1) > 1:
-        _set_cpu_devices(args.chains)
-    from bayes_rmab.ingest import InputError
-
     try:
+        _preflight(args)
+        if getattr(args, "method", None) == "nuts" and getattr(args, "chains", 1) > 1:
+            _set_cpu_devices(args.chains)
         return _COMMANDS[args.command](args)
     except _Untrusted as untrusted:
         print(f"bayes-rmab: {untrusted}", file=sys.stderr)
         return EXIT_UNTRUSTED
-    except (InputError, ValueError, FileExistsError, FileNotFoundError, IsADirectoryError, PermissionError) as error:
+    # InputError is a ValueError
+    except (ValueError, FileExistsError, FileNotFoundError, IsADirectoryError, NotADirectoryError,
+            PermissionError) as error:
         print(f"bayes-rmab {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
@@ -252,6 +287,34 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return EXIT_ERROR
+
+
+def _exit_on_interrupt() -> None:
+    """Ctrl-C, from now on: the temporaries of unfinished writes removed, "bayes-rmab: interrupted", exit 130.
+
+    Not by KeyboardInterrupt, which Python raises only between bytecodes of the main thread: it waits for
+    a long XLA call to return, it is swallowed when it lands in JAX's garbage-collection callback
+    ("Exception ignored in: _xla_gc_callback", and the fit runs on), and raised in the middle of a
+    computation it leaves XLA's threads running while the interpreter tears down the objects they use: a
+    segmentation fault at exit (7 of 8 tries in issue 13).  Instead SIGINT is blocked in every thread
+    (threads inherit the mask, so this runs before JAX starts any), one thread waits for it, and
+    ``os._exit`` skips the teardown.  Outputs are written atomically, so no output is left half-written.
+    """
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        return  # Windows, or main() called from a thread: KeyboardInterrupt as usual
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        return  # started in the background by a shell that ignores Ctrl-C for it: keep ignoring it
+    from bayes_rmab.files import remove_temporaries  # imported here, not in the thread: no import lock there
+
+    def wait_for_interrupt():
+        signal.sigwait({signal.SIGINT})
+        remove_temporaries()
+        # os.write, not print: sys.stderr's lock may be held by the main thread, stopped mid-line
+        os.write(2, ("\n" if os.isatty(2) else "").encode() + b"bayes-rmab: interrupted\n")
+        os._exit(EXIT_INTERRUPTED)
+
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    threading.Thread(target=wait_for_interrupt, name="bayes-rmab-interrupt", daemon=True).start()
 
 
 def _set_cpu_devices(count: int) -> None:
@@ -298,15 +361,123 @@ def _say(args, message: str) -> None:
     print(message, flush=True)
 
 
-def _refuse_existing(*paths, force: bool) -> None:
-    for path in paths:
-        if Path(path).exists() and not force:
+def _refuse_existing(*paths, force: bool, inputs=()) -> None:
+    """Refuse outputs that exist (without --force), that are an input (even with --force), or that cannot be
+    written (a missing or read-only folder): checked before any work, so a long fit cannot fail at its end."""
+    for path in map(Path, paths):
+        for source in map(Path, inputs):
+            if _same_file(path, source):
+                raise ValueError(
+                    f"the output {str(path)!r} is also an input; inputs are never modified, even with --force: "
+                    "write the output elsewhere"
+                )
+        if path.is_dir():
+            raise IsADirectoryError(f"the output {str(path)!r} is a folder; give the path of a file to write")
+        if path.exists() and not force:
             raise FileExistsError(f"{str(path)!r} already exists; pass --force to replace it")
+        _require_writable_folder(path.parent, path)
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    if a.exists() and b.exists():
+        return a.samefile(b)  # also through links and different spellings of one path
+    return a.resolve() == b.resolve()
+
+
+def _require_writable_folder(folder: Path, path: Path) -> None:
+    if not folder.is_dir():
+        raise FileNotFoundError(f"the folder {str(folder)!r} does not exist; create it first to write {str(path)!r}")
+    # a probe file rather than os.access: it also catches read-only mounts, and ACLs that access() misreads
+    probe = folder / f".bayes-rmab-probe-{os.getpid()}.tmp"
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+    except FileExistsError:
+        pass
+    except OSError as error:
+        raise PermissionError(
+            f"cannot write in the folder {str(folder)!r} ({error.strerror or error}), so not {str(path)!r}"
+        ) from None
+    probe.unlink(missing_ok=True)
 
 
 def _require_file(path, what: str) -> None:
     if not Path(path).is_file():
         raise FileNotFoundError(f"no {what} file at {str(path)!r}")
+
+
+def _load_posterior(path):
+    """`load_fit`, with a message naming the file and what it holds when it is not a posterior."""
+    from bayes_rmab.files import describe_file
+    from bayes_rmab.inference import load_fit
+
+    _require_file(path, "posterior")
+    try:
+        return load_fit(path)
+    except PermissionError:
+        raise
+    except Exception as error:  # noqa: BLE001: whatever breaks in reading, the file is the likeliest cause
+        kind, words = describe_file(path)
+        if kind == "posterior":
+            reason = f"it looks like a bayes-rmab posterior, but reading it failed ({_one_line(error)})"
+        else:
+            reason = f"it is {words}"
+        raise ValueError(f"{str(path)!r} is not a posterior written by 'bayes-rmab fit': {reason}") from error
+
+
+_INPUTS = {"logs": "call-log", "beneficiaries": "beneficiary", "experts_file": "experts' decisions",
+           "dataset": "dataset", "posterior": "posterior"}
+_DEMO_OUTPUTS = ("logs.csv", "beneficiaries.csv", "dataset.nc", "posterior.nc", "report.html", "report.csv", "plan.csv")
+
+
+# integer flags that must be positive, whichever command has them
+_POSITIVE = ("budget", "epochs", "steps", "chains", "warmup", "samples", "draws", "arms", "states", "trajectories",
+             "horizon", "weeks", "segment_weeks", "imputations")
+
+
+def _preflight(args) -> None:
+    """Check the input files and the outputs before any heavy import or work: a mistake costs seconds, not a fit."""
+    inputs = []
+    for name, what in _INPUTS.items():
+        path = getattr(args, name, None)
+        if path is not None:
+            _require_file(path, what)
+            inputs.append(path)
+    if args.command == "demo":
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise FileExistsError(f"{str(out)!r} exists and is not a folder")
+        if out.is_dir():
+            _refuse_existing(*(out / name for name in _DEMO_OUTPUTS), force=args.force)
+        else:  # the command creates it: the nearest existing folder above must take it
+            existing = next(parent for parent in out.absolute().parents if parent.is_dir())
+            _require_writable_folder(existing, out)
+    elif args.command == "report":
+        out = Path(args.out)
+        if out.suffix.lower() == ".csv":
+            raise ValueError(f"--out {str(out)!r}: give the HTML file (report.html); its CSV is written beside it")
+        _refuse_existing(out, out.with_suffix(".csv"), force=args.force, inputs=inputs)
+    elif getattr(args, "out", None) is not None:
+        _refuse_existing(args.out, force=args.force, inputs=inputs)
+    for name in _POSITIVE:
+        if getattr(args, name, None) is not None and getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be a positive integer; got {getattr(args, name)}")
+    if args.command == "ingest":
+        if args.states < 2:
+            raise ValueError(f"--states must be at least 2 (the engagement states 0..M-1); got {args.states}")
+        _state_names(args.state_names, args.states)
+        _patterns(args.pattern)
+    if args.command == "simulate" and args.budget > args.arms:
+        raise ValueError(f"--budget {args.budget} is more than the {_count(args.arms, 'arm')} (--arms): "
+                         "K calls a week need at least K beneficiaries")
+
+
+def _count(n: int, singular: str, plural: str | None = None) -> str:
+    """``"1 beneficiary"``, ``"2 beneficiaries"``: the noun agrees with the number."""
+    if n == 1:
+        return f"{n} {singular}"
+    if plural is None:
+        plural = singular[:-1] + "ies" if singular.endswith("y") and singular[-2:-1] not in "aeiou" else singular + "s"
+    return f"{n} {plural}"
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -335,6 +506,35 @@ def _patterns(items):
     return patterns
 
 
+# the expert builders' parameters, as the flags that set them
+_FLAGS = {"move_from": "--move-from", "move_to": "--move-to", "rate": "--rate", "prefer_state": "--prefer-state",
+          "segment_weeks": "--segment-weeks", "patterns": "--pattern"}
+
+
+@contextlib.contextmanager
+def _in_flag_words():
+    """A ValueError of the library, reworded with the flags: "move_from='x'" reads "--move-from 'x'"."""
+    try:
+        yield
+    except ValueError as error:
+        text = re.sub(r"\bpatterns\[('[^']*')\]", r"--pattern \1", str(error))
+        text = re.sub(r"\b(" + "|".join(_FLAGS) + r")\b(=?)", lambda m: _FLAGS[m[1]] + (" " if m[2] else ""), text)
+        raise ValueError(text) from error
+
+
+def _prior_strength(text: str):
+    """``--prior-strength``: a positive number or ``estimate``."""
+    if text == "estimate":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive number or 'estimate'; got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number or 'estimate'; got {text!r}")
+    return value
+
+
 def _build_dataset(args, logs, *, budget, expert, state_names, discount, progress, extra_attrs=None):
     """Transitions, expert trajectories and the dataset from read logs."""
     from bayes_rmab.experts import edit_weeks, ideal_patterns
@@ -343,21 +543,32 @@ def _build_dataset(args, logs, *, budget, expert, state_names, discount, progres
     from bayes_rmab.report import call_rates
 
     progress.step("estimating transitions (smoothed, pooled within risk groups)")
-    estimate = estimate_transitions(logs, prior_strength=getattr(args, "prior_strength", 10.0))
+    estimate = estimate_transitions(logs, prior_strength=getattr(args, "prior_strength", "estimate"))
     progress.step(f"building expert trajectories ({expert['method']})")
-    if expert["method"] == "edit":
-        trajectories = edit_weeks(
-            logs, budget=budget, move_from=expert["move_from"], move_to=expert["move_to"], rate=expert["rate"],
-            prefer_state=expert["prefer_state"], segment_weeks=expert.get("segment_weeks"), key=args.seed,
-        )
-    else:
-        if not expert["patterns"]:
-            raise ValueError("--expert ideal needs --pattern GROUP=P0,P1,... for every risk group")
-        problem = RMAB(estimate.transitions, budget, discount)
-        trajectories = ideal_patterns(
-            problem, logs.risk_groups, patterns=expert["patterns"], weeks=expert["weeks"] or len(logs.weeks),
-            n_trajectories=expert["trajectories"], key=args.seed,
-        )
+    with _in_flag_words():
+        if expert["method"] == "file":
+            from bayes_rmab.experts import ExpertTrajectories
+            from bayes_rmab.ingest import read_expert_decisions
+
+            if not expert.get("path"):
+                raise ValueError("--expert file needs --experts-file EXPERTS.csv")
+            trajectories = ExpertTrajectories(
+                read_expert_decisions(expert["path"], logs, budget=budget),
+                {"expert_method": "the experts' decisions file", "expert_source": str(expert["path"])},
+            )
+        elif expert["method"] == "edit":
+            trajectories = edit_weeks(
+                logs, budget=budget, move_from=expert["move_from"], move_to=expert["move_to"], rate=expert["rate"],
+                prefer_state=expert["prefer_state"], segment_weeks=expert.get("segment_weeks"), key=args.seed,
+            )
+        else:
+            if not expert["patterns"]:
+                raise ValueError("--expert ideal needs --pattern GROUP=P0,P1,... for every risk group")
+            problem = RMAB(estimate.transitions, budget, discount)
+            trajectories = ideal_patterns(
+                problem, logs.risk_groups, patterns=expert["patterns"], weeks=expert["weeks"] or len(logs.weeks),
+                n_trajectories=expert["trajectories"], key=args.seed,
+            )
     rates = call_rates(logs.states, logs.calls, logs.risk_groups, logs.n_states)
     attrs = {
         # the programme's rule as logged, for the report's comparison, and where next week starts
@@ -375,6 +586,8 @@ def _build_dataset(args, logs, *, budget, expert, state_names, discount, progres
 
 def _fit(args, dataset, progress):
     from bayes_rmab.inference import fit
+    from bayes_rmab.methods import MAP, NUTS, VI
+    from bayes_rmab.uncertain_transitions import CutTransitions
 
     model = args.model or ("hierarchical" if dataset.risk_groups is not None else "monotone")
     if model == "hierarchical" and dataset.risk_groups is None:
@@ -383,17 +596,29 @@ def _fit(args, dataset, progress):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be a positive integer; got {getattr(args, name)}")
     detail = {
-        "map": f"MAP, {args.epochs} steps",
+        "map": f"MAP, L-BFGS to convergence, at most {args.epochs} steps",
         "vi": f"VI, {args.steps} steps",
-        "nuts": f"NUTS, {args.chains} chain(s) x ({args.warmup} warm-up + {args.samples} draws)",
+        "nuts": f"NUTS, {_count(args.chains, 'chain')} x ({args.warmup} warm-up + {args.samples} draws)",
     }[args.method]
+    transitions = args.transitions
+    if transitions is None:
+        transitions = "joint" if dataset.transition_concentration is not None else "fixed"
+    if transitions == "cut":
+        transitions = CutTransitions(imputations=args.imputations)
+        detail += f", {_count(args.imputations, 'imputation')} of the transitions"
+    else:
+        detail += f", transitions {transitions}"
+    method = {
+        "map": lambda: MAP(max_epochs=args.epochs),
+        "vi": lambda: VI(num_steps=args.steps, num_samples=args.samples),
+        "nuts": lambda: NUTS(num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples),
+    }[args.method]()
     progress.step(f"fitting model {model!r} ({detail}; the first run compiles, which takes a while)")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the problems are reported below, in words
         result = fit(
-            dataset, model=model, method=args.method, temperature=args.temperature, seed=args.seed,
-            num_epochs=args.epochs, num_steps=args.steps, num_chains=args.chains, num_warmup=args.warmup,
-            num_samples=args.samples, progress_bar=not args.quiet and sys.stderr.isatty(),
+            dataset, model=model, method=method, temperature=args.temperature, seed=args.seed,
+            progress_bar=not args.quiet and sys.stderr.isatty(), transitions=transitions,
         )
     progress.done()
     return result
@@ -401,7 +626,7 @@ def _fit(args, dataset, progress):
 
 def _diagnostics_lines(result) -> list[str]:
     if result.problems:
-        return [f"the fit is NOT trustworthy as it stands ({len(result.problems)} problem(s)):"] + [
+        return [f"the fit is NOT trustworthy as it stands ({_count(len(result.problems), 'problem')}):"] + [
             f"  - {problem}" for problem in result.problems
         ]
     if result.method == "map":
@@ -428,7 +653,7 @@ def _plan(args, dataset, result, budget=None, seed=0):
     check_same_arms(result, dataset)
     return plan_calls(
         dataset.problem, result.reward_draws(), _last_states(dataset), budget=budget,
-        arm_ids=dataset.arm_ids, risk_groups=dataset.risk_groups, seed=seed,
+        arm_ids=dataset.arm_ids, risk_groups=dataset.risk_groups, seed=seed, transition_draws=result.transition_draws(),
     )
 
 
@@ -447,8 +672,7 @@ def _write_report(args, dataset, result, out, progress, *, draws, force):
     from bayes_rmab.ppc import posterior_predictive_check
     from bayes_rmab.report import write_report
 
-    html_path = Path(out)
-    _refuse_existing(html_path, html_path.with_suffix(".csv"), force=force)
+    html_path = Path(out)  # checked by _preflight
     progress.step(f"posterior predictive check ({draws} simulations)")
     ppc = posterior_predictive_check(result, dataset, num_draws=draws, seed=args.seed)
     progress.step("planning next week's calls")
@@ -476,11 +700,7 @@ def _command_demo(args) -> int:
     from bayes_rmab.data import save_dataset
     from bayes_rmab.ingest import read_logs
 
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"{str(out)!r} exists and is not a folder")
-    names = ("logs.csv", "beneficiaries.csv", "dataset.nc", "posterior.nc", "report.html", "report.csv", "plan.csv")
-    _refuse_existing(*(out / name for name in names), force=args.force)
+    out = Path(args.out)  # checked by _preflight
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     progress = _Progress(args.quiet, total=8)
@@ -510,11 +730,12 @@ def _command_demo(args) -> int:
         f"bayes-rmab demo: done in {time.perf_counter() - started:.0f} s",
         f"  call logs (CSV, one row per beneficiary per week): {logs_path}",
         f"  beneficiary table (CSV):                           {beneficiaries_path}",
-        f"  dataset (transitions + expert trajectories, {moved} calls moved low -> high): {dataset_path}",
+        f"  dataset (transitions + expert trajectories, {_count(moved or 0, 'call')} moved low -> high): "
+        f"{dataset_path}",
         f"  posterior ({result.method}, model {result.model!r}):  {posterior_path}",
         f"  report for the programme team (open in a browser):  {html_path}",
         f"  the report's numbers (CSV):                         {csv_path}",
-        f"  next week's call list (CSV, {int(plan.called.sum())} calls: {_group_counts(plan)}): {plan_path}",
+        f"  next week's call list (CSV, {_count(int(plan.called.sum()), 'call')}: {_group_counts(plan)}): {plan_path}",
         *_diagnostics_lines(result),
     ]
     _say(args, "\n".join(lines))
@@ -529,10 +750,6 @@ def _command_simulate(args) -> int:
     from bayes_rmab.data import RMABDataset, save_dataset
     from bayes_rmab.simulate import random_rewards, random_rmab, rollout
 
-    _refuse_existing(args.out, force=args.force)
-    for name in ("arms", "states", "budget", "trajectories", "horizon"):
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name} must be a positive integer; got {getattr(args, name)}")
     progress = _Progress(args.quiet)
     progress.step(f"simulating N={args.arms} arms, M={args.states} states, J={args.trajectories} x H={args.horizon}")
     keys = jax.random.split(jax.random.key(args.seed), 3)
@@ -549,7 +766,7 @@ def _command_simulate(args) -> int:
     path = save_dataset(dataset, args.out, overwrite=args.force)
     progress.done()
     _say(args, f"wrote {path}: synthetic dataset, N={args.arms}, M={args.states}, K={args.budget}, "
-               f"{args.trajectories} trajectories of {args.horizon} steps, true rewards included")
+               f"{_count(args.trajectories, 'trajectory')} of {_count(args.horizon, 'step')}, true rewards included")
     return EXIT_OK
 
 
@@ -557,9 +774,6 @@ def _command_ingest(args) -> int:
     from bayes_rmab.data import save_dataset
     from bayes_rmab.ingest import read_logs
 
-    _refuse_existing(args.out, force=args.force)
-    _require_file(args.logs, "call-log")
-    _require_file(args.beneficiaries, "beneficiary")
     state_names = _state_names(args.state_names, args.states)
     progress = _Progress(args.quiet, total=3)
     progress.step(f"reading and checking {args.logs} and {args.beneficiaries}")
@@ -568,7 +782,7 @@ def _command_ingest(args) -> int:
     expert = dict(
         method=args.expert, move_from=args.move_from, move_to=args.move_to, rate=args.rate,
         prefer_state=None if args.prefer_state < 0 else args.prefer_state, segment_weeks=args.segment_weeks,
-        patterns=_patterns(args.pattern), weeks=args.weeks, trajectories=args.trajectories,
+        patterns=_patterns(args.pattern), weeks=args.weeks, trajectories=args.trajectories, path=args.experts_file,
     )
     dataset = _build_dataset(
         args, logs, budget=budget, expert=expert, state_names=state_names, discount=args.discount, progress=progress
@@ -577,13 +791,15 @@ def _command_ingest(args) -> int:
     progress.done()
     traj = dataset.trajectories
     lines = [
-        f"wrote {path}: {len(logs.arm_ids)} beneficiaries, {len(logs.weeks)} weeks "
-        f"({int(logs.weeks[0])}..{int(logs.weeks[-1])}), K={budget} calls a week, "
-        f"{traj.n_trajectories} expert trajectory(ies) of {traj.horizon} weeks ({dataset.attrs['expert_method']})",
+        f"wrote {path}: {_count(len(logs.arm_ids), 'beneficiary')}, {_count(len(logs.weeks), 'week')} "
+        f"({int(logs.weeks[0])}..{int(logs.weeks[-1])}), K={_count(budget, 'call')} a week, "
+        f"{_count(traj.n_trajectories, 'expert trajectory', 'expert trajectories')} of {_count(traj.horizon, 'week')} "
+        f"({dataset.attrs['expert_method']})",
     ]
     if "expert_calls_moved" in dataset.attrs:
-        lines.append(f"  experts' edit: {dataset.attrs['expert_calls_moved']} of {dataset.attrs['expert_calls_eligible']} "
-                     f"calls to {args.move_from!r} moved to {args.move_to!r} "
+        lines.append(f"  experts' edit: {dataset.attrs['expert_calls_moved']} of "
+                     f"{_count(dataset.attrs['expert_calls_eligible'], 'call')} to {args.move_from!r} "
+                     f"moved to {args.move_to!r} "
                      f"({dataset.attrs['expert_calls_blocked']} could not be moved)")
     if "transitions_notes" in dataset.attrs:
         lines.append(f"  note: {dataset.attrs['transitions_notes']}")
@@ -596,7 +812,6 @@ def _command_ingest(args) -> int:
 def _command_fit(args) -> int:
     from bayes_rmab.data import load_dataset
 
-    _refuse_existing(args.out, force=args.force)
     dataset = load_dataset(args.dataset)
     progress = _Progress(args.quiet)
     result = _fit(args, dataset, progress)
@@ -608,9 +823,7 @@ def _command_fit(args) -> int:
 
 
 def _command_summary(args) -> int:
-    from bayes_rmab.inference import load_fit
-
-    result = load_fit(args.posterior)
+    result = _load_posterior(args.posterior)
     attrs = result.idata.posterior.attrs
     import pandas as pd
 
@@ -629,14 +842,10 @@ def _command_summary(args) -> int:
 
 def _command_report(args) -> int:
     from bayes_rmab.data import load_dataset
-    from bayes_rmab.inference import load_fit
 
-    if args.draws < 1:
-        raise ValueError(f"--draws must be a positive integer; got {args.draws}")
     out = Path(args.out)
-    _refuse_existing(out, out.with_suffix(".csv"), force=args.force)
     dataset = load_dataset(args.dataset)
-    result = load_fit(args.posterior)
+    result = _load_posterior(args.posterior)
     progress = _Progress(args.quiet, total=3)
     (html_path, csv_path), ppc, plan = _write_report(
         args, dataset, result, out, progress, draws=args.draws, force=args.force
@@ -647,17 +856,18 @@ def _command_report(args) -> int:
 
 def _command_plan(args) -> int:
     from bayes_rmab.data import load_dataset
-    from bayes_rmab.inference import load_fit
 
-    _refuse_existing(args.out, force=args.force)
     dataset = load_dataset(args.dataset)
-    result = load_fit(args.posterior)
+    if args.budget is not None and args.budget > dataset.problem.n_arms:
+        raise ValueError(f"--budget {args.budget} is more than the dataset's "
+                         f"{_count(dataset.problem.n_arms, 'beneficiary')} ({args.dataset})")
+    result = _load_posterior(args.posterior)
     progress = _Progress(args.quiet)
     progress.step("planning next week's calls")
     plan = _plan(args, dataset, result, budget=args.budget, seed=args.seed)
     path = plan.to_csv(args.out, overwrite=args.force)
     progress.done()
-    _say(args, f"wrote {path}: {int(plan.called.sum())} calls ({_group_counts(plan)})")
+    _say(args, f"wrote {path}: {_count(int(plan.called.sum()), 'call')} ({_group_counts(plan)})")
     return EXIT_OK
 
 

@@ -10,9 +10,18 @@ The file is an ordinary NetCDF-4 file written through xarray (engine ``h5netcdf`
                  risk_group   (arm,)                            str      optional
                  features     (arm, feature)                    float    optional
                  true_rewards (arm, state)                      float    optional
-    coordinates  arm (arm ids), state and next_state (state names), feature (feature names); all optional
+                 transition_counts (arm, state, action, next_state)         int    optional
+                 transition_concentration (arm, state, action, next_state)  float  optional
+                 group_transitions (group, state, action, next_state)       float  optional
+    coordinates  arm (arm ids), state and next_state (state names), feature (feature names),
+                 group (risk groups in order of first appearance); all optional
     attributes   format = "bayes-rmab-dataset/1", budget, discount, allow_over_budget (0/1),
-                 and the dataset's own ``attrs`` (provenance), side by side
+                 transition_prior_strength (optional), and the dataset's own ``attrs`` (provenance)
+
+The three ``transition*`` variables record what the call logs say about the transitions (written by
+``bayes-rmab ingest``): the observed counts, the Dirichlet posterior parameters of every row (the
+stored ``transitions`` are their means) and the group rows each arm was shrunk toward.  A dataset
+that holds ``transition_concentration`` is fitted with uncertain transitions by default.
 
 Writes are atomic: the file is written beside the target under a temporary name, flushed to disk and
 then renamed over it, so a crash leaves either the old file or the new one, never half of one.
@@ -38,7 +47,7 @@ FORMAT_VERSION = "bayes-rmab-dataset/1"
 
 _ENGINE = "h5netcdf"
 _FORMAT_KEY = "format"
-_RESERVED_ATTRS = (_FORMAT_KEY, "budget", "discount", "allow_over_budget")
+_RESERVED_ATTRS = (_FORMAT_KEY, "budget", "discount", "allow_over_budget", "transition_prior_strength")
 # variable name -> dims, in the order they are stored
 _DIMS = {
     "transitions": ("arm", "state", "action", "next_state"),
@@ -47,8 +56,12 @@ _DIMS = {
     "risk_group": ("arm",),
     "features": ("arm", "feature"),
     "true_rewards": ("arm", "state"),
+    "transition_counts": ("arm", "state", "action", "next_state"),
+    "transition_concentration": ("arm", "state", "action", "next_state"),
+    "group_transitions": ("group", "state", "action", "next_state"),
 }
-_COORDS = ("arm", "state", "next_state", "feature")
+_COORDS = ("arm", "state", "next_state", "feature", "group")
+_TRANSITION_FIELDS = ("transition_counts", "transition_concentration", "group_transitions")
 _INT64 = np.iinfo(np.int64)
 
 
@@ -77,6 +90,16 @@ class RMABDataset:
         A unique name per feature column; only with ``features``.
     true_rewards : (N, M) float array, optional
         The rewards that generated synthetic data, for checking a posterior against.
+    transition_counts : (N, M, 2, M) non-negative integers, optional
+        Observed transitions ``[arm, state, action, next_state]`` in the call logs.
+    transition_concentration : (N, M, 2, M) positive floats, optional
+        Dirichlet posterior parameters of each transition row; the problem's transitions must be
+        their means (row / row sum), and at least the counts where both are given.
+    group_transitions : (G, M, 2, M), optional
+        The rows each risk group's arms were shrunk toward, groups in order of first appearance in
+        ``risk_groups`` (needs ``risk_groups``).
+    transition_prior_strength : positive float, optional
+        Pseudo-observations of the group row in each arm's Dirichlet prior.
     attrs : dict of str to str, int or float
         Provenance, e.g. ``{"expert": "whittle policy, temperature 0.1", "seed": 3}``.  Keys
         ``format``, ``budget``, ``discount`` and ``allow_over_budget`` are reserved.
@@ -90,6 +113,10 @@ class RMABDataset:
     features: np.ndarray | None = None
     feature_names: np.ndarray | None = None
     true_rewards: np.ndarray | None = None
+    transition_counts: np.ndarray | None = None
+    transition_concentration: np.ndarray | None = None
+    group_transitions: np.ndarray | None = None
+    transition_prior_strength: float | None = None
     attrs: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -136,6 +163,13 @@ class RMABDataset:
                 raise ValueError(
                     f"true_rewards has shape {true_rewards.shape} but the problem has (N, M) = {(n_arms, n_states)}"
                 )
+        counts, concentration, group_rows = _check_transition_record(self, risk_groups)
+        strength = self.transition_prior_strength
+        if strength is not None:
+            if isinstance(strength, (bool, np.bool_)) or not isinstance(strength, (int, float, np.integer, np.floating)) \
+                    or not (np.isfinite(strength) and strength > 0):
+                raise ValueError(f"transition_prior_strength must be a positive number; got {strength!r}")
+            object.__setattr__(self, "transition_prior_strength", float(strength))
         for name, value in [
             ("arm_ids", arm_ids),
             ("state_names", state_names),
@@ -143,6 +177,9 @@ class RMABDataset:
             ("features", features),
             ("feature_names", feature_names),
             ("true_rewards", true_rewards),
+            ("transition_counts", counts),
+            ("transition_concentration", concentration),
+            ("group_transitions", group_rows),
         ]:
             if value is not None:
                 value.setflags(write=False)
@@ -163,7 +200,12 @@ class RMABDataset:
             data_vars["features"] = (_DIMS["features"], self.features.copy())
         if self.true_rewards is not None:
             data_vars["true_rewards"] = (_DIMS["true_rewards"], self.true_rewards.copy())
+        for name in _TRANSITION_FIELDS:
+            if getattr(self, name) is not None:
+                data_vars[name] = (_DIMS[name], getattr(self, name).copy())
         coords = {}
+        if self.group_transitions is not None:
+            coords["group"] = group_order(self.risk_groups)
         if self.arm_ids is not None:
             coords["arm"] = self.arm_ids.copy()
         if self.state_names is not None:
@@ -177,6 +219,7 @@ class RMABDataset:
             "discount": problem.discount,
             # NetCDF has no boolean attributes
             "allow_over_budget": int(trajectories.allow_over_budget),
+            **({} if self.transition_prior_strength is None else {"transition_prior_strength": self.transition_prior_strength}),
             **self.attrs,
         }
         return xr.Dataset(data_vars, coords=coords, attrs=attrs)
@@ -228,13 +271,16 @@ class RMABDataset:
             features=_variable(ds, "features", required=False),
             feature_names=_coordinate(ds, "feature"),
             true_rewards=_variable(ds, "true_rewards", required=False),
+            **{name: _variable(ds, name, required=False) for name in _TRANSITION_FIELDS},
+            transition_prior_strength=ds.attrs.get("transition_prior_strength"),
             attrs={key: value for key, value in ds.attrs.items() if key not in _RESERVED_ATTRS},
         )
 
     def __repr__(self) -> str:
         optional = [
             name
-            for name in ("arm_ids", "state_names", "risk_groups", "features", "feature_names", "true_rewards")
+            for name in ("arm_ids", "state_names", "risk_groups", "features", "feature_names", "true_rewards",
+                         *_TRANSITION_FIELDS)
             if getattr(self, name) is not None
         ]
         return f"RMABDataset({self.problem!r}, {self.trajectories!r}, with={optional}, attrs={sorted(self.attrs)})"
@@ -278,8 +324,84 @@ def load_dataset(path: str | os.PathLike) -> RMABDataset:
     except PermissionError:
         raise
     except OSError as error:
-        raise ValueError(f"could not read {str(path)!r} as a NetCDF-4 (HDF5) file: {error}") from error
-    return RMABDataset.from_xarray(ds)
+        from bayes_rmab.files import describe_file
+
+        _, words = describe_file(path)
+        raise ValueError(f"could not read {str(path)!r} as a NetCDF-4 (HDF5) file: it is {words}") from error
+    try:
+        return RMABDataset.from_xarray(ds)
+    except ValueError as error:
+        from bayes_rmab.files import describe_file
+
+        # the file's name in the message, and the likeliest mistake (the posterior given for the dataset) named
+        kind, words = describe_file(path)
+        hint = f"; it is {words}, and the dataset comes from 'bayes-rmab ingest' or 'simulate'" if kind in (
+            "posterior", "inferencedata") else ""
+        raise ValueError(f"{str(path)!r}: {error}{hint}") from error
+
+
+def group_order(groups) -> np.ndarray:
+    """The distinct risk groups (N,) -> (G,) in order of first appearance, as the user wrote them."""
+    groups = np.asarray(groups)
+    _, first = np.unique(groups, return_index=True)
+    return groups[np.sort(first)]
+
+
+def _check_transition_record(dataset: RMABDataset, risk_groups):
+    """Validate the call logs' record of the transitions; (counts, concentration, group rows) copies or None."""
+    shape = dataset.problem.transitions.shape
+    counts = concentration = group_rows = None
+    if dataset.transition_counts is not None:
+        counts = _array_of_shape(dataset.transition_counts, "transition_counts", shape, "(N, M, 2, M)")
+        _first_bad(counts < 0, counts, "transition_counts", "is negative; counts of observed transitions are >= 0")
+        _first_bad(counts != np.round(counts), counts, "transition_counts", "is not a whole number")
+        counts = counts.astype(np.int64)
+    if dataset.transition_concentration is not None:
+        concentration = _array_of_shape(dataset.transition_concentration, "transition_concentration", shape, "(N, M, 2, M)")
+        _first_bad(~(concentration > 0), concentration, "transition_concentration",
+                   "is not positive; Dirichlet parameters are > 0")
+        means = concentration / concentration.sum(-1, keepdims=True)
+        off = np.abs(means - dataset.problem.transitions).max(-1) > 1e-6
+        if off.any():
+            arm, state, action = np.argwhere(off)[0]
+            raise ValueError(
+                f"transition_concentration[{arm}, {state}, {action}, :] has mean "
+                f"{np.round(means[arm, state, action], 6).tolist()} but transitions[{arm}, {state}, {action}, :] = "
+                f"{np.round(dataset.problem.transitions[arm, state, action], 6).tolist()} ({int(off.sum())} rows "
+                "like this); the stored transitions must be the Dirichlet means"
+            )
+        if counts is not None:
+            _first_bad(concentration < counts, concentration, "transition_concentration",
+                       "is below the observed count there; a posterior parameter is prior + count")
+    if dataset.group_transitions is not None:
+        if risk_groups is None:
+            raise ValueError("group_transitions is given but risk_groups is None; group rows need the groups")
+        n_groups = len(group_order(risk_groups))
+        group_rows = _array_of_shape(dataset.group_transitions, "group_transitions", (n_groups, *shape[1:]),
+                                     f"(G, M, 2, M) with G={n_groups} risk groups")
+        _first_bad((group_rows < 0) | (np.abs(group_rows.sum(-1, keepdims=True) - 1) > 1e-6) | ~np.isfinite(group_rows),
+                   group_rows, "group_transitions", "is not in a row of probabilities summing to 1")
+    return counts, concentration, group_rows
+
+
+def _array_of_shape(values, name: str, shape: tuple, words: str) -> np.ndarray:
+    array = np.array(values, copy=True)
+    if array.dtype.kind not in "biuf":
+        raise ValueError(f"{name} must be a numeric array; got dtype {array.dtype}")
+    if array.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {words} = {tuple(shape)}; got {array.shape}")
+    array = array.astype(np.float64)
+    _first_bad(~np.isfinite(array), array, name, "is not finite")
+    return array
+
+
+def _first_bad(bad: np.ndarray, array: np.ndarray, name: str, problem: str) -> None:
+    """Raise naming the first flagged entry (for transition arrays: arm, state, action, next state)."""
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(
+            f"{name}[{', '.join(map(str, where))}] = {array[where]:g} {problem} ({int(bad.sum())} entries like this)"
+        )
 
 
 def _labels(values, name: str, *, allow_int: bool = False) -> np.ndarray:

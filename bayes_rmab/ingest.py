@@ -10,6 +10,12 @@ engaged is higher) and ``called`` is 0 or 1.
 ``beneficiaries``: one row per beneficiary, columns ``id, risk_group`` and any number of numeric
 feature columns.  Every beneficiary needs logs and every logged id needs a row here.
 
+``experts`` (optional, `read_expert_decisions`): the experts' own decisions on logged weeks, columns
+``id, week, called`` and optionally ``trajectory`` (a label; one trajectory when absent).  Each
+trajectory covers consecutive logged weeks, all trajectories equally many, with one row per
+beneficiary per week; ``called`` says whom the experts would have called that week.  The states
+are the logged ones.
+
 Bad input raises `InputError`, a ``ValueError`` whose message starts with ``FILE, row R, column C:``,
 ``R`` being the 1-based line number in the file (the header is row 1).  Rows are never dropped; only
 completely blank lines are skipped.
@@ -50,12 +56,15 @@ __all__ = [
     "InputError",
     "TransitionEstimate",
     "estimate_transitions",
+    "estimate_prior_strength",
     "logs_to_dataset",
     "read_logs",
+    "read_expert_decisions",
 ]
 
 LOG_COLUMNS = ("id", "week", "state", "called")
 BENEFICIARY_COLUMNS = ("id", "risk_group")
+EXPERT_COLUMNS = ("id", "week", "called")
 
 
 class InputError(ValueError):
@@ -142,7 +151,8 @@ def read_logs(
             beneficiaries_path,
             id_rows[first],
             "id",
-            f"beneficiary {arm_ids[first]!r} has no rows in {name} ({int((~seen).sum())} beneficiaries like this); "
+            f"beneficiary {arm_ids[first]!r} has no rows in {name} "
+            f"({_count(int((~seen).sum()), 'beneficiary', 'beneficiaries')} like this); "
             f"every beneficiary needs one row per week",
         )
     first_week, last_week = int(weeks.min()), int(weeks.max())
@@ -169,8 +179,9 @@ def read_logs(
             int(lines[near]),
             "week",
             f"beneficiary {arm_ids[arm]!r} has no row for week {int(missing)}: {context}; every beneficiary "
-            f"needs a row for each week {first_week}..{last_week} ({n_weeks - int(per_arm[arm])} weeks missing "
-            f"for this beneficiary, {int(short.size)} beneficiaries with missing weeks)",
+            f"needs a row for each week {first_week}..{last_week} "
+            f"({_count(n_weeks - int(per_arm[arm]), 'week', 'weeks')} missing for this beneficiary, "
+            f"{_count(int(short.size), 'beneficiary', 'beneficiaries')} with missing weeks)",
         )
     grid_states = np.zeros((n_weeks, len(arm_ids)), np.int64)
     grid_calls = np.zeros((n_weeks, len(arm_ids)), np.int64)
@@ -238,8 +249,20 @@ def _require(name, header_line, header, required):
                 header_line,
                 column,
                 f"the header has no column {column!r}; it has {', '.join(header)} "
-                f"(required: {', '.join(required)})",
+                f"(required: {', '.join(required)})" + _delimiter_hint(header),
             )
+
+
+def _count(n: int, singular: str, plural: str) -> str:
+    return f"{n} {singular if n == 1 else plural}"
+
+
+def _delimiter_hint(header) -> str:
+    """A suggestion when the header looks split by another delimiter (Excel writes ';' in many locales)."""
+    for delimiter, name in ((";", "semicolons"), ("\t", "tabs"), ("|", "'|'")):
+        if len(header) == 1 and delimiter in header[0]:
+            return f"; the file seems to be separated by {name}: save it as comma-separated CSV"
+    return ""
 
 
 def _fields(name, line, fields, header):
@@ -263,16 +286,18 @@ def _integer(name, line, column, text) -> int:
     if not text:
         raise InputError(name, line, column, "the value is empty; a whole number is required")
     try:
-        return int(text)
+        number = int(text)
     except ValueError:
-        pass
-    try:
-        value = float(text)
-    except ValueError:
-        raise InputError(name, line, column, f"{text!r} is not a number") from None
-    if not math.isfinite(value) or not value.is_integer():
-        raise InputError(name, line, column, f"{text!r} is not a whole number")
-    return int(value)
+        try:
+            value = float(text)
+        except ValueError:
+            raise InputError(name, line, column, f"{text!r} is not a number") from None
+        if not math.isfinite(value) or not value.is_integer():
+            raise InputError(name, line, column, f"{text!r} is not a whole number")
+        number = int(value)
+    if not -(2**63) <= number < 2**63:  # stored as 64-bit integers
+        raise InputError(name, line, column, f"{text!r} is out of range (whole numbers from -2^63 to 2^63 - 1)")
+    return number
 
 
 def _number(name, line, column, text) -> float:
@@ -367,6 +392,72 @@ def _read_log_rows(path, index, beneficiaries_path, *, n_states, budget):
     return as_array(ids), as_array(weeks), as_array(states), as_array(calls), as_array(lines), ignored
 
 
+def read_expert_decisions(path: str | os.PathLike, logs: CallLogs, *, budget: int) -> Trajectories:
+    """The experts' decisions file (module docstring) as `Trajectories` (J, H, N) on the logged states.
+
+    Raises `InputError` naming the row and column of a bad value, an unknown beneficiary or week, a
+    repeated or missing row, a trajectory of other weeks than the rest, or a week over ``budget``.
+    """
+    name = str(path)
+    header_line, header, rows = _open_rows(path)
+    _require(name, header_line, header, EXPERT_COLUMNS)
+    index = {str(arm_id): i for i, arm_id in enumerate(logs.arm_ids)}
+    first_week, n_weeks, n_arms = int(logs.weeks[0]), len(logs.weeks), len(logs.arm_ids)
+    labels: dict[str, int] = {}
+    decisions: dict[tuple[int, int, int], tuple[int, int]] = {}  # (trajectory, week, arm) -> (called, line)
+    for line, fields in rows:
+        record = _fields(name, line, fields, header)
+        label = record.get("trajectory", "")
+        if "trajectory" in header and not label:
+            raise InputError(name, line, "trajectory", "the trajectory label is empty")
+        trajectory = labels.setdefault(label, len(labels))
+        arm_id = record["id"]
+        if arm_id not in index:
+            raise InputError(name, line, "id", f"beneficiary {arm_id!r} is not in the beneficiary table {logs.beneficiaries_path}")
+        week = _integer(name, line, "week", record["week"])
+        if not first_week <= week < first_week + n_weeks:
+            raise InputError(name, line, "week", f"week {week} is not a logged week ({first_week}..{first_week + n_weeks - 1}); "
+                             "the states of the experts' weeks come from the logs")
+        called = _integer(name, line, "called", record["called"])
+        if called not in (0, 1):
+            raise InputError(name, line, "called", f"called is {record['called']!r}; it must be 0 or 1")
+        key = (trajectory, week - first_week, index[arm_id])
+        if key in decisions:
+            raise InputError(name, line, "week", f"beneficiary {arm_id!r} has a second row for week {week}"
+                             + (f" in trajectory {label!r}" if label else "") + f" (the first is row {decisions[key][1]})")
+        decisions[key] = (called, line)
+    if not decisions:
+        raise InputError(name, header_line + 1, None, "no decision rows after the header")
+    keys = np.array(list(decisions), np.int64)  # (rows, 3)
+    values = np.array([called for called, _ in decisions.values()], np.int64)
+    last_line = {trajectory: line for (trajectory, _, _), (_, line) in decisions.items()}
+    weeks_of = [np.unique(keys[keys[:, 0] == t, 1]) for t in range(len(labels))]
+    names = list(labels)
+    for t, weeks in enumerate(weeks_of):
+        what = f"trajectory {names[t]!r}" if names[t] else "the experts' decisions"
+        if np.any(np.diff(weeks) != 1):
+            gap = int(weeks[np.flatnonzero(np.diff(weeks) != 1)[0]]) + first_week
+            raise InputError(name, last_line[t], "week", f"{what} skips the week after week {gap}; a trajectory covers consecutive weeks")
+        if len(weeks) != len(weeks_of[0]):
+            raise InputError(name, last_line[t], "week", f"{what} covers {len(weeks)} weeks but trajectory {names[0]!r} "
+                             f"covers {len(weeks_of[0])}; every trajectory needs the same number of weeks")
+        per_week = np.bincount(keys[keys[:, 0] == t, 1] - weeks[0], minlength=len(weeks))
+        if np.any(per_week != n_arms):
+            week = int(np.flatnonzero(per_week != n_arms)[0])
+            raise InputError(name, last_line[t], "id", f"{what} has {int(per_week[week])} rows for week "
+                             f"{int(weeks[week]) + first_week} but there are N={n_arms} beneficiaries; each needs one row per week")
+    horizon = len(weeks_of[0])
+    states = np.stack([np.asarray(logs.states)[weeks[0]: weeks[0] + horizon] for weeks in weeks_of])  # (J, H, N)
+    actions = np.zeros_like(states)
+    actions[keys[:, 0], keys[:, 1] - np.array([w[0] for w in weeks_of])[keys[:, 0]], keys[:, 2]] = values
+    over = np.argwhere(actions.sum(-1) > budget)
+    if over.size:
+        t, h = over[0]
+        raise InputError(name, last_line[t], "called", f"{int(actions[t, h].sum())} calls in week {int(weeks_of[t][h]) + first_week}"
+                         + (f" of trajectory {names[t]!r}" if names[t] else "") + f", more than the budget K={budget}")
+    return Trajectories(states, actions, logs.n_states, budget)
+
+
 # ---------------------------------------------------------------------------------------------------
 # estimation
 
@@ -384,7 +475,7 @@ def transition_counts(logs: CallLogs) -> np.ndarray:
 def estimate_transitions(
     logs: CallLogs,
     *,
-    prior_strength: float = 10.0,
+    prior_strength: float | str = "estimate",
     pool_within_groups: bool = True,
     min_observations: int = 0,
 ) -> TransitionEstimate:
@@ -394,18 +485,27 @@ def estimate_transitions(
     ----------
     logs : CallLogs
     prior_strength : ``w > 0``, pseudo-observations of the group row in each arm's prior (and of the
-        population row in each group's)
+        population row in each group's), or ``"estimate"``: the arm-level ``w`` that maximises the
+        marginal (Dirichlet-multinomial) likelihood of every arm's counts given its group rows, on a
+        grid from 0.5 to 1,000 (`estimate_prior_strength`).  How far arms of a group differ is then
+        learnt from the logs instead of assumed, which is what makes the Dirichlet posterior's
+        intervals honest when arms differ more than 10 pseudo-observations allow; the group rows
+        still use 10 pseudo-observations of the population row.
     pool_within_groups : False shrinks every arm straight to the population rows, ignoring groups
     min_observations : each (risk group, state, action) row needs at least this many observed
         transitions, else `InputError` naming the row; 0 accepts thin groups and lets the fallbacks act
     """
-    if not (isinstance(prior_strength, (int, float, np.integer, np.floating)) and math.isfinite(prior_strength)
-            and prior_strength > 0):
-        raise ValueError(f"prior_strength must be a positive number of pseudo-observations; got {prior_strength!r}")
+    estimated = isinstance(prior_strength, str) and prior_strength == "estimate"
+    if not estimated and not (isinstance(prior_strength, (int, float, np.integer, np.floating))
+                              and math.isfinite(prior_strength) and prior_strength > 0):
+        raise ValueError(
+            f"prior_strength must be a positive number of pseudo-observations or 'estimate'; got {prior_strength!r}"
+        )
     states = np.asarray(logs.states)
     if states.ndim != 2 or states.shape[0] < 2:
         raise ValueError(
-            f"need at least two weeks of logs to see a transition; got states of shape (T, N) = {states.shape}"
+            f"{logs.logs_path or 'the logs'}: need at least two weeks of logs to see a transition; "
+            f"got states of shape (T, N) = {states.shape}"
         )
     m = logs.n_states
     counts = transition_counts(logs)
@@ -428,7 +528,7 @@ def estimate_transitions(
                 "called" if a else "state",
                 f"risk group {str(groups[g])!r} has {seen[g, s, a]} observed transitions from state {s} "
                 f"{'with' if a else 'without'} a call, fewer than min_observations={min_observations} "
-                f"({len(thin)} rows like this)",
+                f"({_count(len(thin), 'row', 'rows')} like this)",
             )
     population = counts.sum(0)  # (M, 2, M)
     if population[:, 1].sum() == 0:
@@ -446,11 +546,12 @@ def estimate_transitions(
             mu[s, 1] = mu[s, 0]
             notes.append(
                 f"nobody was called in state {s}: the call rows from state {s} are taken equal to the "
-                f"passive rows (no effect assumed), with prior_strength={prior_strength:g} pseudo-observations"
+                "passive rows (no effect assumed), with "
+                + ("the estimated prior strength" if estimated else f"prior_strength={prior_strength:g} pseudo-observations")
             )
         if seen[s, 0] == 0:
             notes.append(f"no passive week in state {s} anywhere: its passive rows are uniform")
-    w = float(prior_strength)
+    w = _GROUP_STRENGTH if estimated else float(prior_strength)
     if pool_within_groups:
         group_seen = group_counts.sum(-1, keepdims=True)
         group_transitions = (w * mu + group_counts) / (w + group_seen)
@@ -463,6 +564,9 @@ def estimate_transitions(
     else:
         group_transitions = np.broadcast_to(mu, group_counts.shape).copy()
         prior_rows = np.broadcast_to(mu, counts.shape)
+    if estimated:
+        w = estimate_prior_strength(counts, prior_rows)
+        notes.append(f"prior strength estimated from the logs: {w:.3g} pseudo-observations of the group row per arm")
     alpha = w * prior_rows + counts
     transitions = alpha / alpha.sum(-1, keepdims=True)
     return TransitionEstimate(
@@ -476,6 +580,33 @@ def estimate_transitions(
         pooled_within_groups=bool(pool_within_groups),
         notes=tuple(notes),
     )
+
+
+_GROUP_STRENGTH = 10.0  # pseudo-observations of the population row in a group's row, with prior_strength="estimate"
+_STRENGTH_GRID = np.geomspace(0.5, 1000.0, 80)
+
+
+def estimate_prior_strength(counts: np.ndarray, prior_rows: np.ndarray, *, fallback: float = 10.0) -> float:
+    """Maximum marginal-likelihood Dirichlet strength.  counts, prior_rows: (N, M, 2, M) -> ``w``.
+
+    Each arm's row ``[i, s, a, :]`` is Dirichlet(``w * prior_rows[i, s, a]``) and its counts are
+    multinomial, so the counts are Dirichlet-multinomial; ``w`` maximises their joint log-likelihood
+    over a grid.  Rows with fewer than two observations carry no information about ``w``; when no
+    row has two, ``fallback`` is returned.
+    """
+    from jax.scipy.special import gammaln  # scipy is not a dependency of the library
+
+    counts = np.asarray(counts, dtype=np.float64)
+    totals = counts.sum(-1)
+    informative = totals >= 2
+    if not informative.any():
+        return float(fallback)
+    n, m = counts[informative], np.asarray(prior_rows, dtype=np.float64)[informative]  # (R, M)
+    w = _STRENGTH_GRID[:, None, None]
+    log_likelihood = (gammaln(w[..., 0]) - gammaln(w[..., 0] + totals[informative])).sum(-1) + (
+        gammaln(w * m + n) - gammaln(w * m)
+    ).sum((-1, -2))
+    return float(_STRENGTH_GRID[int(np.argmax(np.asarray(log_likelihood)))])
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -496,7 +627,8 @@ def logs_to_dataset(
 
     ``trajectories`` is `Trajectories` ``(J, H, N)`` or an `~bayes_rmab.experts.ExpertTrajectories`,
     whose provenance attrs are recorded; ``attrs`` adds more.  The dataset's attrs also say where the
-    logs came from and how the transitions were estimated.
+    logs came from and how the transitions were estimated, and it records the estimate's counts,
+    Dirichlet parameters, group rows and prior strength (so a fit can propagate their uncertainty).
     """
     expert_attrs: dict[str, Any] = {}
     if hasattr(trajectories, "trajectories") and hasattr(trajectories, "attrs"):
@@ -527,5 +659,9 @@ def logs_to_dataset(
         risk_groups=np.asarray(logs.risk_groups),
         features=logs.features,
         feature_names=logs.feature_names,
+        transition_counts=estimate.counts,
+        transition_concentration=estimate.alpha,
+        group_transitions=estimate.group_transitions,
+        transition_prior_strength=estimate.prior_strength,
         attrs={**provenance, **expert_attrs, **(attrs or {})},
     )

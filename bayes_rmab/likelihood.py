@@ -9,6 +9,20 @@ temperature (the expert's rationality, in reward units).  Two observation models
 
 Transition terms of Eq. 7 do not depend on the rewards when the transitions are known, so they
 are left out: the value is the log-likelihood up to a reward-independent constant.
+
+Uncertain transitions
+---------------------
+When `ExpertData` carries ``transition_prior`` (the Dirichlet parameters of each transition row,
+estimated from call logs), `expert_factor` makes the transitions a latent site ``"transitions"``
+``(N, M, 2, M)`` with that prior and computes the Whittle indices from each sampled value: rewards
+and transitions are then inferred together (the ``"joint"`` option of `bayes_rmab.fit`).  Every
+model that adds the likelihood through `expert_factor` gets this without a change.  For ``M = 2``
+the indices are a closed form in the transitions (`bayes_rmab.whittle.two_state_tables`), so a
+sampled value costs O(N) more; for ``M > 2`` the exact solver runs at every evaluation.
+
+A draw at which some arm is not indexable has no Whittle policy: its log-likelihood is ``-inf``
+(zero posterior mass, so the posterior is restricted to indexable transitions and rewards), never
+NaN; samplers count such proposals as divergences, and `non_indexable_count` tells how many arms.
 """
 
 from __future__ import annotations
@@ -33,6 +47,10 @@ __all__ = [
     "log_likelihood",
     "trajectory_log_likelihood",
     "expert_factor",
+    "arm_indices",
+    "with_transitions",
+    "sample_transitions",
+    "non_indexable_count",
 ]
 
 KINDS = ("bernoulli", "exact_k")
@@ -54,6 +72,9 @@ class ExpertData:
     budget: int = dataclasses.field(metadata=dict(static=True))
     discount: float = dataclasses.field(metadata=dict(static=True))
     exactly_k: bool = dataclasses.field(metadata=dict(static=True))  # every step pulls exactly K arms
+    # (N, M, 2, M) Dirichlet parameters of each transition row when the transitions are uncertain
+    # (`expert_factor` then samples them); None when they are taken as known
+    transition_prior: Array | None = None
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -61,14 +82,32 @@ class ExpertData:
         return self.states.shape
 
 
-def expert_data(problem: RMAB, trajectories: Trajectories, *, dtype=None) -> ExpertData:
+def expert_data(problem: RMAB, trajectories: Trajectories, *, dtype=None, transition_prior=None) -> ExpertData:
     """Pack a problem and its expert trajectories for the jitted likelihood.
 
     For 2-state problems the index tables are computed here, once, so that each likelihood
-    evaluation costs O(J H N) with no linear solves.
+    evaluation costs O(J H N) with no linear solves.  ``transition_prior`` (N, M, 2, M), positive:
+    the Dirichlet parameters of each transition row, which makes the transitions uncertain (module
+    docstring); None takes ``problem.transitions`` as known.
     """
     trajectories.check_against(problem)
     transitions = jnp.asarray(problem.transitions, dtype=dtype)
+    if transition_prior is not None:
+        transition_prior = np.asarray(transition_prior, dtype=np.float64)
+        if transition_prior.shape != transitions.shape:
+            raise ValueError(
+                f"transition_prior must have the shape of the transitions (N, M, 2, M) = {transitions.shape}; "
+                f"got {transition_prior.shape}"
+            )
+        bad = np.argwhere(~(transition_prior > 0) | ~np.isfinite(transition_prior))
+        if bad.size:
+            arm, state, action, next_state = bad[0]
+            raise ValueError(
+                f"transition_prior[{arm}, {state}, {action}, {next_state}] = "
+                f"{transition_prior[arm, state, action, next_state]:g}: Dirichlet parameters must be "
+                f"positive and finite ({len(bad)} entries like this)"
+            )
+        transition_prior = jnp.asarray(transition_prior, dtype=transitions.dtype)
     tables = None
     if problem.n_states == 2:
         result = two_state_tables(transitions, problem.discount)
@@ -85,7 +124,17 @@ def expert_data(problem: RMAB, trajectories: Trajectories, *, dtype=None) -> Exp
         budget=problem.budget,
         discount=problem.discount,
         exactly_k=bool((trajectories.actions.sum(-1) == problem.budget).all()),
+        transition_prior=transition_prior,
     )
+
+
+def with_transitions(data: ExpertData, transitions: Array) -> ExpertData:
+    """``data`` at other transitions (N, M, 2, M), e.g. a sampled value; 2-state index tables recomputed.
+
+    The result has no ``transition_prior``: its transitions are the given ones.
+    """
+    tables = None if data.tables is None else two_state_tables(transitions, data.discount).indices
+    return dataclasses.replace(data, transitions=transitions, tables=tables, transition_prior=None)
 
 
 @jax.custom_vjp
@@ -125,15 +174,28 @@ def _index_scores_bwd(residuals, cotangent):
 index_scores.defvjp(_index_scores_fwd, _index_scores_bwd)
 
 
-def _indices(rewards: Array, data: ExpertData) -> Array:
+def arm_indices(rewards: Array, data: ExpertData) -> Array:
+    """Whittle indices (N, M) at ``data``'s transitions; NaN on arms that are not indexable."""
     if data.tables is not None:
         return two_state_indices(data.tables.astype(rewards.dtype), rewards)
     return whittle_indices(data.transitions.astype(rewards.dtype), rewards, data.discount)
 
 
+def non_indexable_count(rewards: Array, data: ExpertData) -> Array:
+    """How many arms have no Whittle index at these rewards and ``data``'s transitions (a scalar int)."""
+    return jnp.sum(~jnp.all(jnp.isfinite(arm_indices(rewards, data)), axis=-1))
+
+
+def _finite_indices(rewards, data):
+    """(indices with NaN rows zeroed, all arms indexable): zeroed so no NaN reaches a gradient."""
+    indices = arm_indices(rewards, data)
+    finite = jnp.isfinite(indices)
+    return jnp.where(finite, indices, 0), jnp.all(finite)
+
+
 def policy_probabilities(rewards: Array, data: ExpertData, *, temperature) -> Array:
     """Soft Whittle policy at the observed states.  rewards: (N, M) -> (J, H, N) pull probabilities."""
-    scores = index_scores(_indices(rewards, data), data.states)
+    scores = index_scores(arm_indices(rewards, data), data.states)
     return soft_topk(scores, data.budget, temperature=temperature)
 
 
@@ -150,6 +212,8 @@ def trajectory_log_likelihood(
     kind : ``"bernoulli"`` (seed's Eq. 7) or ``"exact_k"`` (the observed K-subset)
     min_probability : probabilities are clamped to ``[min_probability, 1 - min_probability]`` before
         the log (Bernoulli model), so one contradicting action cannot send the log-likelihood to -inf.
+
+    Where some arm is not indexable (only possible for M > 2) every trajectory's value is ``-inf``.
     """
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}; got {kind!r}")
@@ -166,16 +230,18 @@ def trajectory_log_likelihood(
 
 @partial(jax.jit, static_argnums=(3, 4))
 def _trajectory_log_likelihood(rewards, data, temperature, kind, min_probability):
-    scores = index_scores(_indices(rewards, data), data.states)  # (J, H, N)
+    indices, indexable = _finite_indices(rewards, data)
+    scores = index_scores(indices, data.states)  # (J, H, N)
     if kind == "exact_k":
-        return jnp.sum(k_subset_log_prob(scores, data.actions, data.budget, temperature=temperature), axis=-1)
-    n = scores.shape[-1]
-    if data.budget == n:
-        return jnp.zeros(scores.shape[0], scores.dtype)
-    # log p = log sigmoid(z): exact for any finite z; clamping p is clamping z
-    bound = float(np.log((1 - min_probability) / min_probability))
-    temperature = jnp.asarray(temperature, scores.dtype)
-    return jnp.sum(_bernoulli_step_log_likelihood(scores, data.actions, data.budget, bound, temperature), axis=-1)
+        values = jnp.sum(k_subset_log_prob(scores, data.actions, data.budget, temperature=temperature), axis=-1)
+    elif data.budget == scores.shape[-1]:
+        values = jnp.zeros(scores.shape[0], scores.dtype)
+    else:
+        # log p = log sigmoid(z): exact for any finite z; clamping p is clamping z
+        bound = float(np.log((1 - min_probability) / min_probability))
+        temperature = jnp.asarray(temperature, scores.dtype)
+        values = jnp.sum(_bernoulli_step_log_likelihood(scores, data.actions, data.budget, bound, temperature), axis=-1)
+    return jnp.where(indexable, values, -jnp.inf)
 
 
 # CPU blocking of the (J*H, N) rows: a block and its gradient stay in cache (2 MiB of L2 per core here)
@@ -250,10 +316,37 @@ def expert_factor(rewards: Array, data: ExpertData, *, temperature, kind: str = 
 
     The factor sits inside ``numpyro.plate("trajectory", J)``, so ArviZ receives a pointwise
     log-likelihood of shape (chain, draw, trajectory) and ``az.loo`` treats trajectories as
-    observations.
+    observations.  With ``data.transition_prior`` set, the transitions are first sampled as the site
+    ``"transitions"`` (N, M, 2, M), each row from its Dirichlet prior, and the indices follow them.
     """
     import numpyro
 
+    if data.transition_prior is not None:
+        data = with_transitions(data, sample_transitions(data.transition_prior))
     per_trajectory = trajectory_log_likelihood(rewards, data, temperature=temperature, kind=kind)
     with numpyro.plate("trajectory", data.states.shape[0]):
         numpyro.factor(name, per_trajectory)
+
+
+def sample_transitions(transition_prior: Array, name: str = "transitions") -> Array:
+    """Uncertain transitions in a NumPyro model: every row ``[i, s, a, :]`` Dirichlet.  (N, M, 2, M) -> same.
+
+    The latent site is ``"<name>_unconstrained"`` (N, M, 2, M-1), the stick-breaking coordinates of
+    the rows, with the Dirichlet density and the transform's Jacobian as the factor
+    ``"<name>_prior"``; the rows are the deterministic site ``name``.  NUTS and VI see exactly the
+    density they would for a Dirichlet sample site (they work in these coordinates anyway), and MAP
+    (`AutoDelta`, a mode in the sampled coordinates) finds an interior mode: in stick-breaking
+    coordinates a Dirichlet's mode is its mean, while in the simplex a row with a parameter below 1
+    has its mode on the boundary, where an optimiser never arrives.
+    """
+    import numpyro
+    import numpyro.distributions as dist
+    from numpyro.distributions import constraints
+
+    to_simplex = dist.biject_to(constraints.simplex)
+    shape = transition_prior.shape[:-1] + (transition_prior.shape[-1] - 1,)
+    unconstrained = numpyro.sample(f"{name}_unconstrained", dist.ImproperUniform(constraints.real_vector, (), shape))
+    rows = to_simplex(unconstrained)
+    log_density = dist.Dirichlet(transition_prior).log_prob(rows) + to_simplex.log_abs_det_jacobian(unconstrained, rows)
+    numpyro.factor(f"{name}_prior", jnp.sum(log_density))
+    return numpyro.deterministic(name, rows)

@@ -32,6 +32,23 @@ within-arm differences ``theta[i, m] - theta[i, 0]`` are identified.  The gradie
 these shifts, and the optimiser here keeps every arm's mean reward at its initial value (zero by
 default).
 
+Existence and the L2 penalty.  The dual objective is concave, so its maximiser is where the counts
+match, if it exists.  With few trajectories it often does not: an arm never seen in some state
+(empirical count 0, while every policy reaches it with positive probability) has no finite reward
+there that matches, and the fit's rewards grow without bound.  ``l2 > 0`` maximises instead
+``g(theta) - (l2 / 2) ||theta - mean_m theta||^2``, the penalty on each arm's rewards centred on their
+mean (so it sees only identified quantities): strongly concave on the identified differences, hence
+one maximiser for every data set, where ``f_emp - f_exp = l2 (theta - mean_m theta)``.  As a MAP
+estimate it is a Gaussian prior of precision ``J l2`` on the centred rewards (``g`` is a mean over the
+``J`` trajectories).  ``l2 = 0`` (the default) is the seed's unpenalised ME-IRL, kept as the faithful
+baseline; a fit whose optimum does not exist then says so.
+
+Convergence.  `maxent_irl` stops when every centred gradient entry (count mismatch, plus the
+penalty's pull) is at most ``tolerance x sum_h gamma^h`` (the discounted count of one trajectory's
+states per arm), and otherwise reports ``converged=False`` with a problem sentence and a
+`~bayes_rmab.FitWarning`.  A relative change of the objective is not used as a stopping rule: when
+the optimum lies at infinity the objective flattens too while the rewards keep growing.
+
 Cost.  The joint transition factorises over arms, so ``E[V(s') | s, A]`` for *all* joint actions is
 built by contracting the ``M^N`` value tensor arm by arm along a prefix tree of partial actions:
 arm ``i``'s contraction is done once per distinct choice for arms ``0 .. i-1`` (pruned to choices
@@ -50,6 +67,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -102,17 +120,20 @@ class MaxEntState(NamedTuple):
 class MaxEntInfo(NamedTuple):
     """Diagnostics of one step (or, stacked, of every step): evaluated at the rewards *before* the update."""
 
-    objective: Array  # dual objective theta . f_emp - E_{D_0} V_0; concave, maximised where counts match
-    gradient_norm: Array  # ||f_emp - f_exp||_2
+    objective: Array  # dual objective theta . f_emp - E_{D_0} V_0 (minus the L2 penalty); concave
+    gradient_norm: Array  # ||f_emp - f_exp - l2 (theta - mean_m theta)||_2
+    reward_span: Array  # max over arms of max_m theta - min_m theta: grows without bound when no optimum exists
 
 
 class MaxEntResult(NamedTuple):
-    """Fitted ME-IRL rewards and the optimisation history."""
+    """Fitted ME-IRL rewards, the optimisation history and whether it converged."""
 
     rewards: Array  # (N, M), theta; only within-arm differences are identified
     empirical_counts: Array  # (N, M)
     expected_counts: Array  # (N, M), under the fitted rewards
-    info: MaxEntInfo  # each field (n_steps,)
+    info: MaxEntInfo  # each field (steps evaluated,): one per update, or up to the converged point
+    converged: bool  # the stopping rule was met at the returned rewards
+    problems: tuple[str, ...]  # reasons not to trust the fit, in plain words; empty when converged
 
 
 # --------------------------------------------------------------------------------------------------
@@ -300,22 +321,33 @@ _TRACE_COUNT = {"gradient": 0, "fit": 0}  # read by the tests: each jitted core 
 
 @functools.partial(jax.jit, static_argnames=("budget", "at_most", "horizon", "store"))
 def _gradient_core(
-    rewards, transitions, start_distribution, feature_counts, discount, *, budget, at_most, horizon, store
+    rewards, transitions, start_distribution, feature_counts, discount, l2, *, budget, at_most, horizon, store
 ):
     _TRACE_COUNT["gradient"] += 1
     return _objective_and_gradient(
-        rewards, transitions, start_distribution, feature_counts, discount, budget, at_most, horizon, store
+        rewards, transitions, start_distribution, feature_counts, discount, budget, at_most, horizon, store, l2
     )
 
 
 def _objective_and_gradient(
-    rewards, transitions, start_distribution, feature_counts, discount, budget, at_most, horizon, store
+    rewards, transitions, start_distribution, feature_counts, discount, budget, at_most, horizon, store, l2=0.0
 ):
     tree = _action_tree(transitions.shape[0], budget, at_most)
     first, later = _backward(transitions, rewards, discount, horizon, tree, store)
     expected, _ = _forward(transitions, discount, start_distribution, later, tree, store, False)
     objective = jnp.sum(rewards * feature_counts) - jnp.dot(start_distribution, first)
-    return objective, feature_counts - expected, expected
+    centred = rewards - rewards.mean(axis=1, keepdims=True)
+    objective = objective - 0.5 * l2 * jnp.sum(centred**2)
+    return objective, feature_counts - expected - l2 * centred, expected
+
+
+def _mismatch(gradient: Array) -> Array:
+    """The stopping rule's measure: the largest entry of the gradient's identified (per-arm centred) part."""
+    return jnp.max(jnp.abs(gradient - gradient.mean(axis=1, keepdims=True)))
+
+
+def _span(rewards: Array) -> Array:
+    return jnp.max(jnp.max(rewards, axis=1) - jnp.min(rewards, axis=1))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -376,6 +408,13 @@ def _plan(n_arms, n_states, budget, horizon, at_most, max_memory_gb) -> bool:
         f"{_WORKING_COPIES} copies), more than the limit of {limit:.3g} GB ({source}); use fewer arms, or pass "
         f"max_memory_gb=... if you know the memory is there"
     )
+
+
+def _check_l2(l2) -> float:
+    l2 = float(l2)
+    if not (np.isfinite(l2) and l2 >= 0.0):
+        raise ValueError(f"l2 must be a non-negative number; got {l2!r}")
+    return l2
 
 
 def _check_discount(discount) -> float:
@@ -440,18 +479,22 @@ def maxent_gradient(
     discount: float,
     at_most_budget: bool = False,
     max_memory_gb: float | None = None,
+    l2: float = 0.0,
 ) -> tuple[Array, Array]:
     """One evaluation of the ME-IRL objective and its gradient (jitted; compiled once per shape).
 
     rewards: (N, M), transitions: (N, M, 2, M), statistics from `empirical_statistics` ->
     ``(objective (), gradient (N, M))`` with ``gradient = f_emp - f_exp``, the ascent direction of
-    the concave dual objective ``theta . f_emp - E_{D_0} V_0``.
+    the concave dual objective ``theta . f_emp - E_{D_0} V_0``.  With ``l2 > 0`` both are those of
+    the penalised objective (module docstring): ``- (l2 / 2) ||theta_c||^2`` and ``- l2 theta_c``,
+    ``theta_c`` the rewards centred per arm.
     """
     rewards, transitions, discount, static = _prepare(
         rewards, transitions, discount, budget, horizon, at_most_budget, max_memory_gb
     )
     start, counts = (jnp.asarray(x, _dtype()) for x in statistics)
-    objective, gradient, _ = _gradient_core(rewards, transitions, start, counts, discount, **static)
+    l2 = jnp.asarray(_check_l2(l2), _dtype())
+    objective, gradient, _ = _gradient_core(rewards, transitions, start, counts, discount, l2, **static)
     return objective, gradient
 
 
@@ -471,7 +514,8 @@ def expected_feature_counts(
         rewards, transitions, discount, budget, horizon, at_most_budget, max_memory_gb
     )
     start = jnp.asarray(start_distribution, _dtype())
-    _, _, expected = _gradient_core(rewards, transitions, start, jnp.zeros_like(rewards), discount, **static)
+    zero = jnp.zeros((), _dtype())
+    _, _, expected = _gradient_core(rewards, transitions, start, jnp.zeros_like(rewards), discount, zero, **static)
     return expected
 
 
@@ -580,6 +624,7 @@ def maxent_step(
     optimizer: str = "adam",
     at_most_budget: bool = False,
     max_memory_gb: float | None = None,
+    l2: float = 0.0,
 ) -> tuple[MaxEntState, MaxEntInfo]:
     """One optimiser step: one `maxent_gradient` evaluation and an Adam (or plain gradient-ascent) update."""
     _check_optimizer(optimizer)
@@ -592,9 +637,10 @@ def maxent_step(
         discount=discount,
         at_most_budget=at_most_budget,
         max_memory_gb=max_memory_gb,
+        l2=l2,
     )
     new_state = _update(state, gradient, learning_rate, optimizer)
-    return new_state, MaxEntInfo(objective, jnp.linalg.norm(gradient))
+    return new_state, MaxEntInfo(objective, jnp.linalg.norm(gradient), _span(state.rewards))
 
 
 def _check_optimizer(optimizer):
@@ -604,18 +650,37 @@ def _check_optimizer(optimizer):
 
 @functools.partial(jax.jit, static_argnames=("budget", "at_most", "horizon", "store", "n_steps", "optimizer"))
 def _fit_core(
-    state, transitions, statistics, discount, learning_rate, *, budget, at_most, horizon, store, n_steps, optimizer
+    state, transitions, statistics, discount, learning_rate, l2, threshold, *, budget, at_most, horizon, store,
+    n_steps, optimizer,
 ):
+    """Up to ``n_steps`` updates, stopping at the first rewards whose `_mismatch` is at most ``threshold``.
+
+    Returns the final state, the info of the evaluated steps (the rest NaN), their number, and the
+    expected counts and gradient at the final rewards.
+    """
     _TRACE_COUNT["fit"] += 1
-    options = (discount, budget, at_most, horizon, store)
+    options = (discount, budget, at_most, horizon, store, l2)
 
-    def step(state, _):
+    def body(carry):
+        state, info, index, _ = carry
         objective, gradient, _ = _objective_and_gradient(state.rewards, transitions, *statistics, *options)
-        return _update(state, gradient, learning_rate, optimizer), MaxEntInfo(objective, jnp.linalg.norm(gradient))
+        done = _mismatch(gradient) <= threshold
+        recorded = (objective, jnp.linalg.norm(gradient), _span(state.rewards))
+        info = MaxEntInfo(*(field.at[index].set(value) for field, value in zip(info, recorded)))
+        # at a point that meets the rule the rewards stay: they are the answer the info describes
+        updated = _update(state, gradient, learning_rate, optimizer)
+        state = jax.tree_util.tree_map(lambda new, old: jnp.where(done, old, new), updated, state)
+        return state, info, index + 1, done
 
-    state, info = jax.lax.scan(step, state, None, length=n_steps)
-    _, _, expected = _objective_and_gradient(state.rewards, transitions, *statistics, *options)
-    return state, info, expected
+    def keep_going(carry):
+        _, _, index, done = carry
+        return (index < n_steps) & ~done
+
+    empty = jnp.full((n_steps,), jnp.nan, state.rewards.dtype)
+    start = (state, MaxEntInfo(empty, empty, empty), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+    state, info, evaluated, _ = jax.lax.while_loop(keep_going, body, start)
+    _, gradient, expected = _objective_and_gradient(state.rewards, transitions, *statistics, *options)
+    return state, info, evaluated, expected, gradient
 
 
 def maxent_irl(
@@ -625,11 +690,14 @@ def maxent_irl(
     n_steps: int = 500,
     learning_rate: float = 0.05,
     optimizer: str = "adam",
+    l2: float = 0.0,
+    tolerance: float = 1e-5,
     discount: float | None = None,
     at_most_budget: bool = False,
     init_rewards: Array | None = None,
     statistics: MaxEntStatistics | None = None,
     max_memory_gb: float | None = None,
+    warn: bool = True,
 ) -> MaxEntResult:
     """Fit rewards by maximum causal entropy IRL on the joint MDP (Ziebart et al. 2008; Ziebart 2010).
 
@@ -642,9 +710,22 @@ def maxent_irl(
         for the horizon convention).  The actions are not used: with state-only rewards, count
         matching looks only at the states.
     n_steps, learning_rate : int, float
-        Optimiser steps (one gradient evaluation each, all inside one compiled ``lax.scan``) and step size.
+        At most this many optimiser steps (one gradient evaluation each, all inside one compiled
+        loop) and the step size.
     optimizer : {"adam", "gradient"}
         Adam, or plain gradient ascent on the dual objective.
+    l2 : float >= 0
+        Penalty ``(l2 / 2) ||theta - mean_m theta||^2`` on the mean objective, which makes the optimum
+        exist for every data set (module docstring; a Gaussian prior of precision ``J l2`` on the
+        centred rewards).  Default 0: the seed's unpenalised ME-IRL, the faithful baseline (and the
+        README's Fig. 2 numbers); when its optimum does not exist the result says so.  On the Fig. 2
+        problems (N = 2, H = 10, 80 data sets) 29 of 80 unpenalised fits converge in 500 steps, and
+        all 80 with ``l2 = 1`` (a prior standard deviation of ``1 / sqrt(J)`` on the centred rewards;
+        a smaller ``l2`` is weaker but flatter, and needs more steps).
+    tolerance : float >= 0
+        Stop once every centred gradient entry is at most ``tolerance * sum_h discount^h`` (an
+        expected count within this fraction of a trajectory's discounted count of its states);
+        ``0`` runs all ``n_steps`` unless the gradient vanishes exactly.
     discount : float in (0, 1], optional
         Discount of rewards and feature counts over the horizon; defaults to ``problem.discount``.
         ``1.0`` is Ziebart's undiscounted finite-horizon form.
@@ -656,15 +737,23 @@ def maxent_irl(
         Use these instead of the trajectories' own (e.g. exact expected counts as fractional data).
     max_memory_gb : float, optional
         Refuse problems whose working arrays exceed this (default: a third of physical memory).
+    warn : bool
+        Raise a `~bayes_rmab.FitWarning` for each problem (they are in ``result.problems`` either way).
 
     Returns
     -------
     MaxEntResult
-        ``rewards`` (N, M), the empirical and fitted expected counts, and per-step ``info``.
+        ``rewards`` (N, M), the empirical and fitted expected counts, per-step ``info`` (one entry
+        per evaluated step: ``n_steps``, or fewer when the stopping rule was met), ``converged`` and
+        ``problems``.
     """
     _check_optimizer(optimizer)
     trajectories.check_against(problem)
     discount = _check_discount(problem.discount if discount is None else discount)
+    l2 = _check_l2(l2)
+    tolerance = float(tolerance)
+    if not (np.isfinite(tolerance) and tolerance >= 0.0):
+        raise ValueError(f"tolerance must be a non-negative number; got {tolerance!r}")
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be at least 1; got {n_steps}")
     init = jnp.zeros((problem.n_arms, problem.n_states)) if init_rewards is None else init_rewards
@@ -674,14 +763,61 @@ def maxent_irl(
     if statistics is None:
         statistics = empirical_statistics(trajectories, problem.n_states, discount=discount)
     statistics = MaxEntStatistics(*(jnp.asarray(x, _dtype()) for x in statistics))
-    state, info, expected = _fit_core(
+    # the unit of the counts: each arm's row of feature counts sums to this
+    threshold = tolerance * float(np.sum(discount ** np.arange(trajectories.horizon)))
+    state, info, evaluated, expected, gradient = _fit_core(
         maxent_init(init),
         transitions,
         statistics,
         discount_array,
         jnp.asarray(learning_rate, _dtype()),
+        jnp.asarray(l2, _dtype()),
+        jnp.asarray(threshold, _dtype()),
         **static,
         n_steps=int(n_steps),
         optimizer=optimizer,
     )
-    return MaxEntResult(state.rewards, statistics.feature_counts, expected, info)
+    evaluated = int(evaluated)
+    info = MaxEntInfo(*(field[:evaluated] for field in info))
+    mismatch = float(_mismatch(gradient))
+    converged = bool(mismatch <= threshold)
+    problems = () if converged else (
+        _unconverged_problem(state.rewards, statistics.feature_counts, expected, info, mismatch, threshold, l2),
+    )
+    if warn and problems:
+        from bayes_rmab.inference import FitWarning  # not at import: it pulls in NumPyro and ArviZ
+
+        for text in problems:
+            warnings.warn(text, FitWarning, stacklevel=2)
+    return MaxEntResult(state.rewards, statistics.feature_counts, expected, info, converged, problems)
+
+
+def _unconverged_problem(rewards, empirical, expected, info, mismatch, threshold, l2) -> str:
+    """Why the fit stopped short, in words: the optimum cannot exist, seems not to, or needs more steps."""
+    steps = int(info.objective.shape[0])
+    text = (
+        f"ME-IRL did not converge: after {steps} steps the expected state counts still differ from the "
+        f"empirical ones by up to {mismatch:.2g} (stopping rule {threshold:.2g})"
+    )
+    empirical, expected = np.asarray(empirical), np.asarray(expected)
+    # a state an arm is never seen in, but reaches under the fitted policy: no finite reward matches
+    # a zero count, so the concave objective has no maximiser (sufficient, not necessary)
+    unseen = np.argwhere((empirical == 0) & (expected > 0))
+    remedy = "pass l2 > 0 (e.g. l2=1) for a defined answer"
+    if l2 == 0 and unseen.size:
+        listed = ", ".join(f"arm {arm} in state {state}" for arm, state in unseen[:5])
+        listed += ", ..." if len(unseen) > 5 else ""
+        return (
+            f"{text}; the maximum-likelihood reward does not exist for these data: the trajectories never show "
+            f"{listed}, and no finite reward matches a zero count, so the rewards grow without bound; {remedy}"
+        )
+    span = np.asarray(info.reward_span)
+    final_span = float(_span(rewards))
+    earlier = float(span[(3 * steps) // 4])
+    if l2 == 0 and final_span > 1.05 * earlier:
+        return (
+            f"{text}; the rewards are still growing (largest within-arm difference {earlier:.3g} -> "
+            f"{final_span:.3g} over the last {steps - (3 * steps) // 4} steps): the maximum-likelihood reward "
+            f"may not exist for these data; {remedy}, or more steps (n_steps)"
+        )
+    return f"{text}; use more steps (n_steps) or another learning_rate"

@@ -17,6 +17,7 @@ identified too):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from functools import partial
 from typing import NamedTuple
@@ -35,6 +36,8 @@ __all__ = [
     "soft_pull_probabilities",
     "soft_k_l2",
     "soft_k_l2_from_probabilities",
+    "soft_k_l2_callback",
+    "SoftKL2Callback",
     "all_joint_states",
     "RewardError",
     "reward_difference_error",
@@ -92,6 +95,53 @@ def soft_k_l2_from_probabilities(true_probabilities: Array, learned_probabilitie
     squared = jnp.sum(difference**2, axis=-1)
     safe = jnp.where(squared > 0, squared, 1.0)
     return jnp.mean(jnp.where(squared > 0, jnp.sqrt(safe), 0.0))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SoftKL2Callback:
+    """A `fit` callback: ``{"soft_k_l2": ...}`` of a reward table (N, M), against precomputed true
+    probabilities.  A pytree (the arrays are leaves, the budget static), so the compiled fit loop takes
+    it as an argument: a second fit with same-shaped arrays does not recompile.  Build it with
+    `soft_k_l2_callback`."""
+
+    transitions: Array  # (N, M, 2, M)
+    true_probabilities: Array  # (..., N), the soft Whittle policy of the true rewards at ``states``
+    states: Array  # (..., N) int joint states
+    temperature: Array  # ()
+    budget: int = dataclasses.field(metadata=dict(static=True))
+    discount: float = dataclasses.field(metadata=dict(static=True))
+
+    def __call__(self, rewards: Array) -> dict:
+        learned = soft_pull_probabilities(self.transitions, rewards, self.states, budget=self.budget,
+                                          discount=self.discount, temperature=self.temperature)
+        return {"soft_k_l2": soft_k_l2_from_probabilities(self.true_probabilities, learned)}
+
+
+def soft_k_l2_callback(problem: RMAB, true_rewards, states, *, temperature: float) -> SoftKL2Callback:
+    """Record the seed's soft-k L2 metric (`soft_k_l2`) at every step of a MAP or VI fit.
+
+    ``br.fit(dataset, method=br.MAP.seed(), callback=br.soft_k_l2_callback(problem, truth, held_out.states,
+    temperature=0.1))`` puts ``soft_k_l2`` (at the start and after every epoch) in ``fit_history``.
+
+    Parameters
+    ----------
+    problem : RMAB
+    true_rewards : (N, M)
+    states : (..., N) int joint states, or a `Trajectories` (its states): e.g. held-out expert states
+    temperature : the fit's temperature
+    """
+    if isinstance(states, Trajectories):
+        states = states.states
+    transitions = np.asarray(problem.transitions)
+    n_arms, n_states = transitions.shape[:2]
+    true_rewards = _check_rewards(true_rewards, (n_arms, n_states), "true_rewards")
+    states = jnp.asarray(_check_states(states, n_arms, n_states))
+    transitions = jnp.asarray(transitions)
+    true_probabilities = soft_pull_probabilities(transitions, jnp.asarray(true_rewards), states, budget=problem.budget,
+                                                 discount=problem.discount, temperature=temperature)
+    return SoftKL2Callback(transitions, true_probabilities, states, jnp.asarray(temperature, transitions.dtype),
+                           int(problem.budget), float(problem.discount))
 
 
 @jax.jit

@@ -4,7 +4,12 @@ A model file (see ``models/monotone.py``) is a plain Python module that defines
 
 * ``model(data, context)``: a NumPyro program.  ``data`` is an `ExpertData`, ``context`` a
   `ModelContext`.  It samples the reward parameters, records the ``(N, M)`` table as
-  ``numpyro.deterministic("rewards", ...)`` and adds `expert_factor`.
+  ``numpyro.deterministic("rewards", ...)`` and adds `expert_factor`.  Uncertain transitions need
+  nothing more: when the fit infers them (``transitions="joint"``), ``data.transition_prior`` holds
+  the call logs' Dirichlet parameters and `expert_factor` itself adds the transition rows as latent
+  variables and computes the indices from them.  A model that uses ``data.transitions`` directly
+  (rather than through `expert_factor`) sees the logs' posterior means; call
+  `bayes_rmab.likelihood.sample_transitions` first to see the sampled rows instead.
 * ``DIMS``: a dict from site name to ArviZ dimension names (``"arm"``, ``"state"``, ``"group"``,
   ``"feature"``, ``"increment"``), used to label the InferenceData.
 * optionally ``UNIDENTIFIED``: names of sites the data cannot pin down by design (e.g. the sign of

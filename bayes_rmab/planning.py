@@ -4,6 +4,8 @@ For every posterior draw of the rewards, each beneficiary's Whittle index in the
 computed, and the K largest indices are that draw's call list.  A beneficiary's *posterior
 probability of being called* is the fraction of draws whose list includes them; the plan calls the
 K beneficiaries with the highest such probability (ties broken by the posterior-mean index).
+When the fit had uncertain transitions, each draw's indices use that draw's transitions, so the
+probabilities include what the call logs leave unknown.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ def plan_calls(
     risk_groups=None,
     max_draws: int = 1000,
     seed: int = 0,
+    transition_draws=None,
 ) -> CallPlan:
     """Plan the next step's calls from posterior reward draws.
 
@@ -59,6 +62,8 @@ def plan_calls(
     budget : calls to make; default ``problem.budget``
     arm_ids, risk_groups : (N,) labels for the table
     max_draws : at most this many draws are used (a seeded random subset)
+    transition_draws : (D, N, M, 2, M) the transitions of each draw (``FitResult.transition_draws()``
+        of a fit with uncertain transitions); None uses ``problem.transitions`` for every draw
     """
     import pandas as pd
 
@@ -75,9 +80,23 @@ def plan_calls(
     budget = problem.budget if budget is None else int(budget)
     if not 1 <= budget <= n:
         raise ValueError(f"budget must be between 1 and N={n}; got {budget}")
+    if transition_draws is not None:
+        transition_draws = np.asarray(transition_draws, dtype=np.float64)
+        if transition_draws.shape != (draws.shape[0], *problem.transitions.shape):
+            raise ValueError(
+                f"transition_draws must have shape (D, N, M, 2, M) = {(draws.shape[0], *problem.transitions.shape)}, "
+                f"one per reward draw; got {transition_draws.shape}"
+            )
     if draws.shape[0] > max_draws:
-        draws = draws[np.random.default_rng(seed).choice(draws.shape[0], max_draws, replace=False)]
-    result = jax.vmap(lambda rewards: whittle(problem.transitions, rewards, problem.discount))(jnp.asarray(draws))
+        subset = np.random.default_rng(seed).choice(draws.shape[0], max_draws, replace=False)
+        draws = draws[subset]
+        transition_draws = None if transition_draws is None else transition_draws[subset]
+    if transition_draws is None:
+        result = jax.vmap(lambda rewards: whittle(problem.transitions, rewards, problem.discount))(jnp.asarray(draws))
+    else:
+        result = jax.vmap(lambda p, rewards: whittle(p, rewards, problem.discount))(
+            jnp.asarray(transition_draws), jnp.asarray(draws)
+        )
     indexable = np.asarray(result.indexable)
     if not indexable.all():
         draw, arm = np.argwhere(~indexable)[0]

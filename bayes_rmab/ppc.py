@@ -39,7 +39,7 @@ import pandas as pd
 
 from bayes_rmab.data import RMABDataset
 from bayes_rmab.files import atomic_path
-from bayes_rmab.likelihood import KINDS, _indices, expert_data, index_scores
+from bayes_rmab.likelihood import KINDS, arm_indices, expert_data, index_scores
 from bayes_rmab.modelling import encode_groups
 from bayes_rmab.problem import RMAB, Trajectories
 from bayes_rmab.simulate import _sample_k_subset
@@ -464,7 +464,7 @@ def _simulate_batch(rewards, keys, data, segments, temperature, *, kind, n_segme
 
 def _simulate_draw(rewards, key, data, segments, temperature, *, kind, n_segments):
     """One posterior draw: simulated pull counts per cell (segments,), pulls per step (J, H), finite ()."""
-    scores = index_scores(_indices(rewards, data), data.states)  # (J, H, N)
+    scores = index_scores(arm_indices(rewards, data), data.states)  # (J, H, N)
     finite = jnp.isfinite(scores).all()
     if kind == "exact_k":
         j, h, n = scores.shape

@@ -41,6 +41,7 @@ __all__ = [
     "call_rates",
     "current_rule_allocation",
     "reward_differences",
+    "uncertainty_sources",
     "forest_plot",
     "write_report",
 ]
@@ -100,6 +101,32 @@ def reward_differences(result, dataset) -> pd.DataFrame:
     for i in range(n_arms):
         add("beneficiary", ids[i], groups[i], differences[:, i])
     return pd.DataFrame(rows, columns=list(CSV_COLUMNS))
+
+
+def uncertainty_sources(result, dataset) -> pd.DataFrame | None:
+    """How much of each group's uncertainty the call logs account for, or None (transitions fixed).
+
+    Columns ``risk_group``, ``state``, ``share_from_call_logs`` (the mean over the group's
+    beneficiaries of `~bayes_rmab.uncertain_transitions.transition_share`: the part of a
+    beneficiary's posterior variance explained by their own transition rows) and ``share_from_experts``
+    (the rest).  Needs a posterior whose ``transitions`` vary across draws (``transitions="joint"`` or
+    ``"cut"``).
+    """
+    from bayes_rmab.uncertain_transitions import transition_share
+
+    posterior = result.idata.posterior
+    if "transitions" not in posterior or _is_point_estimate(result, result.reward_draws()):
+        return None
+    draws = np.asarray(result.reward_draws(), dtype=np.float64)
+    transitions = np.asarray(posterior["transitions"].stack(sample=("chain", "draw")).transpose("sample", ...))
+    share = transition_share(draws[:, :, 1:] - draws[:, :, :1], transitions)  # (N, M-1)
+    groups, states = _groups(dataset), _state_names(dataset)
+    rows = [
+        dict(risk_group=group, state=states[s + 1], share_from_call_logs=float(share[groups == group, s].mean()),
+             share_from_experts=float(1 - share[groups == group, s].mean()))
+        for group in _group_order(groups) for s in range(share.shape[1])
+    ]
+    return pd.DataFrame(rows)
 
 
 def call_rates(states, calls, groups, n_states: int) -> dict[str, list[float]]:
@@ -340,6 +367,11 @@ def render_html(result, dataset, table, *, ppc=None, plan=None, current_rule_pla
         + "</details>"
     )
 
+    sources = uncertainty_sources(result, dataset)
+    if sources is not None:
+        parts.append("<h2>Where the uncertainty comes from</h2>")
+        parts.append(_sources_html(sources, lowest))
+
     # 4. posterior predictive check
     parts.append("<h2>Does the learned picture reproduce the experts' choices?</h2>")
     if ppc is None:
@@ -361,6 +393,32 @@ def render_html(result, dataset, table, *, ppc=None, plan=None, current_rule_pla
         + "</table></details>"
     )
     return _PAGE.replace("@TITLE@", _e(title)).replace("@STYLE@", _STYLE).replace("@BODY@", "\n".join(parts))
+
+
+def _sources_html(sources: pd.DataFrame, lowest: str) -> str:
+    """Plain words and a small table for `uncertainty_sources`."""
+    overall = float(sources["share_from_call_logs"].mean())
+    lines = [
+        "<p>The intervals above include two kinds of not-knowing: how beneficiaries respond to a call, which the "
+        "programme's call logs estimate from few calls each, and what the experts value, which their choices "
+        "show only imperfectly. "
+        + _e(f"About {100 * overall:.0f}% of the uncertainty comes from the call logs and "
+             f"{100 * (1 - overall):.0f}% from the experts' choices. ")
+        + ("More call logs would narrow the intervals most." if overall >= 0.5
+           else "More expert trajectories would narrow the intervals most.")
+        + "</p><table><tr><th>risk group</th><th>value of</th><th>from the call logs</th>"
+        "<th>from the experts' choices</th></tr>"
+    ]
+    for row in sources.itertuples():
+        lines.append(
+            f"<tr><td>{_e(row.risk_group)}</td><td>{_e(f'{row.state} rather than {lowest}')}</td>"
+            f"<td>{100 * row.share_from_call_logs:.0f}%</td><td>{100 * row.share_from_experts:.0f}%</td></tr>"
+        )
+    lines.append(
+        "</table><p class='note'>Share of each beneficiary's posterior variance explained by their own transition "
+        "probabilities (a linear regression across posterior draws), averaged over the group.</p>"
+    )
+    return "".join(lines)
 
 
 def _diagnostics_html(result, point: bool) -> str:

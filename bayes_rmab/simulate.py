@@ -13,7 +13,7 @@ from bayes_rmab.problem import RMAB, Trajectories
 from bayes_rmab.topk import log_elementary_symmetric_prefixes, soft_topk
 from bayes_rmab.whittle import whittle
 
-__all__ = ["random_rmab", "random_rewards", "rollout", "SAMPLINGS"]
+__all__ = ["random_rmab", "random_rewards", "rollout", "simulate_call_logs", "SAMPLINGS"]
 
 SAMPLINGS = ("bernoulli", "exact_k", "top_k")
 
@@ -172,3 +172,31 @@ def _sample_k_subset(key, logits, k) -> Array:
 
     _, chosen = jax.lax.scan(pick, jnp.int32(k), (logits, before, uniforms), reverse=True)
     return chosen
+
+
+def simulate_call_logs(key: Array, transitions, *, weeks: int, call_rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """Call logs under a random calling rule.  transitions: (N, M, 2, M) -> states (T, N), calls (T, N) int.
+
+    Each week each beneficiary is called independently with probability ``call_rate`` (the rule a
+    programme without a planner might follow); first states are uniform.  For studies of how well
+    transitions estimated from such logs (`bayes_rmab.ingest.estimate_transitions`) serve a fit.
+    """
+    transitions = np.asarray(transitions, dtype=np.float64)
+    if not (isinstance(weeks, (int, np.integer)) and weeks >= 2):
+        raise ValueError(f"weeks must be an integer >= 2 (a transition needs two weeks); got {weeks!r}")
+    if not 0 < call_rate <= 1:
+        raise ValueError(f"call_rate must be in (0, 1]; got {call_rate!r}")
+    n_arms, n_states = transitions.shape[:2]
+    state_key, call_key, move_key = jax.random.split(key, 3)
+    start = jax.random.randint(state_key, (n_arms,), 0, n_states)
+    calls = jax.random.bernoulli(call_key, call_rate, (weeks, n_arms)).astype(jnp.int32)
+    arms = jnp.arange(n_arms)
+    table = jnp.log(jnp.asarray(transitions))
+
+    def week(states, inputs):
+        called, week_key = inputs
+        following = jax.random.categorical(week_key, table[arms, states, called], axis=-1)
+        return following, states
+
+    _, states = jax.lax.scan(week, start, (calls, jax.random.split(move_key, weeks)))
+    return np.asarray(states, dtype=np.int64), np.asarray(calls, dtype=np.int64)

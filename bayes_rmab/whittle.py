@@ -206,21 +206,46 @@ def _solve_diagonally_dominant(matrix: Array, rhs: Array) -> Array:
 
 
 def two_state_tables(transitions: Array, discount: float) -> WhittleResult:
-    """Index tables for 2-state arms.  transitions: (N, 2, 2, 2) -> indices (N, 2, 2).
+    """Index tables for 2-state arms, in closed form.  transitions: (N, 2, 2, 2) -> indices (N, 2, 2).
 
     ``indices[i, 0]`` are arm ``i``'s indices with rewards (0, 1) and ``indices[i, 1]`` with rewards
     (1, 0).  Whittle indices are unchanged by a shift of the rewards and positively homogeneous, so
     every reward vector of a 2-state arm follows from these two (see `two_state_indices`).
-    ``indexable`` (N, 2) says which table is certified.
+
+    The tables are explicit rational functions of the transitions (`_unit_reward_indices`): O(N), no
+    linear solve, and differentiable in the transitions, so a likelihood whose transitions are latent
+    variables (sampled by NUTS or VI) recomputes them at every evaluation for almost nothing.  A
+    2-state arm is always indexable (the passive set only grows with the subsidy); ``indexable``
+    (N, 2) is True wherever the tables are finite.
     """
     transitions = jnp.asarray(transitions)
-    if transitions.shape[1:] != (2, 2, 2):
+    if transitions.ndim != 4 or transitions.shape[1:] != (2, 2, 2):
         raise ValueError(f"two_state_tables needs 2-state arms, transitions (N, 2, 2, 2); got {transitions.shape}")
-    dtype = jnp.result_type(transitions.dtype, jnp.float32)
-    unit = jnp.array([[0.0, 1.0], [1.0, 0.0]], dtype)  # (2 directions, 2 states)
-    per_direction = jax.vmap(lambda r: whittle(transitions, jnp.broadcast_to(r, transitions.shape[:2]), discount))
-    tables = per_direction(unit)  # indices (2, N, 2), indexable (2, N)
-    return WhittleResult(jnp.moveaxis(tables.indices, 0, 1), tables.indexable.T)
+    transitions = transitions.astype(jnp.result_type(transitions.dtype, jnp.float32))
+    to_one = transitions[..., 1]  # (N, state, action): probability of moving to state 1
+    increasing = _unit_reward_indices(to_one, discount)
+    # rewards (1, 0) are rewards (0, 1) with the states relabelled 0 <-> 1
+    decreasing = _unit_reward_indices(1 - to_one[:, ::-1], discount)[:, ::-1]
+    indices = jnp.stack([increasing, decreasing], axis=1)
+    return WhittleResult(indices, jnp.all(jnp.isfinite(indices), axis=-1))
+
+
+def _unit_reward_indices(to_one: Array, discount) -> Array:
+    """Whittle indices of 2-state arms with rewards (0, 1).  to_one: (N, state, action) -> (N, 2).
+
+    The adaptive-greedy scheme of `whittle` written out for two states.  With ``p[s, a]`` the
+    probability of moving to state 1 and ``d[s] = p[s, 1] - p[s, 0]`` the call's effect: while both
+    states are pulled, ``V(1) - V(0) = 1 / (1 - gamma (p[1, 1] - p[0, 1]))`` and state ``u`` is
+    indifferent at ``c[u] = gamma d[u] (V(1) - V(0))``; the smaller ``c`` is the first state's index.
+    The other state ``v`` is then pulled alone (``u`` passive), and is indifferent at
+    ``gamma d[v] / (1 - gamma (p[1, 0] - p[0, 0]))`` — the same denominator for either order.
+    """
+    effect = to_one[:, :, 1] - to_one[:, :, 0]  # (N, 2)
+    both_pulled = discount * effect / (1 - discount * (to_one[:, 1, 1] - to_one[:, 0, 1]))[:, None]
+    other_alone = discount * effect / (1 - discount * (to_one[:, 1, 0] - to_one[:, 0, 0]))[:, None]
+    state_0_first = (both_pulled[:, 0] <= both_pulled[:, 1])[:, None]
+    first = jnp.array([True, False])  # state 0 leaves first: its index is both_pulled, state 1's other_alone
+    return jnp.where(state_0_first == first, both_pulled, other_alone)
 
 
 @jax.jit

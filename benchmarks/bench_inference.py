@@ -273,21 +273,26 @@ def _worker(job: dict) -> dict:
 
     from bayes_rmab._arviz import az
     from bayes_rmab.inference import fit
+    from bayes_rmab.methods import MAP, NUTS, VI
     from bayes_rmab.problem import RMAB, Trajectories
 
     imported = time.perf_counter()
     data = np.load(job["data"])
     problem = RMAB(data["transitions"], int(data["budget"]), float(data["discount"]))
     trajectories = Trajectories(data["states"], data["actions"], problem.n_states, problem.budget, allow_over_budget=True)
-    options = {name: job[name] for name in ("num_epochs", "num_chains", "num_warmup", "num_samples", "chain_method", "num_steps") if name in job}
+    method = {
+        "map": lambda: MAP.seed(job["num_epochs"]),  # the seed's DF-IRL: a fixed 30 epochs of Adam
+        "vi": lambda: VI(num_steps=job["num_steps"]),
+        "nuts": lambda: NUTS(**{name: job[name] for name in ("num_chains", "num_warmup", "num_samples", "chain_method")}),
+    }[job["method"]]()
     import warnings
 
     profile = _start_profile(job) if job.get("profile") else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the FitWarnings are returned in result.problems
         fit_start = time.perf_counter()
-        result = fit(problem, trajectories, method=job["method"], temperature=job["temperature"], seed=job["seed"],
-                     progress_bar=False, **options)
+        result = fit(problem, trajectories, method=method, temperature=job["temperature"], seed=job["seed"],
+                     progress_bar=False)
         fit_seconds = time.perf_counter() - fit_start
     row = dict(
         fit_seconds=fit_seconds,

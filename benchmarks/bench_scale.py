@@ -7,8 +7,8 @@ interpreter, so its compile time is honest and its peak resident memory (``ru_ma
 
 * ``likelihood``: ``jax.jit(jax.value_and_grad(log_likelihood))``, median of ``--repeats`` calls
   after one warm-up (compilation timed separately);
-* ``map``: ``fit(method="map")``, 30 epochs, compilation included;
-* ``vi``: ``fit(method="vi")`` with ``--vi-steps`` steps and ``--vi-samples`` draws, compilation included.
+* ``map``: ``fit(method=MAP.seed(epochs))``, 30 epochs of Adam (a fixed amount of work per N), compilation included;
+* ``vi``: ``fit(method=VI(...))`` with ``--vi-steps`` steps and ``--vi-samples`` draws, compilation included.
 
 The data are drawn in the child before the clock starts; "before" is the resident memory once they
 are drawn, "peak" the high-water mark of the whole child.
@@ -16,6 +16,12 @@ are drawn, "peak" the high-water mark of the whole child.
     python benchmarks/bench_scale.py                     # N in {1e4, 1e5, 1e6}, float32 (about 15 minutes)
     python benchmarks/bench_scale.py --x64               # float64
     python benchmarks/bench_scale.py --arms 1000 10000 --stages likelihood map   # a quick look
+    python benchmarks/bench_scale.py --stages map vi --transitions joint          # uncertain transitions
+
+With ``--transitions joint`` the MAP and VI fits infer the transitions too: every row Dirichlet with
+20 pseudo-observations around the generated transitions (the size of the logs does not change the
+cost), the default VI guide (a Gaussian block per arm), the indices from the closed form in the
+sampled rows at every step.
 """
 
 from __future__ import annotations
@@ -42,6 +48,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--vi-samples", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=5, help="timed likelihood calls (median)")
     parser.add_argument("--x64", action="store_true", help="float64 (jax_enable_x64)")
+    parser.add_argument("--transitions", choices=("fixed", "joint"), default="fixed",
+                        help="MAP and VI: transitions known, or inferred with the rewards")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--timeout", type=float, default=3600.0, help="seconds per child")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
@@ -57,12 +65,13 @@ def main(args: argparse.Namespace) -> dict:
     for n_arms in args.arms:
         for stage in args.stages:
             job = dict(stage=stage, n_arms=n_arms, x64=args.x64, seed=args.seed, epochs=args.epochs,
-                       vi_steps=args.vi_steps, vi_samples=args.vi_samples, repeats=args.repeats)
+                       vi_steps=args.vi_steps, vi_samples=args.vi_samples, repeats=args.repeats,
+                       transitions=args.transitions)
             row = _run_child(job, args.timeout)
             rows.append(row)
             print(f"  {stage} N={n_arms}: {row['seconds']:.2f} s, peak {row['peak_mib']:.0f} MiB", file=sys.stderr, flush=True)
     load.append(os.getloadavg())
-    results = dict(rows=rows, load_average=load, x64=args.x64)
+    results = dict(rows=rows, load_average=load, x64=args.x64, transitions=args.transitions)
     _print_table(results, args)
     return results
 
@@ -81,7 +90,8 @@ def _print_table(results: dict, args) -> None:
     before, after = results["load_average"]
     print(
         f"M=2, K=N/100, J=3, H=10, {'float64' if results['x64'] else 'float32'}; MAP {args.epochs} epochs, "
-        f"VI {args.vi_steps} steps + {args.vi_samples} draws; {os.cpu_count()} CPUs; load average "
+        f"VI {args.vi_steps} steps + {args.vi_samples} draws; transitions {results['transitions']}; "
+        f"{os.cpu_count()} CPUs; load average "
         f"{before[0]:.1f} before, {after[0]:.1f} after"
     )
     print(f"{'stage':>10} {'N':>9} | {'seconds':>9} {'compile':>8} {'growth':>8} | {'before':>9} {'peak':>9} {'extra/arm':>10}")
@@ -148,13 +158,17 @@ def _worker(job: dict) -> dict:
             times.append(time.perf_counter() - start)
         out["seconds"] = float(np.median(times))
     else:
-        options = dict(num_epochs=job["epochs"]) if job["stage"] == "map" else dict(
+        method = br.MAP.seed(job["epochs"]) if job["stage"] == "map" else br.VI(
             num_steps=job["vi_steps"], num_samples=job["vi_samples"]
         )
         start = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", br.FitWarning)
-            result = br.fit(problem, trajectories, method=job["stage"], progress_bar=False, seed=job["seed"], **options)
+            dataset = br.RMABDataset(problem, trajectories)
+            if job.get("transitions") == "joint":
+                dataset = br.RMABDataset(problem, trajectories, transition_concentration=20 * problem.transitions)
+            result = br.fit(dataset, method=method, progress_bar=False, seed=job["seed"],
+                            transitions=job.get("transitions", "fixed"))
         out["seconds"] = time.perf_counter() - start
         out["finite"] = bool(np.isfinite(result.rewards()).all())
     out["peak_mib"] = rss_mib()

@@ -4,8 +4,10 @@ N = 2, M = 2, K = 1, H = 10, gamma = 0.99, expert temperature 0.1.  For each ran
 seed's generator, instance i seeded with ``seed + i``) and each J, J expert trajectories are drawn and
 fitted by
 
-* DF-IRL: our MAP (``br.fit(method="map")``, 30 epochs), the seed's decision-focused IRL;
-* ME-IRL: maximum causal entropy IRL on the joint MDP (``bayes_rmab.maxent.maxent_irl``).
+* DF-IRL: our MAP (``br.fit(method=br.MAP.seed())``, 30 epochs of Adam), the seed's decision-focused IRL;
+* ME-IRL: maximum causal entropy IRL on the joint MDP (``bayes_rmab.maxent.maxent_irl``); its
+  ``converged`` flag is a CSV column (its maximum-likelihood reward often does not exist from few
+  trajectories; ``--maxent-l2`` adds its L2 penalty).
 
 The metric is the soft-k L2 distance between the expert's soft Whittle policy (true rewards) and the
 soft Whittle policy of the learned rewards, over ALL 4 joint states (``all_joint_states(2, 2)``), at
@@ -49,6 +51,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--epochs", type=int, default=30, help="DF-IRL (MAP) epochs")
     parser.add_argument("--maxent-steps", type=int, default=500, help="ME-IRL optimiser steps")
     parser.add_argument("--maxent-learning-rate", type=float, default=0.05)
+    parser.add_argument("--maxent-l2", type=float, default=0.0, help="ME-IRL's L2 penalty (0: the seed's ME-IRL)")
     parser.add_argument("--temperature", type=float, default=0.1)
     parser.add_argument("--nuts", action="store_true", help="also fit NUTS: posterior interval width and coverage")
     parser.add_argument("--chains", type=int, default=2)
@@ -96,25 +99,26 @@ def main(args: argparse.Namespace) -> dict:
                                temperature=args.temperature)
             base = dict(instance=instance, seed=seed, J=n_trajectories)
             start = time.perf_counter()
-            fit_map = br.fit(problem, train, method="map", num_epochs=args.epochs, temperature=args.temperature,
+            fit_map = br.fit(problem, train, method=br.MAP.seed(args.epochs), temperature=args.temperature,
                              seed=seed, progress_bar=False)
             rows.append(base | dict(method="df-irl", soft_k_l2=metric(fit_map.rewards()),
                                     interval_width=np.nan, covered=np.nan, seconds=time.perf_counter() - start,
-                                    diagnostics="; ".join(fit_map.problems)))
+                                    converged=np.nan, diagnostics="; ".join(fit_map.problems)))
             start = time.perf_counter()
-            fit_maxent = maxent_irl(problem, train, n_steps=args.maxent_steps, learning_rate=args.maxent_learning_rate)
+            fit_maxent = maxent_irl(problem, train, n_steps=args.maxent_steps, learning_rate=args.maxent_learning_rate,
+                                    l2=args.maxent_l2, warn=False)
             rows.append(base | dict(method="me-irl", soft_k_l2=metric(fit_maxent.rewards),
                                     interval_width=np.nan, covered=np.nan, seconds=time.perf_counter() - start,
-                                    diagnostics=""))
+                                    converged=float(fit_maxent.converged), diagnostics="; ".join(fit_maxent.problems)))
             if args.nuts:
                 start = time.perf_counter()
-                fit_nuts = br.fit(problem, train, method="nuts", temperature=args.temperature, seed=seed,
-                                  num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples,
-                                  progress_bar=False)
+                fit_nuts = br.fit(problem, train, method=br.NUTS(num_chains=args.chains, num_warmup=args.warmup,
+                                                                 num_samples=args.samples),
+                                  temperature=args.temperature, seed=seed, progress_bar=False)
                 width, covered = _interval(np.asarray(fit_nuts.reward_draws()), np.asarray(true_rewards))
                 rows.append(base | dict(method="nuts", soft_k_l2=metric(fit_nuts.rewards()),
                                         interval_width=width, covered=covered,
-                                        seconds=time.perf_counter() - start,
+                                        seconds=time.perf_counter() - start, converged=np.nan,
                                         diagnostics="; ".join(fit_nuts.problems)))
             print(f"instance {instance} (seed {seed}) J={n_trajectories}: "
                   + ", ".join(f"{r['method']} {r['soft_k_l2']:.3f}" for r in rows if r["instance"] == instance
@@ -131,6 +135,7 @@ def main(args: argparse.Namespace) -> dict:
     for method in methods:
         values = column(method, "soft_k_l2")
         summary[f"{method}_soft_k_l2_mean"] = [float(v) for v in values.mean(axis=0)]
+    summary["me-irl_converged_fraction"] = [float(v) for v in column("me-irl", "converged").mean(axis=0)]
     if "nuts" in methods:
         summary["nuts_interval_width_mean"] = [float(v) for v in column("nuts", "interval_width").mean(axis=0)]
         summary["nuts_coverage90"] = [float(v) for v in column("nuts", "covered").mean(axis=0)]

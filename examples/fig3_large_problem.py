@@ -59,14 +59,16 @@ def main(args: argparse.Namespace) -> dict:
                        temperature=args.temperature)
             for key, n in ((keys[2], args.trajectories), (keys[3], args.held_out))
         )
-        fits = {"map": br.fit(problem, train, method="map", num_epochs=args.epochs, temperature=args.temperature,
-                              seed=seed, true_rewards=true_rewards, evaluation_states=held_out.states,
-                              progress_bar=False)}
+        # the seed's DF-IRL (Adam, a fixed number of epochs), the metric at the held-out states per epoch
+        track = br.soft_k_l2_callback(problem, true_rewards, held_out.states, temperature=args.temperature)
+        fits = {"map": br.fit(br.RMABDataset(problem, train, true_rewards=true_rewards),
+                              method=br.MAP.seed(args.epochs), temperature=args.temperature, seed=seed,
+                              callback=track, progress_bar=False)}
         curve = fits["map"].idata.fit_history["soft_k_l2"].values
         curve_rows += [dict(instance=instance, seed=seed, epoch=epoch, soft_k_l2=float(value))
                        for epoch, value in enumerate(curve)]
         if args.nuts:
-            fits["nuts"] = br.fit(problem, train, method="nuts", temperature=args.temperature, seed=seed,
+            fits["nuts"] = br.fit(problem, train, method=br.NUTS(), temperature=args.temperature, seed=seed,
                                   progress_bar=False)
         for method, result in fits.items():
             value = br.policy_value(keys[4], problem, result.rewards(), true_rewards, horizon=args.horizon,

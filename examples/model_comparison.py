@@ -49,8 +49,8 @@ def main(args: argparse.Namespace) -> dict:
     from bayes_rmab.modelling import load_model
 
     args.out.mkdir(parents=True, exist_ok=True)
-    nuts = dict(method="nuts", temperature=args.temperature, num_chains=args.chains, num_warmup=args.warmup,
-                num_samples=args.samples, progress_bar=False)
+    nuts = dict(method=br.NUTS(num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples),
+                temperature=args.temperature, progress_bar=False)
     rows = []
     n = 3 * args.arms_per_group
     groups = np.repeat(["low", "medium", "high"], args.arms_per_group)
@@ -65,7 +65,7 @@ def main(args: argparse.Namespace) -> dict:
         expert = br.rollout(keys[2], problem, truth, n_trajectories=args.trajectories, horizon=args.horizon,
                             temperature=args.temperature)
         for model in ("monotone", "hierarchical"):
-            result = br.fit(problem, expert, model=model, groups=groups, seed=seed, **nuts)
+            result = br.fit(br.RMABDataset(problem, expert, risk_groups=groups), model=model, seed=seed, **nuts)
             error = br.reward_difference_error(truth, result.rewards())
             rows.append(dict(part="pooling", replication=replication, seed=seed, model=model, rmse=error.rmse,
                              inverted_fraction=np.nan, diagnostics="; ".join(result.problems)))
@@ -80,7 +80,8 @@ def main(args: argparse.Namespace) -> dict:
         seen_problem = br.RMAB(problem.transitions[seen], problem.budget, problem.discount)
         expert = br.rollout(keys[5], seen_problem, truth[seen], n_trajectories=args.trajectories,
                             horizon=args.horizon, temperature=args.temperature)
-        result = br.fit(seen_problem, expert, model="features", features=features[seen], seed=seed, **nuts)
+        result = br.fit(br.RMABDataset(seen_problem, expert, features=features[seen]), model="features", seed=seed,
+                        **nuts)
         posterior = {name: result.idata.posterior[name].stack(sample=("chain", "draw")).transpose("sample", ...).values
                      for name in ("intercept", "weights", "spread")}
         predicted = load_model("features").predict(posterior, features[unseen], keys[6])

@@ -51,16 +51,19 @@ def main(args: argparse.Namespace) -> dict:
     print(f"{problem}; expert {trajectories}, temperature {args.temperature}, seed {args.seed}")
 
     results = {"seed": args.seed}
-    fits = {"map": br.fit(problem, trajectories, method="map", temperature=args.temperature, seed=args.seed,
-                          true_rewards=true_rewards, progress_bar=False)}
+    dataset = br.RMABDataset(problem, trajectories, true_rewards=true_rewards)
+    # the seed's DF-IRL (30 epochs of Adam), with the seed's metric recorded after every epoch
+    track = br.soft_k_l2_callback(problem, true_rewards, trajectories.states, temperature=args.temperature)
+    fits = {"map": br.fit(dataset, method=br.MAP.seed(), temperature=args.temperature, seed=args.seed,
+                          callback=track, progress_bar=False)}
     history = fits["map"].idata.fit_history["soft_k_l2"].values
     print(f"MAP (DF-IRL): soft-k L2 {history[0]:.3f} at the start, {history[10]:.3f} after 10 epochs, "
           f"{history[-1]:.3f} after 30")
     results["map_soft_k_l2"] = [float(history[0]), float(history[10]), float(history[-1])]
     if not args.no_nuts:
-        fits["nuts"] = br.fit(problem, trajectories, method="nuts", temperature=args.temperature, seed=args.seed,
-                              num_warmup=args.warmup, num_samples=args.samples, num_chains=args.chains,
-                              true_rewards=true_rewards, progress_bar=not args.quiet)
+        nuts = br.NUTS(num_warmup=args.warmup, num_samples=args.samples, num_chains=args.chains)
+        fits["nuts"] = br.fit(dataset, method=nuts, temperature=args.temperature, seed=args.seed,
+                              progress_bar=not args.quiet)
         print(fits["nuts"])
         draws = fits["nuts"].reward_draws()[:, :, 1:] - fits["nuts"].reward_draws()[:, :, :1]
         low, high = np.quantile(draws, [0.05, 0.95], axis=0)

@@ -4,6 +4,13 @@
 regression of each reward step on the (standardised) features, with arm-level noise.  `predict`
 draws the rewards of new beneficiaries from their features: the regression part from the posterior,
 the arm-level noise from its prior.
+
+Priors: ``intercept ~ Normal(log(scale / 2), 1)``, ``weights ~ Normal(0, 0.5)`` and
+``spread ~ Uniform(0, max_spread)``, ``max_spread = 0.5`` by default (``model_options={"max_spread": ...}``).
+The spread is bounded for the reason given in ``hierarchical.py``: it scales every arm's deviation
+at once, and large values meet the likelihood's exponential wall in the log increments (NUTS
+diverged on the demo cohort under the earlier ``HalfNormal(0.5)``; see
+``benchmarks/bench_nuts_geometry.py``).
 """
 
 import jax
@@ -12,6 +19,8 @@ import numpyro
 import numpyro.distributions as dist
 
 from bayes_rmab.likelihood import expert_factor
+
+MAX_SPREAD = 0.5  # default upper bound of the arm-level spread of log increments
 
 DIMS = {
     "intercept": ["increment"],
@@ -28,9 +37,12 @@ def model(data, context):
         raise ValueError("the features model needs a feature table, shape (N, F) (features=...)")
     n_arms, n_states = data.transitions.shape[:2]
     features = jnp.asarray(context.features)
+    max_spread = context.option("max_spread", MAX_SPREAD)
+    if not (isinstance(max_spread, (int, float)) and max_spread > 0):
+        raise ValueError(f"max_spread must be a positive number; got {max_spread!r}")
     with numpyro.plate("increment", n_states - 1, dim=-1):
         intercept = numpyro.sample("intercept", dist.Normal(jnp.log(context.reward_scale / 2), 1.0))
-        spread = numpyro.sample("spread", dist.HalfNormal(0.5))
+        spread = numpyro.sample("spread", dist.Uniform(0.0, float(max_spread)))
         with numpyro.plate("feature", features.shape[1], dim=-2):
             weights = numpyro.sample("weights", dist.Normal(0.0, 0.5))
         with numpyro.plate("arm", n_arms, dim=-2):

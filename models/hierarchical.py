@@ -5,6 +5,20 @@ increments are log-normal around its group's, written non-centred for NUTS:
 ``increments[i, m] = exp(mu[g(i), m] + sigma[g(i), m] * z[i, m])``, ``z ~ Normal(0, 1)``.  When arms of
 a group share their rewards and trajectories are few, the group borrows strength across its arms.
 Needs ``groups`` (one risk-group label per arm).
+
+Priors: ``mu ~ Normal(log(scale / 2), 1)`` and ``sigma ~ Uniform(0, max_spread)``, ``max_spread = 0.5``
+by default (``model_options={"max_spread": ...}``): within a group, arms' increments differ by up to
+a factor of about ``exp(2 max_spread)`` (two prior standard deviations of ``z``).
+
+Why a bounded spread.  Under the earlier ``sigma ~ HalfNormal(0.5)`` NUTS diverged on the demo
+cohort (59 divergences over seeds 0-4).  Not in a funnel at ``sigma -> 0``: with ``z`` non-centred,
+``z`` is simply free there.  The divergent directions are large ``sigma``: it scales every arm's
+deviation at once, and the likelihood falls exponentially in an arm's log increment once its index
+passes the top-k threshold, so the posterior meets a wall that steepens as ``sigma`` grows (a fit
+that learned ``sigma`` with ``mu`` fixed still diverged; one that learned ``mu`` with ``sigma``
+fixed did not).  The data hardly identify ``sigma`` (one expert trajectory per arm: its posterior
+was its prior), so a prior that excludes the wall costs little; ``benchmarks/bench_nuts_geometry.py``
+measures it (no divergences, and twice the effective sample size).
 """
 
 import jax.numpy as jnp
@@ -12,6 +26,8 @@ import numpyro
 import numpyro.distributions as dist
 
 from bayes_rmab.likelihood import expert_factor
+
+MAX_SPREAD = 0.5  # default upper bound of the within-group spread of log increments
 
 DIMS = {
     "group_log_increment": ["group", "increment"],
@@ -26,10 +42,13 @@ def model(data, context):
     if context.groups is None:
         raise ValueError("the hierarchical model needs a risk group for every arm (groups=...)")
     n_arms, n_states = data.transitions.shape[:2]
+    max_spread = context.option("max_spread", MAX_SPREAD)
+    if not (isinstance(max_spread, (int, float)) and max_spread > 0):
+        raise ValueError(f"max_spread must be a positive number; got {max_spread!r}")
     with numpyro.plate("increment", n_states - 1, dim=-1):
         with numpyro.plate("group", context.n_groups, dim=-2):
             mu = numpyro.sample("group_log_increment", dist.Normal(jnp.log(context.reward_scale / 2), 1.0))
-            sigma = numpyro.sample("group_spread", dist.HalfNormal(0.5))
+            sigma = numpyro.sample("group_spread", dist.Uniform(0.0, float(max_spread)))
         with numpyro.plate("arm", n_arms, dim=-2):
             z = numpyro.sample("z", dist.Normal(0.0, 1.0))
     groups = jnp.asarray(context.groups)

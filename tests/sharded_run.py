@@ -57,22 +57,24 @@ def main() -> dict:
     problem, rewards, trajectories = case(16, 2, 3, 7)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
+        track = br.soft_k_l2_callback(problem, rewards, trajectories.states, temperature=0.1)
         fits = {
-            switch: br.fit(problem, trajectories, method="map", num_epochs=10, true_rewards=rewards, shard_arms=switch,
+            switch: br.fit(problem, trajectories, method=br.MAP(max_epochs=10), callback=track, shard_arms=switch,
                            progress_bar=False)
             for switch in (False, True)
         }
     from bayes_rmab.inference import _mesh
 
     out["map"] = {
-        "mesh_devices": int(_mesh(problem.n_arms, "map", True).devices.size),
+        "mesh_devices": int(_mesh(problem.n_arms, br.MAP(), True).devices.size),
         "rewards": relative(fits[True].rewards(), fits[False].rewards()),
         "loss": relative(fits[True].idata.fit_history["loss"], fits[False].idata.fit_history["loss"]),
         "soft_k_l2": relative(fits[True].idata.fit_history["soft_k_l2"], fits[False].idata.fit_history["soft_k_l2"]),
     }
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        nuts = br.fit(problem, trajectories, method="nuts", num_chains=2, num_warmup=20, num_samples=20, progress_bar=False)
+        nuts = br.fit(problem, trajectories, method=br.NUTS(num_chains=2, num_warmup=20, num_samples=20),
+                      progress_bar=False)
     out["nuts_chains"] = int(nuts.idata.posterior.sizes["chain"])
     return out
 

@@ -88,6 +88,30 @@ def test_whole_path(path_run):
     states = dict(zip(dataset.arm_ids, last))
     assert all(states[i] == s for i, s in zip(plan["id"], plan["state"]))
 
+    # the logs' uncertainty about the transitions went through: recorded, fitted jointly, reported
+    assert dataset.transition_counts is not None and dataset.transition_concentration is not None
+    assert result.transitions == "joint" and result.transition_draws().shape == (200, 13, 2, 2, 2)
+    assert "Where the uncertainty comes from" in page and "from the call logs" in page
+
+
+def test_experts_decisions_file_through_the_cli(csvs, tmp_path):
+    """ingest --expert file: the experts' calls on logged weeks become the trajectories, states from the logs."""
+    logs, beneficiaries = csvs
+    ids = pd.read_csv(beneficiaries)["id"].tolist()
+    rows = [dict(id=i, week=week, called=int(n == week % len(ids))) for week in (2, 3, 4) for n, i in enumerate(ids)]
+    pd.DataFrame(rows).to_csv(tmp_path / "experts.csv", index=False)
+    out = tmp_path / "data.nc"
+    code = main(["ingest", str(logs), str(beneficiaries), "--out", str(out), "--budget", str(BUDGET),
+                 "--expert", "file", "--experts-file", str(tmp_path / "experts.csv"), "--quiet"])
+    assert code == EXIT_OK
+    dataset = load_dataset(out)
+    assert dataset.attrs["expert_method"] == "the experts' decisions file"
+    assert dataset.trajectories.actions.shape == (1, 3, len(ids))
+    assert [int(np.flatnonzero(a)[0]) for a in dataset.trajectories.actions[0]] == [2, 3, 4]
+    logged = pd.read_csv(logs)
+    week_2 = logged[logged["week"] == 2].set_index("id").loc[ids, "state"].to_numpy()  # weeks are numbered from 1
+    np.testing.assert_array_equal(dataset.trajectories.states[0, 0], week_2)
+
 
 def test_summary_and_strict(path_run, tmp_path, capsys):
     _, paths = path_run

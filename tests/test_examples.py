@@ -109,3 +109,22 @@ def test_model_comparison(tmp_path):
     constraint = {row["model"]: float(row["inverted_fraction"]) for row in rows if row["part"] == "constraint"}
     assert constraint["monotone"] == 0.0  # monotone by construction
     assert all(float(row["rmse"]) >= 0 for row in rows)
+
+
+def test_transition_uncertainty(tmp_path):
+    """Tiny study (VI only, to keep it short; NUTS runs the same code path): every transitions row is
+    written, coverages are fractions."""
+    study = load_example("transition_uncertainty")
+    args = study.parse_args(
+        ["--replications", "2", "--arms", "6", "--budget", "2", "--weeks", "8", "--trajectories", "2",
+         "--horizon", "3", "--methods", "vi", "--chains", "2", "--samples", "30",
+         "--vi-steps", "50", "--imputations", "2", "--out", str(tmp_path)]
+    )
+    results = study.main(args)
+    runs = read_csv(tmp_path / "coverage_runs.csv")
+    assert len(runs) == 2 * 4
+    summary = read_csv(tmp_path / "coverage.csv")
+    assert {(r["method"], r["transitions"]) for r in summary} == {("vi", t) for t in ("known", "fixed", "joint", "cut")}
+    for row in summary:
+        assert 0 <= float(row["coverage_90"]) <= 1 and float(row["width_90"]) > float(row["width_50"]) > 0
+    assert results["summary"] == study.summarise(results["runs"])

@@ -9,6 +9,7 @@ in ``test_likelihood.py``) for the pointwise log-likelihood, and `bayes_rmab.met
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -23,9 +24,11 @@ import pytest
 
 from bayes_rmab import modelling
 from bayes_rmab._arviz import az
-from bayes_rmab.inference import METHODS, FitWarning, fit, load_fit
+from bayes_rmab.data import RMABDataset
+from bayes_rmab.inference import METHODS, FitWarning, diagnose, fit, load_fit
 from bayes_rmab.likelihood import expert_data, trajectory_log_likelihood
-from bayes_rmab.metrics import soft_pull_probabilities
+from bayes_rmab.methods import MAP, NUTS, VI
+from bayes_rmab.metrics import soft_k_l2_callback, soft_pull_probabilities
 from bayes_rmab.modelling import BUILTIN_MODELS, load_model
 from bayes_rmab.simulate import random_rewards, random_rmab, rollout
 
@@ -35,8 +38,8 @@ J, H = 3, 5
 TEMPERATURE = 0.1
 ARM_IDS = ["b01", "b02", "b03", "b04"]
 STATE_NAMES = ["silent", "engaged"]
-NUTS = dict(num_warmup=5, num_samples=20, num_chains=2)  # far too short: the fit must say so
-VI = dict(num_steps=300, num_samples=40)
+SHORT_NUTS = NUTS(num_warmup=5, num_samples=20, num_chains=2)  # far too short: the fit must say so
+SHORT_VI = VI(num_steps=300, num_samples=40)
 EPOCHS = 30
 
 
@@ -64,27 +67,30 @@ def trajectories(problem, true_rewards):
 
 
 @pytest.fixture(scope="module")
-def map_fit(problem, trajectories, true_rewards):
-    result, _ = quiet_fit(problem, trajectories, method="map", temperature=TEMPERATURE, num_epochs=EPOCHS,
-                          true_rewards=true_rewards, arm_ids=ARM_IDS, state_names=STATE_NAMES)
+def named(problem, trajectories, true_rewards):
+    """The data with arm ids, state names and the true rewards."""
+    return RMABDataset(problem, trajectories, arm_ids=ARM_IDS, state_names=STATE_NAMES, true_rewards=true_rewards)
+
+
+@pytest.fixture(scope="module")
+def map_fit(named, problem, trajectories, true_rewards):
+    """The seed's 30 epochs of Adam, with the soft-k L2 metric recorded at the observed states."""
+    callback = soft_k_l2_callback(problem, true_rewards, trajectories.states, temperature=TEMPERATURE)
+    result, _ = quiet_fit(named, method=MAP.seed(EPOCHS), temperature=TEMPERATURE, callback=callback)
     return result
 
 
 @pytest.fixture(scope="module")
 def vi_fit(problem, trajectories):
     """No names and no true rewards: the defaults."""
-    result, _ = quiet_fit(problem, trajectories, method="vi", temperature=TEMPERATURE, seed=0, **VI)
+    result, _ = quiet_fit(problem, trajectories, method=SHORT_VI, temperature=TEMPERATURE, seed=0)
     return result
 
 
 @pytest.fixture(scope="module")
-def nuts_runs(problem, trajectories):
+def nuts_runs(named):
     """Three far-too-short NUTS runs (seeds 0, 0 again, and 1): each must warn, and they test the seed."""
-    return [
-        quiet_fit(problem, trajectories, method="nuts", temperature=TEMPERATURE, seed=seed, arm_ids=ARM_IDS,
-                  state_names=STATE_NAMES, **NUTS)
-        for seed in (0, 0, 1)
-    ]
+    return [quiet_fit(named, method=SHORT_NUTS, temperature=TEMPERATURE, seed=seed) for seed in (0, 0, 1)]
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +100,7 @@ def nuts_fit(nuts_runs):
 
 
 FITS = {"map": "map_fit", "nuts": "nuts_fit", "vi": "vi_fit"}
-DRAWS = {"map": (1, 1), "nuts": (NUTS["num_chains"], NUTS["num_samples"]), "vi": (1, VI["num_samples"])}
+DRAWS = {"map": (1, 1), "nuts": (SHORT_NUTS.num_chains, SHORT_NUTS.num_samples), "vi": (1, SHORT_VI.num_samples)}
 
 
 # --- the InferenceData --------------------------------------------------------------------------------
@@ -121,6 +127,8 @@ def test_inference_data_has_the_documented_groups(method, request, problem, traj
     assert ("sample_stats" in idata.groups()) == (method == "nuts")
     assert ("fit_history" in idata.groups()) == (method != "nuts")
     assert idata.posterior.attrs["bayes_rmab_method"] == method
+    assert json.loads(idata.posterior.attrs["bayes_rmab_method_settings"]) == dataclasses.asdict(
+        {"map": MAP.seed(EPOCHS), "nuts": SHORT_NUTS, "vi": SHORT_VI}[method])
     assert idata.posterior.attrs["temperature"] == TEMPERATURE
 
 
@@ -129,7 +137,7 @@ def test_nuts_sample_stats(nuts_fit):
     assert stats["diverging"].dims == ("chain", "draw")
     assert stats["diverging"].dtype == bool
     for name in ("acceptance_rate", "energy", "lp", "step_size", "n_steps"):
-        assert stats[name].shape == (NUTS["num_chains"], NUTS["num_samples"]), name
+        assert stats[name].shape == (SHORT_NUTS.num_chains, SHORT_NUTS.num_samples), name
     assert ((stats["acceptance_rate"] >= 0) & (stats["acceptance_rate"] <= 1)).all()
 
 
@@ -156,7 +164,7 @@ def test_pointwise_log_likelihood_is_the_likelihood_of_each_draw(nuts_fit, probl
     data = expert_data(problem, trajectories)
     rewards = nuts_fit.idata.posterior["rewards"].values
     log_lik = nuts_fit.idata.log_likelihood["expert_actions"].values
-    for chain, draw in [(0, 0), (1, 17), (0, NUTS["num_samples"] - 1)]:
+    for chain, draw in [(0, 0), (1, 17), (0, SHORT_NUTS.num_samples - 1)]:
         want = trajectory_log_likelihood(rewards[chain, draw], data, temperature=TEMPERATURE)
         np.testing.assert_allclose(log_lik[chain, draw], want, rtol=1e-10)
 
@@ -172,7 +180,7 @@ def test_rewards_follow_the_monotone_model(map_fit, nuts_fit, vi_fit):
 def test_fit_result_helpers(nuts_fit):
     assert nuts_fit.rewards().shape == (N_ARMS, N_STATES)
     np.testing.assert_allclose(nuts_fit.rewards("median"), np.median(nuts_fit.reward_draws(), axis=0))
-    assert nuts_fit.reward_draws().shape == (NUTS["num_chains"] * NUTS["num_samples"], N_ARMS, N_STATES)
+    assert nuts_fit.reward_draws().shape == (SHORT_NUTS.num_chains * SHORT_NUTS.num_samples, N_ARMS, N_STATES)
     summary = nuts_fit.summary()
     assert len(summary) == N_ARMS * (N_STATES - 1)  # the anchored state-0 column is not reported
     assert all("silent" not in label.split(",")[-1] for label in summary.index)
@@ -237,11 +245,11 @@ def test_load_fit_errors(tmp_path):
 # --- seeds and warnings -------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("method", ["map", "vi"])
+@pytest.mark.parametrize("method", [MAP(max_epochs=5), MAP.seed(5), VI(num_steps=20, num_samples=5)], ids=str)
 def test_second_fit_of_same_shaped_data_reuses_the_compiled_programs(method, problem, true_rewards):
-    """The model is traced only while compiling: a second fit of other data and another temperature with
-    the same shapes must not trace it at all (a trace counter in a wrapped model), and still gives a
-    different answer (the data really reached the compiled program)."""
+    """The model is traced only while compiling: a second fit of other data, another temperature and a
+    new callback with the same shapes must not trace it at all (a trace counter in a wrapped model),
+    and still gives a different answer (the data really reached the compiled program)."""
     import types
 
     monotone = load_model("monotone")
@@ -255,12 +263,13 @@ def test_second_fit_of_same_shaped_data_reuses_the_compiled_programs(method, pro
     module = types.ModuleType("counted_monotone")
     module.model, module.DIMS, module.UNIDENTIFIED = counted, monotone.dims, monotone.unidentified
     module.init_values = monotone.init_values
-    options = dict(model=module, method=method, num_epochs=5, num_steps=20, num_samples=5, true_rewards=true_rewards)
     results = []
     for seed, temperature in ((3, 0.1), (4, 0.2)):
         other = rollout(jax.random.key(seed), problem, true_rewards, n_trajectories=J, horizon=H, temperature=0.1)
+        callback = soft_k_l2_callback(problem, true_rewards, other.states, temperature=temperature)
         before = traces
-        results.append(quiet_fit(problem, other, temperature=temperature, seed=seed, **options)[0])
+        results.append(quiet_fit(problem, other, model=module, method=method, temperature=temperature, seed=seed,
+                                 callback=callback)[0])
     assert before > 0 and traces == before  # the first fit traced; the second did not
     assert not np.allclose(results[0].rewards(), results[1].rewards())
 
@@ -286,6 +295,8 @@ def test_bad_nuts_run_warns_and_lists_its_problems(nuts_runs):
 def test_map_records_loss_and_soft_k_l2_per_epoch(map_fit, problem, trajectories, true_rewards):
     history = map_fit.idata.fit_history
     assert history["loss"].dims == ("epoch",) and history["loss"].size == EPOCHS
+    assert history["gradient_norm"].size == EPOCHS and (history["gradient_norm"] > 0).all()
+    assert history.attrs["stop"] == "max_epochs" and history.attrs["updates"] == EPOCHS
     assert history["soft_k_l2"].dims == ("epoch_with_start",) and history["soft_k_l2"].size == EPOCHS + 1
     assert np.isfinite(history["loss"]).all() and np.isfinite(history["soft_k_l2"]).all()
     assert float(history["loss"][-1]) < float(history["loss"][0])
@@ -307,7 +318,7 @@ def test_map_records_loss_and_soft_k_l2_per_epoch(map_fit, problem, trajectories
 def test_map_is_a_point_and_vi_a_cloud(map_fit, vi_fit):
     assert map_fit.idata.posterior.sizes["draw"] == 1
     assert float(vi_fit.idata.posterior["increments"].std()) > 0
-    assert vi_fit.idata.fit_history["loss"].size == VI["num_steps"]
+    assert vi_fit.idata.fit_history["loss"].size == SHORT_VI.num_steps
 
 
 # --- models by name and by path -----------------------------------------------------------------------
@@ -341,8 +352,8 @@ def init_values(data, context):
 def test_model_given_by_file_path(tmp_path, problem, trajectories, map_fit):
     path = tmp_path / "my_model.py"
     path.write_text(TINY_MODEL)
-    result, _ = quiet_fit(problem, trajectories, model=path, method="map", temperature=TEMPERATURE,
-                          num_epochs=EPOCHS, arm_ids=ARM_IDS)
+    result, _ = quiet_fit(RMABDataset(problem, trajectories, arm_ids=ARM_IDS), model=path, method=MAP.seed(EPOCHS),
+                          temperature=TEMPERATURE)
     assert result.model == "my_model"
     assert result.idata.posterior.attrs["bayes_rmab_model_source"] == str(path)
     assert result.idata.posterior["steps"].dims == ("chain", "draw", "arm", "increment")
@@ -425,25 +436,63 @@ def test_temperature_must_be_positive(problem, trajectories, temperature):
 
 
 def test_unknown_method(problem, trajectories):
-    with pytest.raises(ValueError, match=r"method must be one of \('map', 'nuts', 'vi'\); got 'mcmc'"):
+    with pytest.raises(ValueError, match=r"method must be MAP\(...\), VI\(...\), NUTS\(...\) or one of \('map', 'nuts', 'vi'\); got 'mcmc'"):
         fit(problem, trajectories, method="mcmc", progress_bar=False)
 
 
-def test_groups_of_the_wrong_length(problem, trajectories):
-    with pytest.raises(ValueError, match=r"groups must have one entry per arm, shape \(4,\); got \(3,\)"):
-        fit(problem, trajectories, model="hierarchical", groups=["a", "b", "a"], progress_bar=False)
+def test_a_setting_of_another_method_is_an_error(problem, trajectories):
+    """Settings belong to their method: MAP has no chains, NUTS no epochs, and fit takes none of them."""
+    with pytest.raises(TypeError, match="num_chains"):
+        MAP(num_chains=4)
+    with pytest.raises(TypeError, match="max_epochs"):
+        NUTS(max_epochs=30)
+    with pytest.raises(TypeError, match="guide"):
+        MAP(guide="normal")
+    with pytest.raises(TypeError, match="num_epochs"):
+        fit(problem, trajectories, method=MAP(), num_epochs=30, progress_bar=False)
+    with pytest.raises(ValueError, match="takes no learning_rate"):
+        MAP(learning_rate=0.1)
+    with pytest.raises(ValueError, match="warmup_epochs=...\\) applies to optimizer='lbfgs'"):
+        MAP(optimizer="adam", learning_rate=0.1, warmup_epochs=5)
+    with pytest.raises(ValueError, match=r"MAP\(max_epochs=...\) must be a positive integer"):
+        MAP(max_epochs=0)
+    with pytest.raises(ValueError, match="target_accept_prob"):
+        NUTS(target_accept_prob=1.5)
+    with pytest.raises(ValueError, match="callback applies to MAP and VI"):
+        fit(problem, trajectories, method=SHORT_NUTS, callback=lambda rewards: {}, progress_bar=False)
 
 
-def test_features_of_the_wrong_shape(problem, trajectories):
-    with pytest.raises(ValueError, match=r"features must have shape \(N, F\) with N=4"):
-        fit(problem, trajectories, model="features", features=np.zeros((3, 2)), progress_bar=False)
-    with pytest.raises(ValueError, match=r"features\[1, 0\] is not finite"):
-        fit(problem, trajectories, model="features", features=np.array([[0.0], [np.nan], [1.0], [2.0]]),
-            progress_bar=False)
+def test_method_objects_are_hashable_and_strings_are_their_defaults():
+    assert hash(MAP()) == hash(MAP()) and MAP() == MAP() and MAP() != MAP.seed()
+    assert {MAP(), MAP(), VI(), NUTS()} == {MAP(), VI(), NUTS()}
+    from bayes_rmab.methods import as_method
+
+    assert (as_method("map"), as_method("vi"), as_method("nuts")) == (MAP(), VI(), NUTS())
+    assert MAP.seed() == MAP(optimizer="adam", learning_rate=0.1, max_epochs=30, tolerance=None, loss_tolerance=None)
+
+
+def test_data_side_fields_come_from_the_dataset(problem, trajectories):
+    """Groups, features, ids and names are the dataset's: a dataset plus trajectories, or no trajectories, is refused."""
+    dataset = RMABDataset(problem, trajectories)
+    with pytest.raises(ValueError, match="takes its trajectories from the dataset"):
+        fit(dataset, trajectories, progress_bar=False)
+    with pytest.raises(TypeError, match="needs an RMABDataset, or an RMAB"):
+        fit(trajectories, progress_bar=False)
+    with pytest.raises(TypeError, match="groups"):
+        fit(problem, trajectories, model="hierarchical", groups=["a", "b", "a", "b"], progress_bar=False)
 
 
 def test_missing_trajectories_and_unknown_kind(problem, trajectories):
     with pytest.raises(ValueError, match="needs expert trajectories"):
         fit(problem, progress_bar=False)
     with pytest.raises(ValueError, match="kind must be one of"):
-        fit(problem, trajectories, kind="softmax", num_epochs=2, progress_bar=False)
+        fit(problem, trajectories, kind="softmax", method=MAP(max_epochs=2), progress_bar=False)
+
+
+def test_inference_does_not_import_metrics():
+    """Tracking a metric is the caller's callback: the inference layer stands without the metrics module."""
+    code = "import sys, bayes_rmab.inference; print('bayes_rmab.metrics' in sys.modules)"
+    completed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                               env={"PATH": "/usr/bin:/bin", "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPOSITORY)})
+    assert completed.returncode == 0, completed.stderr
+    assert completed.stdout.strip().splitlines()[-1] == "False"

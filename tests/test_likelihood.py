@@ -327,7 +327,7 @@ def test_blocked_rows_equal_all_rows_at_once(monkeypatch):
     def plain(r):
         from bayes_rmab.topk import topk_threshold
 
-        scores = likelihood.index_scores(likelihood._indices(r, data), data.states)
+        scores = likelihood.index_scores(likelihood.arm_indices(r, data), data.states)
         z = jnp.clip((scores - topk_threshold(scores, 5, TEMPERATURE)[..., None]) / TEMPERATURE, -bound, bound)
         return jnp.sum(jnp.where(data.actions > 0, jax.nn.log_sigmoid(z), jax.nn.log_sigmoid(-z)))
 

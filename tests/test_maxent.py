@@ -10,6 +10,7 @@ differences are below 2e-15).
 from __future__ import annotations
 
 import re
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -31,6 +32,7 @@ from bayes_rmab.maxent import (
     soft_values,
     visitation_frequencies,
 )
+from bayes_rmab.inference import FitWarning
 from bayes_rmab.problem import RMAB, Trajectories
 
 TIGHT = dict(rtol=1e-12, atol=1e-12)
@@ -139,7 +141,8 @@ def test_gradient_vanishes_at_matched_counts_and_the_fit_recovers_them():
 
     problem = RMAB(transitions, budget, discount)
     trajectories = Trajectories(np.zeros((1, horizon, n_arms), int), np.zeros((1, horizon, n_arms), int), n_states)
-    result = maxent_irl(problem, trajectories, statistics=statistics, n_steps=800)
+    result = maxent_irl(problem, trajectories, statistics=statistics, n_steps=800, tolerance=1e-11)
+    assert result.converged and result.problems == ()
     assert result.info.gradient_norm[-1] < 1e-9
     np.testing.assert_allclose(result.expected_counts, counts, atol=1e-9)
     np.testing.assert_allclose(np.diff(result.rewards, axis=1), np.diff(truth, axis=1), atol=1e-8)
@@ -165,7 +168,7 @@ def test_fit_moves_to_the_truth_on_data_from_the_model():
     problem = RMAB(transitions, budget, discount)
 
     result = maxent_irl(problem, trajectories)
-    assert result.info.gradient_norm[-1] < 1e-8
+    assert result.converged  # counts matched to 1e-5 of a trajectory's discounted count: far below the s.e.
     fitted = np.asarray(result.rewards[:, 1] - result.rewards[:, 0])
     difference = truth[:, 1] - truth[:, 0]
 
@@ -204,6 +207,7 @@ def test_gradient_compiles_once_across_calls():
     assert int(state.step) == 3 and np.isfinite(info.objective)
 
 
+@pytest.mark.filterwarnings("ignore::bayes_rmab.inference.FitWarning")  # 20 steps do not converge
 def test_fit_compiles_once_across_datasets():
     rng = np.random.default_rng(8)
     problem = RMAB(rng.dirichlet(np.ones(2), size=(2, 2, 2)), 1, 0.95)
@@ -249,3 +253,156 @@ def test_one_step_horizon_and_bad_inputs():
         maxent_irl(problem, Trajectories(states, states, 2), optimizer="lbfgs")
     with pytest.raises(ValueError, match="discount"):
         maxent_irl(problem, Trajectories(states, states, 2), discount=1.5)
+
+
+# --- convergence, and the L2 penalty where the maximum-likelihood reward does not exist ------------
+
+
+def unmatchable_case():
+    """N=2, M=2, K=1, H=6, J=2: arm 1 is in state 1 at every step, while every policy reaches its
+    state 0 with positive probability (all transitions are positive): no finite reward matches that
+    zero count, so the unpenalised optimum does not exist."""
+    rng = np.random.default_rng(0)
+    problem = RMAB(rng.dirichlet(np.ones(2), size=(2, 2, 2)), 1, 0.9)
+    states = rng.integers(0, 2, size=(2, 6, 2))
+    states[:, :, 1] = 1
+    return problem, Trajectories(states, np.zeros_like(states), 2, 1)
+
+
+def penalised_objective(problem, trajectories, rewards, l2):
+    """The brute-force objective minus (l2 / 2) ||rewards centred per arm||^2 (shares no code with the library)."""
+    start, counts = reference.empirical(np.asarray(trajectories.states), problem.n_states, problem.discount)
+    objective = reference.solve(problem.transitions, rewards, problem.budget, trajectories.horizon,
+                                problem.discount, start, counts)["objective"]
+    centred = rewards - rewards.mean(axis=1, keepdims=True)
+    return objective - 0.5 * l2 * np.sum(centred**2)
+
+
+def test_fit_without_an_optimum_is_unconverged_and_says_why():
+    problem, trajectories = unmatchable_case()
+    with pytest.warns(FitWarning, match="does not exist") as caught:
+        result = maxent_irl(problem, trajectories, n_steps=300)
+    assert not result.converged and len(result.problems) == 1 and len(caught) == 1
+    assert "arm 1 in state 0" in result.problems[0] and "l2" in result.problems[0]
+    assert result.info.objective.shape == (300,)  # it ran every step
+    longer = maxent_irl(problem, trajectories, n_steps=600, warn=False)
+    assert not longer.converged and longer.problems  # warn=False keeps the problems
+    span = lambda rewards: float(np.max(np.ptp(np.asarray(rewards), axis=1)))  # noqa: E731
+    assert span(longer.rewards) > span(result.rewards) + 5.0  # more steps: the rewards keep growing
+
+
+def test_fit_stopped_too_early_asks_for_more_steps():
+    """A data set whose optimum exists (every state seen by every arm), given 3 steps."""
+    rng = np.random.default_rng(8)
+    problem = RMAB(rng.dirichlet(np.ones(2), size=(2, 2, 2)), 1, 0.95)
+    states = np.array([[[0, 1], [1, 0], [1, 1], [0, 0]]] * 2)
+    with pytest.warns(FitWarning, match="did not converge.*more steps"):
+        result = maxent_irl(problem, Trajectories(states, np.zeros_like(states), 2, 1), n_steps=3)
+    assert not result.converged
+
+
+def test_l2_gives_an_optimum_where_the_penalised_gradient_vanishes():
+    """On the unmatchable data the penalised objective has one maximiser: the fit converges there
+    (and stays there with more steps), and central finite differences of the brute-force penalised
+    objective vanish at it.  FD error at step 1e-5: about 1e-10 (third derivative x step^2) plus
+    1e-11 (round-off / step); the library's own gradient there is below 2e-9 by the stopping rule."""
+    problem, trajectories = unmatchable_case()
+    l2 = 0.1
+    options = dict(l2=l2, optimizer="gradient", learning_rate=0.5, tolerance=1e-10)
+    result = maxent_irl(problem, trajectories, n_steps=2000, **options)
+    assert result.converged and result.problems == ()
+    assert result.info.objective.shape[0] < 2000  # it stopped at the rule
+    rewards = np.asarray(result.rewards)
+    gradient = np.zeros_like(rewards)
+    step = 1e-5
+    for index in np.ndindex(rewards.shape):
+        bump = np.zeros_like(rewards)
+        bump[index] = step
+        gradient[index] = (penalised_objective(problem, trajectories, rewards + bump, l2)
+                           - penalised_objective(problem, trajectories, rewards - bump, l2)) / (2 * step)
+    np.testing.assert_allclose(gradient, 0.0, atol=1e-7)
+    # the stationarity condition itself: f_emp - f_exp = l2 (theta - mean theta), with f_exp by brute force
+    start, counts = reference.empirical(np.asarray(trajectories.states), 2, problem.discount)
+    expected = reference.solve(problem.transitions, rewards, 1, 6, problem.discount, start, counts)["expected_counts"]
+    np.testing.assert_allclose(counts - expected, l2 * (rewards - rewards.mean(1, keepdims=True)), atol=1e-8)
+    again = maxent_irl(problem, trajectories, n_steps=4000, **{**options, "learning_rate": 0.3})
+    np.testing.assert_allclose(again.rewards, rewards, atol=1e-8)  # the same point from another path
+
+
+def test_l2_gradient_and_objective_match_finite_differences():
+    transitions, rewards, start, counts = random_case(17, 3, 2)
+    statistics = MaxEntStatistics(start, counts)
+    options = dict(budget=1, horizon=5, discount=0.9, l2=0.3)
+
+    def objective(r):
+        return float(maxent_gradient(r, transitions, statistics, **options)[0])
+
+    unpenalised, _ = maxent_gradient(rewards, transitions, statistics, **{**options, "l2": 0.0})
+    centred = rewards - rewards.mean(1, keepdims=True)
+    np.testing.assert_allclose(objective(rewards), float(unpenalised) - 0.15 * np.sum(centred**2), **TIGHT)
+    _, gradient = maxent_gradient(rewards, transitions, statistics, **options)
+    step = 1e-6
+    numeric = np.zeros_like(rewards)
+    for index in np.ndindex(rewards.shape):
+        bump = np.zeros_like(rewards)
+        bump[index] = step
+        numeric[index] = (objective(rewards + bump) - objective(rewards - bump)) / (2 * step)
+    np.testing.assert_allclose(gradient, numeric, atol=1e-8)
+
+
+def test_unpenalised_fit_is_the_plain_optimiser_loop():
+    """l2 = 0 and tolerance = 0: the same steps as before the stopping rule existed, checked against
+    `maxent_step` called by hand (another compiled path), and l2 = 0 is the default."""
+    rng = np.random.default_rng(5)
+    problem = RMAB(rng.dirichlet(np.ones(3), size=(2, 3, 2)), 1, 0.9)
+    states = rng.integers(0, 3, size=(4, 5, 2))
+    trajectories = Trajectories(states, np.zeros_like(states), 3, 1)
+    statistics = empirical_statistics(trajectories, 3, discount=0.9)
+    n_steps = 25
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)  # 25 steps do not converge
+        result = maxent_irl(problem, trajectories, n_steps=n_steps, tolerance=0.0)
+        default = maxent_irl(problem, trajectories, n_steps=n_steps, tolerance=0.0, l2=0.0)
+    state = maxent_init(np.zeros((2, 3)))
+    objectives = []
+    for _ in range(n_steps):
+        state, info = maxent_step(state, problem.transitions, statistics, budget=1, horizon=5, discount=0.9)
+        objectives.append(float(info.objective))
+    np.testing.assert_allclose(result.rewards, state.rewards, **TIGHT)
+    np.testing.assert_allclose(result.info.objective, objectives, **TIGHT)
+    np.testing.assert_array_equal(result.rewards, default.rewards)
+    assert result.info.objective.shape == (n_steps,)
+
+
+def test_converged_fit_stops_early_at_the_rule():
+    """The default rule: every centred gradient entry at most 1e-5 x sum_h gamma^h; then no problem."""
+    n_arms, n_states, budget, horizon, discount = 3, 2, 1, 6, 0.9
+    transitions, _, start, _ = random_case(11, n_arms, n_states)
+    truth = np.array([[0.0, 1.0], [0.0, -0.5], [0.0, 0.3]])
+    counts = reference.solve(transitions, truth, budget, horizon, discount, start, np.zeros_like(truth))[
+        "expected_counts"
+    ]
+    problem = RMAB(transitions, budget, discount)
+    trajectories = Trajectories(np.zeros((1, horizon, n_arms), int), np.zeros((1, horizon, n_arms), int), n_states)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FitWarning)
+        result = maxent_irl(problem, trajectories, statistics=MaxEntStatistics(start, counts), n_steps=800)
+    assert result.converged and result.problems == ()
+    steps = result.info.objective.shape[0]
+    assert steps < 800 and np.isfinite(result.info.objective).all()
+    threshold = 1e-5 * np.sum(discount ** np.arange(horizon))
+    gap = np.asarray(counts - result.expected_counts)
+    assert np.max(np.abs(gap - gap.mean(1, keepdims=True))) <= threshold
+    # the info ends with the evaluation of the returned rewards, after steps - 1 updates; one update
+    # fewer did not meet the rule (else the loop would have stopped there)
+    earlier = maxent_irl(problem, trajectories, statistics=MaxEntStatistics(start, counts), n_steps=steps - 2,
+                         warn=False)
+    assert not earlier.converged
+
+
+def test_bad_l2_and_tolerance_are_clear_errors():
+    problem, trajectories = unmatchable_case()
+    with pytest.raises(ValueError, match="l2 must be"):
+        maxent_irl(problem, trajectories, l2=-1.0)
+    with pytest.raises(ValueError, match="tolerance must be"):
+        maxent_irl(problem, trajectories, tolerance=float("nan"))

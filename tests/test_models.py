@@ -21,8 +21,10 @@ import pytest
 from numpyro.infer import Predictive
 from scipy import stats
 
+from bayes_rmab.data import RMABDataset
 from bayes_rmab.inference import FitWarning, fit
 from bayes_rmab.likelihood import expert_data
+from bayes_rmab.methods import MAP, NUTS, VI
 from bayes_rmab.metrics import inverted_fraction
 from bayes_rmab.modelling import ModelContext, load_model
 from bayes_rmab.simulate import random_rewards, random_rmab, rollout
@@ -129,11 +131,11 @@ def test_hierarchical_without_groups_fails_in_fit_before_fitting():
     trajectories = rollout(jax.random.key(1), problem, np.array([[0, 1.0]] * 3), n_trajectories=1, horizon=2,
                            temperature=0.1)
     with pytest.raises(ValueError, match="groups"):
-        fit(problem, trajectories, model="hierarchical", method="map", num_epochs=2, progress_bar=False)
+        fit(problem, trajectories, model="hierarchical", method=MAP(max_epochs=2), progress_bar=False)
 
 
 def test_hierarchical_prior_pools_arms_within_groups(data):
-    """increments[i] = exp(mu[g(i)] + sigma[g(i)] z[i]), mu ~ N(log(scale/2), 1), sigma ~ HalfNormal(0.5)."""
+    """increments[i] = exp(mu[g(i)] + sigma[g(i)] z[i]), mu ~ N(log(scale/2), 1), sigma ~ Uniform(0, 0.5)."""
     groups = np.array([0, 1, 0])
     context = ModelContext(temperature=0.1, reward_scale=SCALE, groups=groups, n_groups=2)
     draws = prior_draws("hierarchical", data, context)
@@ -144,14 +146,27 @@ def test_hierarchical_prior_pools_arms_within_groups(data):
     np.testing.assert_array_equal(draws["rewards"][..., 0], 0.0)
     assert (np.diff(draws["rewards"], axis=-1) >= 0).all()
     assert_mean(mu, math.log(SCALE / 2), 1.0, "group log increments")
-    assert stats.kstest(sigma.ravel() / 0.5, stats.halfnorm.cdf).pvalue > ALPHA
+    assert stats.kstest(sigma.ravel() / 0.5, stats.uniform.cdf).pvalue > ALPHA
     # arms 0 and 2 share a group: their log increments are correlated through mu (prior correlation
-    # Var(mu) / Var(log increment) = 1 / (1 + E[sigma^2]) = 1 / 1.25); arms 0 and 1 are independent
+    # Var(mu) / Var(log increment) = 1 / (1 + E[sigma^2]) = 1 / (1 + 0.5^2 / 3)); arms 0 and 1 are independent
     log_increments = np.log(draws["increments"][..., 0])
     same = np.corrcoef(log_increments[:, 0], log_increments[:, 2])[0, 1]
     different = np.corrcoef(log_increments[:, 0], log_increments[:, 1])[0, 1]
-    assert abs(same - 0.8) < 0.05  # s.e. of a correlation near 0.8 with 4000 draws is about 0.006
+    assert abs(same - 1 / (1 + 0.25 / 3)) < 0.02  # s.e. of a correlation near 0.92 with 4000 draws: about 0.003
     assert abs(different) < Z / math.sqrt(N_DRAWS)
+
+
+@pytest.mark.parametrize("name", ["hierarchical", "features"])
+def test_spread_is_bounded_by_the_max_spread_option(data, name):
+    """The spread is uniform on (0, max_spread): the prior excludes the large spreads where NUTS diverged."""
+    sites = {"hierarchical": "group_spread", "features": "spread"}
+    context = ModelContext(temperature=0.1, reward_scale=SCALE, groups=np.array([0, 1, 0]), n_groups=2,
+                           features=np.array([[0.5], [0.0], [-1.2]]), options={"max_spread": 0.2})
+    spread = prior_draws(name, data, context)[sites[name]]
+    assert spread.max() < 0.2
+    assert stats.kstest(spread.ravel() / 0.2, stats.uniform.cdf).pvalue > ALPHA
+    with pytest.raises(ValueError, match="max_spread must be a positive number"):
+        prior_draws(name, data, context._replace(options={"max_spread": 0.0}), n=2)
 
 
 # --- features -----------------------------------------------------------------------------------------
@@ -160,6 +175,19 @@ def test_hierarchical_prior_pools_arms_within_groups(data):
 def test_features_needs_features(data):
     with pytest.raises(ValueError, match="needs a feature table"):
         prior_draws("features", data, ModelContext(temperature=0.1), n=2)
+
+
+def test_features_prior_moments(data):
+    """intercept ~ N(log(scale/2), 1), weights ~ N(0, 0.5), spread ~ Uniform(0, 0.5)."""
+    features = np.array([[0.5, -1.0], [0.0, 0.3], [-1.2, 2.0]])
+    context = ModelContext(temperature=0.1, reward_scale=SCALE, features=features)
+    draws = prior_draws("features", data, context)
+    assert_mean(draws["intercept"], math.log(SCALE / 2), 1.0, "intercept")
+    assert_variance(draws["weights"], 0.25, 3 * 0.5**4, "weights")
+    assert stats.kstest(draws["spread"].ravel() / 0.5, stats.uniform.cdf).pvalue > ALPHA
+    log_increments = draws["intercept"][:, None, :] + np.einsum("nf,dfm->dnm", features, draws["weights"])
+    log_increments = log_increments + draws["spread"][:, None, :] * draws["z"]
+    np.testing.assert_allclose(np.log(draws["increments"]), log_increments, atol=1e-10)
 
 
 def test_features_predict_shapes_and_monotone_rewards(data):
@@ -181,8 +209,8 @@ def test_features_predict_shapes_and_monotone_rewards(data):
 @pytest.mark.parametrize(
     "method, settings",
     [
-        ("vi", dict(num_steps=1500, num_samples=400)),
-        pytest.param("nuts", dict(num_chains=2, num_warmup=200, num_samples=200), marks=pytest.mark.slow),
+        ("vi", VI(num_steps=1500, num_samples=400)),
+        pytest.param("nuts", NUTS(num_chains=2, num_warmup=200, num_samples=200), marks=pytest.mark.slow),
     ],
 )
 def test_features_model_predicts_held_out_arms_better_than_the_population_prior(method, settings):
@@ -205,8 +233,8 @@ def test_features_model_predicts_held_out_arms_better_than_the_population_prior(
                            temperature=0.1, initial_states="uniform")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FitWarning)
-        result = fit(problem, trajectories, model="features", method=method, features=x[:n_train],
-                     seed=0, progress_bar=False, **settings)
+        result = fit(RMABDataset(problem, trajectories, features=x[:n_train]), model="features", method=settings,
+                     seed=0, progress_bar=False)
     spec = load_model("features")
     posterior = {name: result.idata.posterior[name].stack(sample=("chain", "draw")).transpose("sample", ...).values
                  for name in ("intercept", "weights", "spread")}
@@ -240,3 +268,28 @@ def test_unconstrained_prior_allows_inversions(data):
     assert abs(share - 1 / 8) < Z * se, share
     assert_mean(draws["free_rewards"], 0.0, SCALE, "free rewards")
     assert_variance(draws["free_rewards"], SCALE**2, 3 * SCALE**4, "free rewards")
+
+
+# --- NUTS geometry ------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["hierarchical", "features"])
+def test_nuts_has_no_divergences_where_the_unbounded_spread_had_some(name):
+    """30 arms in three groups whose increments (0.05, 0.1, 0.2) sit well below the prior's typical
+    0.5, one trajectory of 26 steps, like the demo cohort: the regime where the earlier HalfNormal(0.5)
+    spread diverged (1 divergence in 2 x 300 draws of the hierarchical model on this seed and the next;
+    `benchmarks/bench_nuts_geometry.py` has the full-size table).  About 20 s per model."""
+    n_arms = 30
+    keys = jax.random.split(jax.random.key(0), 3)
+    groups = np.arange(n_arms) % 3
+    problem = random_rmab(keys[0], n_arms, 2, budget=3, discount=0.95)
+    truth = np.stack([np.zeros(n_arms), np.array([0.05, 0.1, 0.2])[groups]], axis=1)
+    trajectories = rollout(keys[2], problem, truth, n_trajectories=1, horizon=26, temperature=0.1)
+    features = np.stack([groups - 1.0, np.random.default_rng(0).normal(size=n_arms)], axis=1)
+    dataset = RMABDataset(problem, trajectories, risk_groups=np.array([f"g{g}" for g in groups]), features=features)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)
+        result = fit(dataset, model=name, method=NUTS(num_chains=2, num_warmup=300, num_samples=300),
+                     progress_bar=False)
+    assert int(result.idata.sample_stats["diverging"].sum()) == 0

@@ -76,7 +76,8 @@ def test_mesh_uses_the_largest_device_count_dividing_n():
 
 def test_nuts_refuses_sharded_arms():
     from bayes_rmab.inference import _mesh
+    from bayes_rmab.methods import MAP, NUTS
 
     with pytest.raises(ValueError, match="NUTS runs its chains in parallel"):
-        _mesh(16, "nuts", True)
-    assert _mesh(16, "nuts", None) is None and _mesh(16, "map", False) is None
+        _mesh(16, NUTS(), True)
+    assert _mesh(16, NUTS(), None) is None and _mesh(16, MAP(), False) is None
