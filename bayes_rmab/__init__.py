@@ -11,6 +11,7 @@ import types
 # module -> the public names it defines; every name here is in __all__ and the other way round
 _DEFINED_IN = {
     "bayes_rmab.data": ("RMABDataset", "load_dataset", "save_dataset"),
+    "bayes_rmab.diagnostics": ("Problem", "Verdict", "verdict"),
     "bayes_rmab.dfirl": ("DFIRLInfo", "DFIRLState", "STOP_REASONS", "dfirl_init", "dfirl_rewards", "dfirl_run", "dfirl_step"),
     "bayes_rmab.inference": ("FitResult", "FitWarning", "fit", "load_fit"),
     "bayes_rmab.likelihood": ("ExpertData", "expert_data", "expert_factor", "log_likelihood", "trajectory_log_likelihood"),
@@ -20,7 +21,7 @@ _DEFINED_IN = {
         "PolicyValue", "inverted_fraction", "normalised_value", "policy_value", "reward_difference_error", "soft_k_l2",
         "soft_k_l2_callback",
     ),
-    "bayes_rmab.modelling": ("ModelContext", "load_model"),
+    "bayes_rmab.modelling": ("ModelContext", "load_model", "rewards_from_increments"),
     "bayes_rmab.ppc": ("PPCResult", "posterior_predictive_check"),
     "bayes_rmab.problem": ("RMAB", "Trajectories"),
     "bayes_rmab.simulate": ("random_rewards", "random_rmab", "rollout", "simulate_call_logs"),
@@ -89,8 +90,12 @@ __all__ = [
     "FitResult",
     "FitWarning",
     "load_fit",
+    "Problem",
+    "Verdict",
+    "verdict",
     "ModelContext",
     "load_model",
+    "rewards_from_increments",
     "posterior_predictive_check",
     "PPCResult",
     # the DF-IRL kernel (what MAP runs), for loops of one's own

@@ -11,7 +11,7 @@ repeat.  If model, likelihood and sampler are right, the truth is a draw from ea
 Only the identified parameters are checked: the increments ``rewards[:, 1:] - rewards[:, :-1]``
 (``R[:, 0] = 0`` is the anchor; the sign of the monotone model's ``z`` is not identified).
 
-Speed (DESIGN.md section 7): ``MCMC.run`` recompiles for every new dataset and leaks memory over a
+Speed: ``MCMC.run`` recompiles for every new dataset and leaks memory over a
 long study, so the whole study is one program: NumPyro's functional API
 (``initialize_model(..., dynamic_args=True)``, ``hmc(potential_fn_gen=...)``) with the data as an
 argument, compiled once and run in equal-sized batches.  Inside a batch the chains of a dataset run

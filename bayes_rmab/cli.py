@@ -624,14 +624,26 @@ def _fit(args, dataset, progress):
     return result
 
 
-def _diagnostics_lines(result) -> list[str]:
-    if result.problems:
-        return [f"the fit is NOT trustworthy as it stands ({_count(len(result.problems), 'problem')}):"] + [
-            f"  - {problem}" for problem in result.problems
+def _diagnostics_lines(result, ppc=None) -> list[str]:
+    """The verdict (`bayes_rmab.diagnostics.verdict`: diagnostics, and the model check when run), with
+    each problem's code, what it concerns and its sentence."""
+    decided = _verdict(result, ppc)
+    if not decided.trusted:
+        return [f"verdict: not yet -- the fit is NOT trustworthy as it stands "
+                f"({_count(len(decided.problems), 'problem')}: {', '.join(decided.codes)}):"] + [
+            f"  - [{problem.code}" + (f", {problem.quantity}" if problem.quantity else "") + f"] {problem}"
+            for problem in decided.problems
         ]
+    checked = "diagnostics: no problems found" + ("" if ppc is None else "; the posterior predictive check passed")
     if result.method == "map":
-        return ["diagnostics: no problems found (a MAP point estimate: no credible intervals; use --method nuts)"]
-    return ["diagnostics: no problems found"]
+        return [f"verdict: trusted -- {checked} (a MAP point estimate: no credible intervals; use --method nuts)"]
+    return [f"verdict: trusted -- {checked}"]
+
+
+def _verdict(result, ppc=None):
+    from bayes_rmab.diagnostics import verdict
+
+    return verdict(result.problems, ppc)
 
 
 def _last_states(dataset):
@@ -736,10 +748,10 @@ def _command_demo(args) -> int:
         f"  report for the programme team (open in a browser):  {html_path}",
         f"  the report's numbers (CSV):                         {csv_path}",
         f"  next week's call list (CSV, {_count(int(plan.called.sum()), 'call')}: {_group_counts(plan)}): {plan_path}",
-        *_diagnostics_lines(result),
+        *_diagnostics_lines(result, ppc),
     ]
     _say(args, "\n".join(lines))
-    if args.strict and result.problems:
+    if args.strict and not _verdict(result, ppc).trusted:
         raise _Untrusted("the fit is not trustworthy (see above); exit code 3 because of --strict")
     return EXIT_OK
 
@@ -831,10 +843,14 @@ def _command_summary(args) -> int:
         warnings.simplefilter("ignore")
         table = result.summary()
     settings = ", ".join(f"{k}={attrs[k]}" for k in ("temperature", "kind", "seed", "budget", "discount") if k in attrs)
-    with pd.option_context("display.max_rows", 200, "display.width", 120):
+    flagged = [label for label in table.index if not str(label).startswith("rewards[")]
+    interval = ("" if result.method == "map" else
+                "; interval: 90% equal-tailed (eti_5%, eti_95%: the 5% and 95% posterior quantiles, as in the report)")
+    heading = ("reward differences (each state's reward above the least engaged state's)"
+               + (", and the parameters the diagnostics flagged" if flagged else "") + interval + ":")
+    with pd.option_context("display.max_rows", 200, "display.width", 120, "display.max_columns", 20):
         _say(args, "\n".join([str(result).splitlines()[0], f"  settings: {settings}", *_diagnostics_lines(result),
-                              "", "reward differences (each state's reward above the least engaged state's):",
-                              table.to_string()]))
+                              "", heading, table.to_string()]))
     if args.strict and result.problems:
         raise _Untrusted("the fit is not trustworthy (see above); exit code 3 because of --strict")
     return EXIT_OK
@@ -850,7 +866,7 @@ def _command_report(args) -> int:
     (html_path, csv_path), ppc, plan = _write_report(
         args, dataset, result, out, progress, draws=args.draws, force=args.force
     )
-    _say(args, f"wrote {html_path} (open in a browser) and {csv_path}\n" + "\n".join(_diagnostics_lines(result)))
+    _say(args, f"wrote {html_path} (open in a browser) and {csv_path}\n" + "\n".join(_diagnostics_lines(result, ppc)))
     return EXIT_OK
 
 

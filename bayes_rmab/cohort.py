@@ -36,8 +36,9 @@ What is ours, not the sources'
   called, drawn at random without replacement, a non-adherent one (state 0) three times as likely as
   an adherent one.  First states come from each arm's passive stationary distribution.
 
-The cohort is a stand-in for the maternal-health programme of DESIGN.md: "adherent" plays the role of
-"engaged with the voice calls".
+The cohort is a stand-in for a maternal-health voice-call programme (tens of thousands of enrolled
+women, about a thousand health-worker calls a week, the setting of the seed paper): "adherent" plays
+the role of "engaged with the voice calls".
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from bayes_rmab.experts import _generator, stationary_distribution
+from bayes_rmab.experts import numpy_generator, stationary_distribution
 from bayes_rmab.files import atomic_path
 from bayes_rmab.problem import RMAB
 
@@ -127,7 +128,7 @@ def demo_cohort(
     concentration : ``c`` of the per-arm Beta variation; larger is closer to the group values
     non_adherent_weight : how much likelier the current rule calls a non-adherent beneficiary
     """
-    generator, seed = _generator(key)
+    generator, seed = numpy_generator(key)
     counts = tuple(int(n) for n in n_per_group)
     if len(counts) != len(GROUPS) or min(counts) < 0 or sum(counts) < 1:
         raise ValueError(f"n_per_group must be three non-negative counts (low, medium, high), not all 0; got {n_per_group!r}")
@@ -180,7 +181,7 @@ def simulate_current_rule(cohort: DemoCohort, key, weeks: int | None = None) -> 
     ``non_adherent_weight`` for state 0 and 1 for state 1; the first week's states come from each
     arm's passive stationary distribution.
     """
-    generator, _ = _generator(key)
+    generator, _ = numpy_generator(key)
     weeks = cohort.weeks if weeks is None else weeks
     if not (isinstance(weeks, (int, np.integer)) and weeks >= 1):
         raise ValueError(f"weeks must be a positive integer; got {weeks!r}")

@@ -39,9 +39,9 @@ import numpy as np
 import xarray as xr
 
 from bayes_rmab.files import atomic_path
-from bayes_rmab.problem import RMAB, Trajectories, _show
+from bayes_rmab.problem import RMAB, Trajectories, show_value
 
-__all__ = ["FORMAT_VERSION", "RMABDataset", "load_dataset", "save_dataset"]
+__all__ = ["FORMAT_VERSION", "RMABDataset", "group_order", "load_dataset", "save_dataset"]
 
 FORMAT_VERSION = "bayes-rmab-dataset/1"
 
@@ -340,11 +340,15 @@ def load_dataset(path: str | os.PathLike) -> RMABDataset:
         raise ValueError(f"{str(path)!r}: {error}{hint}") from error
 
 
-def group_order(groups) -> np.ndarray:
-    """The distinct risk groups (N,) -> (G,) in order of first appearance, as the user wrote them."""
+def group_order(groups) -> list:
+    """The distinct risk groups (N,) -> list of G, in order of first appearance, as the user wrote them.
+
+    The library's one group order: group codes (`bayes_rmab.modelling.encode_groups`), the ``group``
+    coordinate of datasets and posteriors, and the report's tables all follow it.
+    """
     groups = np.asarray(groups)
     _, first = np.unique(groups, return_index=True)
-    return groups[np.sort(first)]
+    return groups[np.sort(first)].tolist()  # Python values: "10" stays a str, not np.str_
 
 
 def _check_transition_record(dataset: RMABDataset, risk_groups):
@@ -504,4 +508,4 @@ def _coordinate(ds: xr.Dataset, name: str) -> np.ndarray | None:
 def _flag(value, name: str) -> bool:
     if isinstance(value, (bool, np.bool_)) or (isinstance(value, (int, np.integer)) and int(value) in (0, 1)):
         return bool(value)
-    raise ValueError(f"dataset attribute {name!r} must be 0 or 1; got {_show(value)}")
+    raise ValueError(f"dataset attribute {name!r} must be 0 or 1; got {show_value(value)}")

@@ -19,9 +19,9 @@ from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
-from bayes_rmab.problem import RMAB, Trajectories
+from bayes_rmab.problem import RMAB, Trajectories, parse_initial_states
 
-__all__ = ["ExpertTrajectories", "edit_weeks", "ideal_patterns"]
+__all__ = ["ExpertTrajectories", "edit_weeks", "ideal_patterns", "numpy_generator", "stationary_distribution"]
 
 
 class ExpertTrajectories(NamedTuple):
@@ -76,7 +76,7 @@ def edit_weeks(
     -------
     ExpertTrajectories with trajectories ``(J, H, N)`` and provenance attrs.
     """
-    generator, seed = _generator(key)
+    generator, seed = numpy_generator(key)
     states = np.asarray(logs.states)
     calls = np.asarray(logs.calls)
     groups = np.asarray(logs.risk_groups).astype(str)
@@ -174,7 +174,7 @@ def ideal_patterns(
     -------
     ExpertTrajectories with trajectories ``(J, H, N)``, every step calling exactly ``K`` arms.
     """
-    generator, seed = _generator(key)
+    generator, seed = numpy_generator(key)
     n_arms, n_states = problem.n_arms, problem.n_states
     groups = np.asarray(groups).astype(str)
     if groups.shape != (n_arms,):
@@ -251,24 +251,17 @@ def _segments(states: np.ndarray, actions: np.ndarray, segment_weeks: int | None
 
 
 def _initial_states(generator, initial_states, transitions, n_trajectories) -> np.ndarray:
+    """(J, N) int32; None draws each arm's stationary distribution under never being called."""
     n_arms, n_states = transitions.shape[:2]
-    if initial_states is None or (isinstance(initial_states, str) and initial_states == "uniform"):
-        if initial_states is None:
-            weights = stationary_distribution(transitions[:, :, 0, :])  # (N, M)
-        else:
-            weights = np.full((n_arms, n_states), 1.0 / n_states)
-        draws = generator.random((n_trajectories, n_arms, 1))
-        return np.minimum((draws > np.cumsum(weights, -1)).sum(-1), n_states - 1).astype(np.int32)
-    if isinstance(initial_states, str):
-        raise ValueError(f"initial_states must be None, 'uniform' or an array; got {initial_states!r}")
-    start = np.asarray(initial_states)
-    if start.shape not in ((n_arms,), (n_trajectories, n_arms)):
-        raise ValueError(
-            f"initial_states must have shape (N,) = ({n_arms},) or (J, N) = {(n_trajectories, n_arms)}; got {start.shape}"
-        )
-    if not np.issubdtype(start.dtype, np.integer) or start.min() < 0 or start.max() >= n_states:
-        raise ValueError(f"initial_states must be integers in 0..{n_states - 1}")
-    return np.broadcast_to(start.astype(np.int32), (n_trajectories, n_arms)).copy()
+    start = parse_initial_states(initial_states, n_trajectories, n_arms, n_states)
+    if isinstance(start, np.ndarray):
+        return start
+    if start is None:
+        weights = stationary_distribution(transitions[:, :, 0, :])  # (N, M)
+    else:  # "uniform"
+        weights = np.full((n_arms, n_states), 1.0 / n_states)
+    draws = generator.random((n_trajectories, n_arms, 1))
+    return np.minimum((draws > np.cumsum(weights, -1)).sum(-1), n_states - 1).astype(np.int32)
 
 
 def stationary_distribution(chains: np.ndarray) -> np.ndarray:
@@ -287,7 +280,7 @@ def stationary_distribution(chains: np.ndarray) -> np.ndarray:
     return pi / pi.sum(-1, keepdims=True)
 
 
-def _generator(key) -> tuple[np.random.Generator, int | str]:
+def numpy_generator(key) -> tuple[np.random.Generator, int | str]:
     """A NumPy generator from a JAX PRNG key or an integer seed, and the seed as provenance records it."""
     if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
         if key < 0:

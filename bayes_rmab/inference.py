@@ -33,6 +33,7 @@ from bayes_rmab._arviz import az
 from bayes_rmab.data import RMABDataset
 from bayes_rmab.guides import AutoArmBlockNormal
 from bayes_rmab.dfirl import RUNNING, STOP_REASONS, dfirl_init, dfirl_latents, dfirl_rewards, dfirl_step
+from bayes_rmab.diagnostics import Problem, problems_from_json, problems_to_json
 from bayes_rmab.files import atomic_path
 from bayes_rmab.likelihood import ExpertData, expert_data
 from bayes_rmab.methods import MAP, NUTS, VI, as_method, settings
@@ -65,14 +66,16 @@ class FitResult:
         both: the callback's values at the start and after every step).
     method, model : str
         ``"map"``, ``"nuts"`` or ``"vi"``, and the model's name.
-    problems : list of str
-        Reasons not to trust this fit; empty when the diagnostics are clean.
+    problems : list of Problem
+        Reasons not to trust this fit; empty when the diagnostics are clean.  Each is the plain
+        sentence (a ``str``) with a ``code`` and the ``quantity`` it concerns
+        (`bayes_rmab.diagnostics.Problem`).
     """
 
     idata: Any
     method: str
     model: str
-    problems: list[str]
+    problems: list[Problem]
 
     def rewards(self, statistic: str = "mean") -> np.ndarray:
         """Posterior ``"mean"`` or ``"median"`` of the reward table, (N, M)."""
@@ -97,13 +100,37 @@ class FitResult:
         return str(self.idata.posterior.attrs.get("bayes_rmab_transitions", "fixed"))
 
     def summary(self, var_names=("rewards",), **kwargs):
-        """ArviZ summary table (identified quantities only: the anchored state-0 column is dropped)."""
+        """ArviZ summary table of ``var_names`` and of every parameter a diagnostic flagged.
+
+        Identified quantities only (the anchored state-0 reward column is dropped).  The interval is
+        the report's 90% equal-tailed one (columns ``eti_5%`` and ``eti_95%``: the 5% and 95%
+        posterior quantiles), in place of ArviZ's 94% HDI unless ``hdi_prob`` is passed.  A flagged
+        parameter outside ``var_names`` (``Problem.quantity``, e.g. ``group_spread[high]``) adds its
+        own row, so the table shows what the diagnostics complain about.
+        """
         posterior = self.idata.posterior
-        data = {name: posterior[name] for name in var_names}
+        flagged = [p.quantity for p in self.problems if getattr(p, "quantity", None)]
+        extra = [name for name in dict.fromkeys(q.split("[")[0] for q in flagged)
+                 if name in posterior.data_vars and name not in var_names]
+        data = {name: posterior[name] for name in (*var_names, *extra)}
         if "rewards" in data:
             data["rewards"] = data["rewards"].isel(state=slice(1, None))
         kind = "stats" if self.method == "map" else "all"
-        return az.summary(xr.Dataset(data), kind=kind, **kwargs)
+        equal_tailed = "hdi_prob" not in kwargs and "stat_funcs" not in kwargs
+        if equal_tailed:
+            kwargs.update(stat_funcs={"eti_5%": partial(np.quantile, q=0.05), "eti_95%": partial(np.quantile, q=0.95)},
+                          extend=True)
+        table = az.summary(xr.Dataset(data), kind=kind, **kwargs)
+        if equal_tailed:
+            columns = [c for c in table.columns if not c.startswith("hdi_") and not c.startswith("eti_")]
+            at = columns.index("sd") + 1 if "sd" in columns else len(columns)
+            table = table[columns[:at] + ["eti_5%", "eti_95%"] + columns[at:]]
+
+        def shown(label):  # of an extra variable, only the flagged elements (a per-arm site would swamp the rewards)
+            name = label.split("[")[0]
+            return name not in extra or label in flagged or name in flagged
+
+        return table[[shown(label) for label in table.index]]
 
     def save(self, path: str | Path, *, overwrite: bool = False) -> Path:
         """Write the InferenceData to NetCDF, atomically; refuses to overwrite unless asked."""
@@ -131,7 +158,8 @@ def load_fit(path: str | Path) -> FitResult:
     attrs = idata.posterior.attrs
     if "bayes_rmab_method" not in attrs:
         raise ValueError(f"'{path}' is an InferenceData file but not one written by bayes-rmab (no bayes_rmab_method)")
-    return FitResult(idata, attrs["bayes_rmab_method"], attrs["bayes_rmab_model"], json.loads(attrs["bayes_rmab_problems"]))
+    problems = problems_from_json(attrs["bayes_rmab_problems"], attrs.get("bayes_rmab_problem_codes"))
+    return FitResult(idata, attrs["bayes_rmab_method"], attrs["bayes_rmab_model"], problems)
 
 
 def fit(
@@ -221,12 +249,14 @@ def fit(
     coords = _coords(dataset, group_names)
     idata = _inference_data(spec, expert, context, samples, sample_stats, history, coords, dataset.true_rewards)
     problems = diagnose(idata, method.name, skip=spec.unidentified)
+    messages, codes = problems_to_json(problems)
     attributes = dict(
         bayes_rmab_method=method.name,
         bayes_rmab_method_settings=json.dumps(settings(method)),
         bayes_rmab_model=spec.name,
         bayes_rmab_model_source=spec.source,
-        bayes_rmab_problems=json.dumps(problems),
+        bayes_rmab_problems=messages,
+        bayes_rmab_problem_codes=codes,
         bayes_rmab_transitions=mode,
         temperature=float(temperature),
         kind=kind,
@@ -264,15 +294,25 @@ def _expert_data(dataset: RMABDataset, *, joint: bool) -> ExpertData:
 def _fit_cut(dataset, mode: CutTransitions, seed, settings_) -> FitResult:
     """The cut posterior: a fixed-transition fit per imputation (`uncertain_transitions.fit_cut`), pooled."""
 
+    coded = []  # each imputation's problems, with their codes (fit_cut pools the sentences only)
+
     def fit_fixed(imputed, imputation_seed):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FitWarning)  # reported once, pooled, below
-            return fit(imputed, seed=imputation_seed, transitions="fixed", **settings_)
+            result = fit(imputed, seed=imputation_seed, transitions="fixed", **settings_)
+        coded.append(result.problems)
+        return result
 
-    idata, problems, _ = fit_cut(fit_fixed, dataset, mode, seed=seed)
+    idata, pooled, _ = fit_cut(fit_fixed, dataset, mode, seed=seed)
+    # fit_cut's sentences, in its order (imputation by imputation), given back their codes
+    flat = [problem for found in coded for problem in found]
+    problems = ([problem.with_message(text) for problem, text in zip(flat, pooled)] if len(flat) == len(pooled)
+                else [Problem("unspecified", text) for text in pooled])
     idata.constant_data["transitions"] = (("arm", "state", "action", "next_state"), dataset.problem.transitions.copy())
     first = idata.posterior.attrs
-    first.update(bayes_rmab_problems=json.dumps(problems), bayes_rmab_transitions="cut", seed=int(seed))
+    messages, codes = problems_to_json(problems)
+    first.update(bayes_rmab_problems=messages, bayes_rmab_problem_codes=codes, bayes_rmab_transitions="cut",
+                 seed=int(seed))
     for problem_text in problems:
         warnings.warn(problem_text, FitWarning, stacklevel=3)
     return FitResult(idata, first["bayes_rmab_method"], first["bayes_rmab_model"], problems)
@@ -618,8 +658,13 @@ def _inference_data(spec, data, context, samples, sample_stats, history, coords,
     return idata
 
 
-def diagnose(idata, method: str, *, skip=()) -> list[str]:
-    """Reasons not to trust a fit, in plain words; empty when nothing is wrong.
+def diagnose(idata, method: str, *, skip=()) -> list[Problem]:
+    """Reasons not to trust a fit, each a `~bayes_rmab.diagnostics.Problem` (a plain sentence with a
+    ``code`` and the ``quantity`` it concerns); empty when nothing is wrong.
+
+    Codes: ``"rhat"``, ``"one_chain"``, ``"ess_bulk"``, ``"ess_tail"``, ``"divergences"`` (NUTS; the
+    quantity is the worst parameter, as ``az.summary`` labels it), ``"nonfinite_loss"``,
+    ``"map_unconverged"``, ``"vi_unconverged"`` (quantity ``"loss"``).
 
     Checked: every posterior variable except those in ``skip`` (sites a model marks unidentified),
     with the anchored state-0 reward column left out.
@@ -638,7 +683,7 @@ def diagnose(idata, method: str, *, skip=()) -> list[str]:
     history = idata.fit_history
     loss = np.asarray(history["loss"])
     if not np.isfinite(loss).all():
-        return ["the loss became non-finite during optimisation"]
+        return [Problem("nonfinite_loss", "the loss became non-finite during optimisation", "loss")]
     if method == "map":
         return _diagnose_map(loss, history.attrs)
     return _diagnose_vi(loss)
@@ -656,26 +701,47 @@ def _diagnose_nuts(idata, skip):
     )
     chains = posterior.sizes["chain"]
     rhat = az.rhat(identified)
-    worst_rhat = max(float(rhat[name].max()) for name in rhat.data_vars)
+    worst_rhat, worst = _extreme(rhat, largest=True)
     if chains > 1 and not worst_rhat <= 1.01:
-        problems.append(f"R-hat up to {worst_rhat:.3f} (> 1.01): the chains disagree; run longer or reparameterise")
+        problems.append(Problem(
+            "rhat", f"R-hat up to {worst_rhat:.3f} (> 1.01), at {worst}: the chains disagree; run longer or "
+            "reparameterise", worst))
     if chains == 1:
-        problems.append("only one chain: R-hat cannot detect non-convergence; use num_chains >= 2")
+        problems.append(Problem("one_chain", "only one chain: R-hat cannot detect non-convergence; use num_chains >= 2"))
     for method_name in ("bulk", "tail"):
-        ess = az.ess(identified, method=method_name)
-        lowest = min(float(ess[name].min()) for name in ess.data_vars)
+        lowest, worst = _extreme(az.ess(identified, method=method_name), largest=False)
         if not lowest >= 100 * chains:
-            problems.append(
-                f"{method_name} ESS as low as {lowest:.0f} (< {100 * chains} = 100 per chain): too few effective "
-                "draws for reliable intervals; draw more samples"
-            )
+            problems.append(Problem(
+                f"ess_{method_name}",
+                f"{method_name} ESS as low as {lowest:.0f} (< {100 * chains} = 100 per chain), at {worst}: too few "
+                "effective draws for reliable intervals; draw more samples", worst))
     divergences = int(idata.sample_stats["diverging"].sum())
     if divergences:
-        problems.append(f"{divergences} divergent transitions: the sampler missed part of the posterior")
+        problems.append(Problem("divergences", f"{divergences} divergent transitions: the sampler missed part of the "
+                                "posterior"))
     return problems
 
 
-def _diagnose_map(loss, attrs) -> list[str]:
+def _extreme(statistics: xr.Dataset, *, largest: bool) -> tuple[float, str]:
+    """The largest (or smallest) value of a diagnostic over every variable, and where: labelled as
+    ``az.summary`` labels its rows (``"name[coord, coord]"``), so `FitResult.summary` can show it.
+    NaN (e.g. a parameter constant across draws) is skipped, as xarray's ``max`` skips it."""
+    worst_value, worst_label, worst_badness = float("nan"), "", -np.inf
+    for name, values in statistics.data_vars.items():
+        array = np.asarray(values, dtype=float)
+        if array.size == 0:
+            continue
+        badness = np.where(np.isnan(array), -np.inf, array if largest else -array)
+        flat = int(np.argmax(badness))
+        if badness.reshape(-1)[flat] > worst_badness or not worst_label:
+            index = np.unravel_index(flat, array.shape)
+            where = [str(values[dim].values[i]) if dim in values.coords else str(i) for dim, i in zip(values.dims, index)]
+            worst_value, worst_badness = float(array.reshape(-1)[flat]), float(badness.reshape(-1)[flat])
+            worst_label = f"{name}[{', '.join(where)}]" if where else str(name)
+    return worst_value, worst_label
+
+
+def _diagnose_map(loss, attrs) -> list[Problem]:
     stop = attrs.get("stop")
     if stop in ("gradient", "loss"):
         return []
@@ -683,12 +749,14 @@ def _diagnose_map(loss, attrs) -> list[str]:
     if stop == "max_epochs" and ("tolerance" in attrs or "loss_tolerance" in attrs):
         gradient = attrs.get("final_gradient_norm", float("nan"))
         rule = f" > tolerance {attrs['tolerance']:g}" if "tolerance" in attrs else ""
-        return [
+        return [Problem(
+            "map_unconverged",
             f"MAP did not converge in {loss.size} epochs: the largest gradient component is still {gradient:.3g}{rule}"
-            + (f", and {trend}" if trend else "") + "; raise MAP(max_epochs=...)"
-        ]
+            + (f", and {trend}" if trend else "") + "; raise MAP(max_epochs=...)", "loss")]
     if trend:  # a fixed number of epochs (no stopping rule): judge the end of the loss curve
-        return [f"the optimisation has not settled: {trend}; use more epochs or MAP() (which runs to convergence)"]
+        return [Problem("map_unconverged",
+                        f"the optimisation has not settled: {trend}; use more epochs or MAP() (which runs to "
+                        "convergence)", "loss")]
     return []
 
 
@@ -710,7 +778,7 @@ def _loss_trend(loss: np.ndarray) -> str | None:
     return None
 
 
-def _diagnose_vi(loss) -> list[str]:
+def _diagnose_vi(loss) -> list[Problem]:
     if loss.size < 20:
         return []
     window = max(10, loss.size // 10)
@@ -720,10 +788,10 @@ def _diagnose_vi(loss) -> list[str]:
     scale = max(abs(float(last.mean())), 1.0)
     if abs(change) > 3 * noise and abs(change) > 1e-3 * scale:
         direction = "fell" if change > 0 else "rose"
-        return [
+        return [Problem(
+            "vi_unconverged",
             f"the VI loss (negative ELBO) {direction} by {abs(change):.3g} between the last two tenths of the steps "
-            f"(noise about {noise:.2g}): the ELBO has not reached a plateau; use VI(num_steps=...) larger"
-        ]
+            f"(noise about {noise:.2g}): the ELBO has not reached a plateau; use VI(num_steps=...) larger", "loss")]
     return []
 
 

@@ -75,6 +75,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from bayes_rmab.diagnostics import Problem
 from bayes_rmab.problem import RMAB, Trajectories
 
 __all__ = [
@@ -133,7 +134,7 @@ class MaxEntResult(NamedTuple):
     expected_counts: Array  # (N, M), under the fitted rewards
     info: MaxEntInfo  # each field (steps evaluated,): one per update, or up to the converged point
     converged: bool  # the stopping rule was met at the returned rewards
-    problems: tuple[str, ...]  # reasons not to trust the fit, in plain words; empty when converged
+    problems: tuple[str, ...]  # reasons not to trust the fit: `Problem`s (code "maxent_unconverged"); empty when converged
 
 
 # --------------------------------------------------------------------------------------------------
@@ -781,8 +782,10 @@ def maxent_irl(
     info = MaxEntInfo(*(field[:evaluated] for field in info))
     mismatch = float(_mismatch(gradient))
     converged = bool(mismatch <= threshold)
-    problems = () if converged else (
+    problems = () if converged else (Problem(
+        "maxent_unconverged",
         _unconverged_problem(state.rewards, statistics.feature_counts, expected, info, mismatch, threshold, l2),
+        "rewards"),
     )
     if warn and problems:
         from bayes_rmab.inference import FitWarning  # not at import: it pulls in NumPyro and ArviZ

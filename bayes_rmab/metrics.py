@@ -28,8 +28,8 @@ import numpy as np
 from jax import Array
 
 from bayes_rmab.problem import RMAB, Trajectories
-from bayes_rmab.topk import soft_topk
-from bayes_rmab.simulate import _initial_states
+from bayes_rmab.topk import soft_topk, top_k_mask
+from bayes_rmab.simulate import start_states
 from bayes_rmab.whittle import whittle
 
 __all__ = [
@@ -393,7 +393,7 @@ def policy_value(
     )
     _raise_if_not_indexable(np.asarray(indices.indexable), ("planning_rewards", "true_rewards"), "Whittle policy")
     start_key, simulation_key = jax.random.split(key)
-    start = _initial_states(start_key, initial_states, int(n_trajectories), n, m)
+    start = start_states(start_key, initial_states, int(n_trajectories), n, m)
     returns = _simulate_returns(
         simulation_key,
         transitions,
@@ -454,9 +454,9 @@ def _simulate_returns(key, transitions, indices, true_rewards, start, discount, 
         # learned and true share the tie-breaking bits; the random policy is "all tied", own bits
         tie_bits = jax.random.bits(jax.random.fold_in(tie_key, h), (n_trajectories, n), jnp.uint32)
         scores = ranks[jnp.arange(2)[:, None, None], arms, states[:2]]  # (2, J, N)
-        planned = _top_k_mask(scores, jnp.broadcast_to(tie_bits, scores.shape), budget, rank_bits)
+        planned = top_k_mask(scores, budget, tie_break=jnp.broadcast_to(tie_bits, scores.shape), score_bits=rank_bits)
         random_bits = jax.random.bits(jax.random.fold_in(random_key, h), (n_trajectories, n), jnp.uint32)
-        random = _top_k_mask(no_preference, random_bits, budget, 0)
+        random = top_k_mask(no_preference, budget, tie_break=random_bits, score_bits=0)
         actions = jnp.concatenate([planned, random[None]]).astype(jnp.int32)  # (3, J, N)
         # inverse CDF with one uniform per (j, h, i), the same for every policy
         uniforms = jax.random.uniform(
@@ -471,50 +471,6 @@ def _simulate_returns(key, transitions, indices, true_rewards, start, discount, 
     # a loop with a traced length: one compilation serves every horizon (nothing differentiates it)
     _, total = jax.lax.fori_loop(0, horizon, step, (states, total))
     return total
-
-
-def _top_k_mask(primary: Array, secondary: Array, k: int, primary_bits: int) -> Array:
-    """Exactly ``k`` largest entries of each row, lexicographically.  (..., N) uint32 -> (..., N) bool.
-
-    Order: ``primary`` (descending), then ``secondary`` (descending; random bits, to break ties at
-    random), then the lower arm number (only on a collision of 32 random bits).  ``primary`` must be
-    below ``2**primary_bits``.  Found by radix select (one pass over the row per bit) instead of a
-    sort, which is several times slower on CPU for large N; the tie stage runs only when some
-    row has a tie at its K-th entry.
-    """
-    need = jnp.full(primary.shape[:-1], k, jnp.int32)
-    everything = jnp.ones(primary.shape, bool)
-    threshold = _radix_select(primary, everything, need, primary_bits)
-    above = primary > threshold[..., None]
-    tied = primary == threshold[..., None]
-    need = need - jnp.sum(above, axis=-1, dtype=jnp.int32)
-
-    def break_ties(_):
-        tie_threshold = _radix_select(secondary, tied, need, 32)
-        above_tie = tied & (secondary > tie_threshold[..., None])
-        still_tied = tied & (secondary == tie_threshold[..., None])
-        remaining = need - jnp.sum(above_tie, axis=-1, dtype=jnp.int32)
-        first = still_tied & (jnp.cumsum(still_tied, axis=-1, dtype=jnp.int32) <= remaining[..., None])
-        return above | above_tie | first
-
-    untied = jnp.all(jnp.sum(tied, axis=-1, dtype=jnp.int32) == need)
-    return jax.lax.cond(untied, lambda _: above | tied, break_ties, None)
-
-
-def _radix_select(values: Array, candidates: Array, need: Array, n_bits: int) -> Array:
-    """Per row, the largest ``t`` with ``#{candidates with value >= t} >= need``.
-
-    values (..., N) uint32 below ``2**n_bits``, candidates (..., N) bool, need (...,) -> (...,) uint32.
-    Built from the top bit down; requires ``need <= #candidates``, so that ``t = 0`` qualifies.
-    """
-
-    def set_bit(position, threshold):
-        bit = jnp.left_shift(jnp.uint32(1), (n_bits - 1 - position).astype(jnp.uint32))
-        trial = threshold | bit
-        count = jnp.sum(candidates & (values >= trial[..., None]), axis=-1, dtype=jnp.int32)
-        return jnp.where(count >= need, trial, threshold)
-
-    return jax.lax.fori_loop(0, n_bits, set_bit, jnp.zeros(need.shape, jnp.uint32))
 
 
 def _summarise(returns: np.ndarray) -> PolicyValue:

@@ -16,6 +16,9 @@ A model file (see ``models/monotone.py``) is a plain Python module that defines
   ``z`` when the increment is ``|z|``); convergence diagnostics skip them,
 * optionally ``init_values(data, context) -> dict``: where MAP starts (default: the prior median),
 * optionally ``predict(posterior, features, rng_key) -> (draws, N_new, M)`` rewards for new arms.
+
+Helpers for model files: `rewards_from_increments` (the anchored, monotone reward table) and
+`encode_groups` (the risk-group codes a model sees in ``context.groups``).
 """
 
 from __future__ import annotations
@@ -27,9 +30,12 @@ from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["ModelContext", "ModelSpec", "load_model", "BUILTIN_MODELS"]
+from bayes_rmab.data import group_order
+
+__all__ = ["ModelContext", "ModelSpec", "encode_groups", "load_model", "rewards_from_increments", "BUILTIN_MODELS"]
 
 BUILTIN_MODELS = ("monotone", "hierarchical", "features", "unconstrained")
 
@@ -47,6 +53,13 @@ class ModelContext(NamedTuple):
 
     def option(self, name: str, default: Any) -> Any:
         return (self.options or {}).get(name, default)
+
+    def positive_option(self, name: str, default: float) -> float:
+        """A model option that must be a positive number (e.g. ``max_spread``)."""
+        value = self.option(name, default)
+        if not (isinstance(value, (int, float)) and value > 0):
+            raise ValueError(f"{name} must be a positive number; got {value!r}")
+        return value
 
 
 def _flatten_context(context: ModelContext):
@@ -85,15 +98,30 @@ class ModelSpec(NamedTuple):
     unidentified: tuple = ()  # sites the diagnostics skip
 
 
+def rewards_from_increments(increments):
+    """increments: (..., N, M-1) -> rewards (..., N, M) with a zero first column.
+
+    ``R[i, 0] = 0`` removes the per-arm shift the Whittle policy cannot see; non-negative increments
+    make the rewards monotone in the state.
+    """
+    return jnp.concatenate([jnp.zeros_like(increments[..., :1]), jnp.cumsum(increments, axis=-1)], axis=-1)
+
+
 def encode_groups(groups, n_arms: int) -> tuple[np.ndarray | None, list[str] | None]:
-    """Risk-group labels (N,) -> int codes (N,) and the sorted unique labels (as strings), or (None, None)."""
+    """Risk-group labels (N,) -> int codes (N,) and the labels (as strings), or (None, None).
+
+    Code ``g`` is the ``g``-th group in order of first appearance (`bayes_rmab.data.group_order`), so
+    "2" comes before "10" when the data list it first.
+    """
     if groups is None:
         return None, None
     groups = np.asarray(groups)
     if groups.shape != (n_arms,):
         raise ValueError(f"groups must have one entry per arm, shape ({n_arms},); got {groups.shape}")
-    names, codes = np.unique(groups.astype(str), return_inverse=True)
-    return codes.astype(np.int32), [str(name) for name in names]
+    labels = groups.astype(str)
+    _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
+    appearance = np.argsort(np.argsort(first))  # sorted label -> its place in order of first appearance
+    return appearance[inverse.reshape(-1)].astype(np.int32), group_order(labels)
 
 
 def load_model(model: str | Path | types.ModuleType) -> ModelSpec:

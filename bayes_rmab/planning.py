@@ -19,6 +19,7 @@ import numpy as np
 
 from bayes_rmab.files import atomic_path
 from bayes_rmab.problem import RMAB
+from bayes_rmab.topk import top_k_mask
 from bayes_rmab.whittle import whittle
 
 __all__ = ["CallPlan", "plan_calls"]
@@ -102,7 +103,7 @@ def plan_calls(
         draw, arm = np.argwhere(~indexable)[0]
         raise ValueError(f"arm {arm} is not indexable under posterior draw {draw}; no Whittle plan exists for it")
     scores = np.asarray(result.indices)[:, np.arange(n), states]  # (D, N)
-    chosen = np.asarray(_top_k_mask(jnp.asarray(scores), budget))
+    chosen = np.asarray(top_k_mask(jnp.asarray(scores), budget))  # (D, N), ties to the lower arm number
     probability = chosen.mean(axis=0)
     index_mean = scores.mean(axis=0)
     interval = np.quantile(scores, [0.05, 0.95], axis=0).T
@@ -123,8 +124,3 @@ def plan_calls(
     ).iloc[order]
     return CallPlan(table.reset_index(drop=True), called, probability, index_mean, interval)
 
-
-def _top_k_mask(scores, k: int):
-    """(D, N) -> (D, N) 0/1 with the k largest of each row (lowest arm number first on ties)."""
-    _, top = jax.lax.top_k(scores, k)
-    return jnp.zeros(scores.shape, jnp.int8).at[jnp.arange(scores.shape[0])[:, None], top].set(1)

@@ -42,7 +42,7 @@ from bayes_rmab.files import atomic_path
 from bayes_rmab.likelihood import KINDS, arm_indices, expert_data, index_scores
 from bayes_rmab.modelling import encode_groups
 from bayes_rmab.problem import RMAB, Trajectories
-from bayes_rmab.simulate import _sample_k_subset
+from bayes_rmab.simulate import sample_k_subset
 from bayes_rmab.topk import soft_topk
 
 __all__ = ["PPCResult", "posterior_predictive_check", "CHECKS", "COLUMNS"]
@@ -470,7 +470,7 @@ def _simulate_draw(rewards, key, data, segments, temperature, *, kind, n_segment
         j, h, n = scores.shape
         step_keys = jax.random.split(key, j * h)
         logits = (scores / temperature).reshape(j * h, n)
-        actions = jax.vmap(_sample_k_subset, in_axes=(0, 0, None))(step_keys, logits, data.budget).reshape(j, h, n)
+        actions = jax.vmap(sample_k_subset, in_axes=(0, 0, None))(step_keys, logits, data.budget).reshape(j, h, n)
     else:
         probabilities = soft_topk(scores, data.budget, temperature=temperature)
         actions = jax.random.bernoulli(key, probabilities).astype(jnp.int32)

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["RMAB", "Trajectories"]
+__all__ = ["RMAB", "Trajectories", "parse_initial_states", "show_value"]
 
 _ROW_TOLERANCE = 1e-6
 
@@ -54,15 +54,15 @@ class RMAB:
         _check_rows(transitions)
         budget = self.budget
         if not _is_real_number(budget) or not float(budget).is_integer():
-            raise ValueError(f"budget must be an integer number of arms; got {_show(budget)}")
+            raise ValueError(f"budget must be an integer number of arms; got {show_value(budget)}")
         budget = int(budget)
         if not 1 <= budget <= n_arms:
             raise ValueError(f"budget must be between 1 and the number of arms N={n_arms}; got {budget}")
         if not _is_real_number(self.discount):
-            raise ValueError(f"discount must be a number strictly between 0 and 1; got {_show(self.discount)}")
+            raise ValueError(f"discount must be a number strictly between 0 and 1; got {show_value(self.discount)}")
         discount = float(self.discount)
         if not 0.0 < discount < 1.0:
-            raise ValueError(f"discount must lie strictly between 0 and 1; got {_show(self.discount)}")
+            raise ValueError(f"discount must lie strictly between 0 and 1; got {show_value(self.discount)}")
         transitions.setflags(write=False)
         object.__setattr__(self, "transitions", transitions)
         object.__setattr__(self, "budget", budget)
@@ -91,9 +91,34 @@ def _is_real_number(value) -> bool:
     return array.ndim == 0 and array.dtype.kind in "iuf"
 
 
-def _show(value) -> str:
-    """``repr`` without NumPy 2's ``np.float64(...)`` wrapper, for messages."""
+def show_value(value) -> str:
+    """``repr`` without NumPy 2's ``np.float64(...)`` wrapper, for error messages."""
     return repr(value.item()) if isinstance(value, np.generic) else repr(value)
+
+
+def parse_initial_states(initial_states, n_trajectories: int, n_arms: int, n_states: int):
+    """Check an ``initial_states`` argument.  -> None, ``"uniform"``, or (J, N) int32 array.
+
+    ``initial_states`` : None (the caller's default), ``"uniform"`` (the caller draws uniform states),
+    or an int array (N,), one state per arm for every trajectory, or (J, N).  Only the array is
+    resolved here: how None and ``"uniform"`` are drawn (JAX key or NumPy generator, which default)
+    is the caller's.
+    """
+    if initial_states is None:
+        return None
+    if isinstance(initial_states, str):
+        if initial_states != "uniform":
+            raise ValueError(f"initial_states must be None, 'uniform' or an array; got {initial_states!r}")
+        return initial_states
+    start = np.asarray(initial_states)
+    if start.shape not in ((n_arms,), (n_trajectories, n_arms)):
+        raise ValueError(
+            f"initial_states must have shape (N,) = ({n_arms},) or (J, N) = {(n_trajectories, n_arms)}; "
+            f"got {start.shape}"
+        )
+    if not np.issubdtype(start.dtype, np.integer) or start.min() < 0 or start.max() >= n_states:
+        raise ValueError(f"initial_states must be integers in 0..{n_states - 1}")
+    return np.broadcast_to(start.astype(np.int32), (n_trajectories, n_arms)).copy()
 
 
 def _check_entries(transitions: np.ndarray) -> None:
@@ -101,7 +126,7 @@ def _check_entries(transitions: np.ndarray) -> None:
     if bad.size:
         arm, state, action, nxt = bad[0]
         raise ValueError(
-            f"transitions[{arm}, {state}, {action}, {nxt}] = {_show(transitions[arm, state, action, nxt])} is "
+            f"transitions[{arm}, {state}, {action}, {nxt}] = {show_value(transitions[arm, state, action, nxt])} is "
             f"{'negative' if np.isfinite(transitions[arm, state, action, nxt]) else 'not finite'} "
             f"({len(bad)} entries like this); transition probabilities must be finite and >= 0"
         )
@@ -237,12 +262,12 @@ def _as_int_array(values, name: str) -> np.ndarray:
             not_whole = np.argwhere(~np.isfinite(array) | (array != np.round(array)))
             if not_whole.size:
                 where = tuple(int(x) for x in not_whole[0])
-                raise ValueError(f"{name}{list(where)} = {_show(array[where])} is not a whole number")
+                raise ValueError(f"{name}{list(where)} = {show_value(array[where])} is not a whole number")
         # checked before the cast, which would wrap such values silently into range
         limits = np.iinfo(np.int32)
         too_big = np.argwhere((array < limits.min) | (array > limits.max))
         if too_big.size:
             where = tuple(int(x) for x in too_big[0])
-            raise ValueError(f"{name}{list(where)} = {_show(array[where])} does not fit in a 32-bit integer")
+            raise ValueError(f"{name}{list(where)} = {show_value(array[where])} does not fit in a 32-bit integer")
         return array.astype(np.int32, copy=True)
     raise ValueError(f"{name} must be an integer array; got dtype {array.dtype}")

@@ -14,9 +14,12 @@ names, provenance, messages) is HTML-escaped.  Both files are written atomically
 CSV columns (`CSV_COLUMNS`): ``level`` (``"all"``, ``"group"`` or ``"beneficiary"``), ``id`` (the
 group name, or the beneficiary id), ``risk_group``, ``state`` and ``compared_with`` (the reward of
 ``state`` minus that of ``compared_with``, the lowest state), ``mean``, ``median``, ``q05``, ``q95``
-(5% and 95% posterior quantiles: the 90% credible interval; empty for a MAP point estimate), and
-``draws``.  A group's (or the cohort's) value in each draw is the mean over its beneficiaries of
-their differences in that draw; its quantiles are taken over draws.
+(5% and 95% posterior quantiles: the 90% credible interval; empty for a MAP point estimate),
+``draws``, and, the same on every row, ``verdict`` (``"trusted"`` or ``"not yet"``: the fit's
+diagnostics and the posterior predictive check, `bayes_rmab.diagnostics.verdict`) and ``reasons``
+(the codes behind a "not yet", ``;``-separated, e.g. ``"rhat;ppc_failed"``; empty when trusted).  A
+group's (or the cohort's) value in each draw is the mean over its beneficiaries of their
+differences in that draw; its quantiles are taken over draws.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
+from bayes_rmab.diagnostics import plain_words, verdict
+from bayes_rmab.data import group_order
 from bayes_rmab.files import atomic_path
 
 __all__ = [
@@ -46,7 +51,8 @@ __all__ = [
     "write_report",
 ]
 
-CSV_COLUMNS = ("level", "id", "risk_group", "state", "compared_with", "mean", "median", "q05", "q95", "draws")
+_DIFFERENCE_COLUMNS = ("level", "id", "risk_group", "state", "compared_with", "mean", "median", "q05", "q95", "draws")
+CSV_COLUMNS = _DIFFERENCE_COLUMNS + ("verdict", "reasons")
 ALL = "all"
 # beneficiaries shown by name in the forest plot: all of them up to this many, else the top and bottom half of it
 _FOREST_ARMS = 30
@@ -57,7 +63,8 @@ _FOREST_ARMS = 30
 
 
 def reward_differences(result, dataset) -> pd.DataFrame:
-    """Posterior summaries of reward differences, per cohort, risk group and beneficiary (`CSV_COLUMNS`).
+    """Posterior summaries of reward differences, per cohort, risk group and beneficiary (`CSV_COLUMNS`
+    up to ``draws``; `write_report` adds the verdict).
 
     ``result`` is a `~bayes_rmab.inference.FitResult` (``reward_draws()`` (D, N, M), ``method``);
     ``dataset`` an `~bayes_rmab.data.RMABDataset` (ids, risk groups, state names).
@@ -96,11 +103,11 @@ def reward_differences(result, dataset) -> pd.DataFrame:
             )
 
     add(ALL, ALL, ALL, differences.mean(axis=1))
-    for group in _group_order(groups):
+    for group in group_order(groups):
         add("group", group, group, differences[:, groups == group].mean(axis=1))
     for i in range(n_arms):
         add("beneficiary", ids[i], groups[i], differences[:, i])
-    return pd.DataFrame(rows, columns=list(CSV_COLUMNS))
+    return pd.DataFrame(rows, columns=list(_DIFFERENCE_COLUMNS))
 
 
 def uncertainty_sources(result, dataset) -> pd.DataFrame | None:
@@ -124,7 +131,7 @@ def uncertainty_sources(result, dataset) -> pd.DataFrame | None:
     rows = [
         dict(risk_group=group, state=states[s + 1], share_from_call_logs=float(share[groups == group, s].mean()),
              share_from_experts=float(1 - share[groups == group, s].mean()))
-        for group in _group_order(groups) for s in range(share.shape[1])
+        for group in group_order(groups) for s in range(share.shape[1])
     ]
     return pd.DataFrame(rows)
 
@@ -139,7 +146,7 @@ def call_rates(states, calls, groups, n_states: int) -> dict[str, list[float]]:
     calls = np.asarray(calls).reshape(states.shape)
     groups = np.asarray(groups).astype(str)
     rates = {}
-    for group in _group_order(groups):
+    for group in group_order(groups):
         mine = groups == group
         s, a = states[:, mine], calls[:, mine]
         overall = float(a.mean()) if a.size else 0.0
@@ -164,7 +171,7 @@ def current_rule_allocation(rates: Mapping[str, Any], groups, current_states, bu
         raise ValueError("current-rule call rates must be finite and non-negative")
     weights = np.ones_like(weights) if weights.sum() <= 0 else weights
     shares = budget * weights / weights.sum()
-    return {group: float(shares[groups == group].sum()) for group in _group_order(groups)}
+    return {group: float(shares[groups == group].sum()) for group in group_order(groups)}
 
 
 def check_same_arms(result, dataset) -> None:
@@ -282,6 +289,8 @@ def write_report(
             raise FileExistsError(f"{str(target)!r} already exists; pass overwrite=True (--force) to replace it")
     table = reward_differences(result, dataset)
     page = render_html(result, dataset, table, ppc=ppc, plan=plan, current_rule_plan=current_rule_plan, title=title)
+    decided = verdict(result.problems, ppc)
+    table = table.assign(verdict=decided.label, reasons=";".join(decided.codes))
     with atomic_path(csv_path, overwrite=overwrite) as temporary:
         table.to_csv(temporary, index=False)
     with atomic_path(html_path, overwrite=overwrite) as temporary:
@@ -331,7 +340,7 @@ def render_html(result, dataset, table, *, ppc=None, plan=None, current_rule_pla
 
     # 2. diagnostics, early: whether to read on with confidence
     parts.append("<h2>Can this fit be trusted?</h2>")
-    parts.append(_diagnostics_html(result, point))
+    parts.append(_diagnostics_html(verdict(result.problems, ppc), result, point))
 
     # 3. reward differences per group and beneficiary
     parts.append("<h2>What the experts seem to value, by risk group</h2>")
@@ -386,7 +395,8 @@ def render_html(result, dataset, table, *, ppc=None, plan=None, current_rule_pla
     # 6. provenance
     parts.append("<h2>Where the data came from</h2>")
     provenance = {**{str(k): v for k, v in dataset.attrs.items()}}
-    provenance.update({f"fit {k}": v for k, v in posterior.attrs.items() if k not in ("bayes_rmab_problems",)})
+    provenance.update({f"fit {k}": v for k, v in posterior.attrs.items()
+                       if k not in ("bayes_rmab_problems", "bayes_rmab_problem_codes")})
     parts.append(
         "<details><summary>Provenance (dataset and fit settings)</summary><table>"
         + "".join(f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in provenance.items())
@@ -421,8 +431,10 @@ def _sources_html(sources: pd.DataFrame, lowest: str) -> str:
     return "".join(lines)
 
 
-def _diagnostics_html(result, point: bool) -> str:
-    problems = list(result.problems)
+def _diagnostics_html(decided, result, point: bool) -> str:
+    """The verdict (`bayes_rmab.diagnostics.verdict`: the fit's diagnostics and the model check), worded
+    from the problems' codes; each problem's own sentence follows as the technical note."""
+    problems = list(decided.problems)
     lines = []
     if problems:
         lines.append(
@@ -431,7 +443,7 @@ def _diagnostics_html(result, point: bool) -> str:
             + " not to rely on these numbers as they stand:</p><ul>"
         )
         for problem in problems:
-            lines.append(f"<li>{_e(_plain(problem))}<br><span class='note'>technical: {_e(problem)}</span></li>")
+            lines.append(f"<li>{_e(plain_words(problem))}<br><span class='note'>technical: {_e(problem)}</span></li>")
         lines.append("</ul>")
     else:
         lines.append("<p class='good'><b>No warning signs.</b> The automatic checks found no problem with this fit.</p>")
@@ -451,24 +463,6 @@ def _diagnostics_html(result, point: bool) -> str:
         "wants, or whether the model's assumptions fit the programme; the section below checks the second in part.</p>"
     )
     return "".join(lines)
-
-
-def _plain(problem: str) -> str:
-    """A technical diagnostic in plain words."""
-    text = problem.lower()
-    if "r-hat" in text:
-        return "Independent runs of the sampler ended in different places, so they have not found the answer yet."
-    if "one chain" in text:
-        return "Only one run of the sampler was made, so there is no way to check that it found the answer."
-    if "ess" in text:
-        return "Too few effectively independent draws: the credible intervals are themselves uncertain."
-    if "divergent" in text:
-        return "The sampler had trouble exploring some values, so parts of the picture may be missing."
-    if "non-finite" in text:
-        return "The computation broke down numerically; the numbers are not meaningful."
-    if "loss still fell" in text or "not converged" in text:
-        return "The optimisation had not settled when it stopped; the numbers may still change with more steps."
-    return "The fit reported a problem (see the technical note)."
 
 
 def _overlap_sentence(first, last) -> str:
@@ -550,7 +544,7 @@ def _plan_html(plan, current_rule_plan, dataset) -> str:
     called = table[table["call"].astype(bool)]
     budget = int(len(called))
     learned = Counter(str(g) for g in called["risk_group"])
-    group_names = _group_order(_groups(dataset))
+    group_names = group_order(_groups(dataset))
     parts = [
         "<p>"
         + _e(
@@ -644,11 +638,6 @@ def _arm_ids(dataset) -> list[str]:
 def _groups(dataset) -> np.ndarray:
     n = dataset.problem.n_arms
     return np.asarray(dataset.risk_groups).astype(str) if dataset.risk_groups is not None else np.full(n, ALL)
-
-
-def _group_order(groups) -> list[str]:
-    """Groups in order of first appearance."""
-    return list(dict.fromkeys(str(g) for g in groups))
 
 
 def _state_names(dataset) -> list[str]:

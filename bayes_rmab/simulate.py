@@ -9,11 +9,20 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from bayes_rmab.problem import RMAB, Trajectories
-from bayes_rmab.topk import log_elementary_symmetric_prefixes, soft_topk
+from bayes_rmab.problem import RMAB, Trajectories, parse_initial_states
+from bayes_rmab.topk import log_elementary_symmetric_prefixes, soft_topk, top_k_mask
 from bayes_rmab.whittle import whittle
 
-__all__ = ["random_rmab", "random_rewards", "rollout", "simulate_call_logs", "SAMPLINGS"]
+__all__ = [
+    "random_rmab",
+    "random_rewards",
+    "random_transitions",
+    "rollout",
+    "start_states",
+    "sample_k_subset",
+    "simulate_call_logs",
+    "SAMPLINGS",
+]
 
 SAMPLINGS = ("bernoulli", "exact_k", "top_k")
 
@@ -88,7 +97,7 @@ def rollout(
     if bad.size:
         raise ValueError(f"arms {bad[:10].tolist()} are not indexable for these rewards; the Whittle policy is undefined")
     start_key, key = jax.random.split(key)
-    start = _initial_states(start_key, initial_states, n_trajectories, n, m)
+    start = start_states(start_key, initial_states, n_trajectories, n, m)
     states, actions = _simulate(
         key,
         jnp.asarray(problem.transitions),
@@ -104,19 +113,20 @@ def rollout(
     )
 
 
-def _initial_states(key, initial_states, n_trajectories, n, m) -> Array:
-    if initial_states is None:
-        return jnp.zeros((n_trajectories, n), jnp.int32)
-    if isinstance(initial_states, str):
-        if initial_states != "uniform":
-            raise ValueError(f"initial_states must be None, 'uniform' or an array; got {initial_states!r}")
-        return jax.random.randint(key, (n_trajectories, n), 0, m, dtype=jnp.int32)  # the scan carry is int32
-    start = np.asarray(initial_states)
-    if start.shape not in ((n,), (n_trajectories, n)):
-        raise ValueError(f"initial_states must have shape (N,) = ({n},) or (J, N) = {(n_trajectories, n)}; got {start.shape}")
-    if not np.issubdtype(start.dtype, np.integer) or start.min() < 0 or start.max() >= m:
-        raise ValueError(f"initial_states must be integers in 0..{m - 1}")
-    return jnp.broadcast_to(jnp.asarray(start, jnp.int32), (n_trajectories, n))
+def start_states(key: Array, initial_states, n_trajectories: int, n_arms: int, n_states: int) -> Array:
+    """First states of ``J`` simulated trajectories.  -> (J, N) int32.
+
+    ``initial_states`` : None (every arm starts in state 0, as in the seed), ``"uniform"``
+    (independent uniform states drawn from ``key``), or an int array (N,) or (J, N); checked by
+    `bayes_rmab.problem.parse_initial_states`.
+    """
+    start = parse_initial_states(initial_states, n_trajectories, n_arms, n_states)
+    if start is None:
+        return jnp.zeros((n_trajectories, n_arms), jnp.int32)
+    if isinstance(start, str):  # "uniform"
+        # int32: the scan carry is int32
+        return jax.random.randint(key, (n_trajectories, n_arms), 0, n_states, dtype=jnp.int32)
+    return jnp.asarray(start)
 
 
 @partial(jax.jit, static_argnames=("horizon", "budget", "sampling"))
@@ -146,14 +156,15 @@ def _sample_actions(key, scores, budget, temperature, sampling) -> Array:
         # all trajectories break a tie the same way at each step)
         keys = jax.random.split(key, scores.shape[0])
         order = jax.vmap(lambda k: jax.random.permutation(k, scores.shape[-1]))(keys)  # (J, N)
-        _, chosen = jax.lax.top_k(jnp.take_along_axis(scores, order, axis=-1), budget)
-        chosen = jnp.take_along_axis(order, chosen, axis=-1)
-        return jnp.zeros(scores.shape, jnp.int32).at[jnp.arange(scores.shape[0])[:, None], chosen].set(1)
+        # the top-k of the shuffled scores prefers the earlier shuffled position: a random arm
+        chosen = top_k_mask(jnp.take_along_axis(scores, order, axis=-1), budget)
+        rows = jnp.arange(scores.shape[0])[:, None]
+        return jnp.zeros(scores.shape, jnp.int32).at[rows, order].set(chosen.astype(jnp.int32))
     keys = jax.random.split(key, scores.shape[0])
-    return jax.vmap(_sample_k_subset, in_axes=(0, 0, None))(keys, scores / temperature, budget)
+    return jax.vmap(sample_k_subset, in_axes=(0, 0, None))(keys, scores / temperature, budget)
 
 
-def _sample_k_subset(key, logits, k) -> Array:
+def sample_k_subset(key, logits, k) -> Array:
     """One draw of exactly ``k`` arms with ``P(A) ∝ exp(sum_{i in A} logits_i)``.  logits: (N,) -> (N,).
 
     Backward sampling through the prefix tables ``log e_j(logits_1..i)``: arm ``i`` is included with

@@ -17,7 +17,83 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-__all__ = ["soft_topk", "topk_threshold", "sinkhorn_topk", "xie_soft_topk", "k_subset_log_prob"]
+__all__ = [
+    "soft_topk",
+    "topk_threshold",
+    "sinkhorn_topk",
+    "xie_soft_topk",
+    "k_subset_log_prob",
+    "log_elementary_symmetric",
+    "log_elementary_symmetric_prefixes",
+    "top_k_mask",
+]
+
+
+def top_k_mask(scores: Array, k: int, *, tie_break: Array | None = None, score_bits: int = 32) -> Array:
+    """The hard top-k: the ``k`` largest entries of each row.  scores: (..., N) -> (..., N) bool.
+
+    Order: ``scores`` descending, then ``tie_break`` descending (e.g. random bits, to break ties at
+    random), then the lower arm number.
+
+    Parameters
+    ----------
+    scores : (..., N) array.  With ``tie_break``, unsigned integers below ``2**score_bits`` (ranks).
+    k : int, ``0 <= k <= N``
+    tie_break : None, or (..., N) uint32
+    score_bits : with ``tie_break``, a bound on the bits of ``scores``: fewer bits, fewer passes
+
+    Without ``tie_break`` this is `jax.lax.top_k`.  With it, a radix select (one pass over the row
+    per bit) instead of a sort, which is several times slower on CPU for large N; the ``tie_break``
+    stage runs only when some row has a tie at its ``k``-th entry.
+    """
+    scores = jnp.asarray(scores)
+    k = _check_k(k, scores.shape[-1])
+    if tie_break is None:
+        if k == 0:
+            return jnp.zeros(scores.shape, bool)
+        _, top = jax.lax.top_k(scores, k)  # lax.top_k puts the lower index first among equals
+        rows = top.reshape(-1, k)
+        mask = jnp.zeros((rows.shape[0], scores.shape[-1]), bool).at[jnp.arange(rows.shape[0])[:, None], rows].set(True)
+        return mask.reshape(scores.shape)
+    if not jnp.issubdtype(scores.dtype, jnp.unsignedinteger):
+        raise TypeError(f"with tie_break, scores must be unsigned integer ranks; got dtype {scores.dtype}")
+    return _lexicographic_top_k(scores, jnp.asarray(tie_break, jnp.uint32), k, score_bits)
+
+
+def _lexicographic_top_k(primary: Array, secondary: Array, k: int, primary_bits: int) -> Array:
+    need = jnp.full(primary.shape[:-1], k, jnp.int32)
+    everything = jnp.ones(primary.shape, bool)
+    threshold = _radix_select(primary, everything, need, primary_bits)
+    above = primary > threshold[..., None]
+    tied = primary == threshold[..., None]
+    need = need - jnp.sum(above, axis=-1, dtype=jnp.int32)
+
+    def break_ties(_):
+        tie_threshold = _radix_select(secondary, tied, need, 32)
+        above_tie = tied & (secondary > tie_threshold[..., None])
+        still_tied = tied & (secondary == tie_threshold[..., None])
+        remaining = need - jnp.sum(above_tie, axis=-1, dtype=jnp.int32)
+        first = still_tied & (jnp.cumsum(still_tied, axis=-1, dtype=jnp.int32) <= remaining[..., None])
+        return above | above_tie | first
+
+    untied = jnp.all(jnp.sum(tied, axis=-1, dtype=jnp.int32) == need)
+    return jax.lax.cond(untied, lambda _: above | tied, break_ties, None)
+
+
+def _radix_select(values: Array, candidates: Array, need: Array, n_bits: int) -> Array:
+    """Per row, the largest ``t`` with ``#{candidates with value >= t} >= need``.
+
+    values (..., N) uint32 below ``2**n_bits``, candidates (..., N) bool, need (...,) -> (...,) uint32.
+    Built from the top bit down; requires ``need <= #candidates``, so that ``t = 0`` qualifies.
+    """
+
+    def set_bit(position, threshold):
+        bit = jnp.left_shift(jnp.uint32(1), (n_bits - 1 - position).astype(jnp.uint32))
+        trial = threshold | bit
+        count = jnp.sum(candidates & (values >= trial[..., None]), axis=-1, dtype=jnp.int32)
+        return jnp.where(count >= need, trial, threshold)
+
+    return jax.lax.fori_loop(0, n_bits, set_bit, jnp.zeros(need.shape, jnp.uint32))
 
 
 def soft_topk(scores: Array, k: int, *, temperature: float | Array, method: str = "threshold", **options) -> Array:

@@ -53,6 +53,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--warmup", type=int, default=500)
     parser.add_argument("--samples", type=int, default=500)
     parser.add_argument("--vi-steps", type=int, default=3000)
+    parser.add_argument("--vi-guide", choices=("arm_blocks", "normal", "lowrank"), default="arm_blocks")
     parser.add_argument("--imputations", type=int, default=8, help="transition draws of the cut posterior")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("out/transition_uncertainty"))
@@ -87,7 +88,7 @@ def method_for(name, args):
 
     if name == "nuts":
         return br.NUTS(num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples)
-    return br.VI(num_steps=args.vi_steps, num_samples=args.chains * args.samples, guide="arm_blocks")
+    return br.VI(num_steps=args.vi_steps, num_samples=args.chains * args.samples, guide=args.vi_guide)
 
 
 def interval_rows(result, truth):

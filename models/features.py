@@ -19,6 +19,7 @@ import numpyro
 import numpyro.distributions as dist
 
 from bayes_rmab.likelihood import expert_factor
+from bayes_rmab.modelling import rewards_from_increments
 
 MAX_SPREAD = 0.5  # default upper bound of the arm-level spread of log increments
 
@@ -37,9 +38,7 @@ def model(data, context):
         raise ValueError("the features model needs a feature table, shape (N, F) (features=...)")
     n_arms, n_states = data.transitions.shape[:2]
     features = jnp.asarray(context.features)
-    max_spread = context.option("max_spread", MAX_SPREAD)
-    if not (isinstance(max_spread, (int, float)) and max_spread > 0):
-        raise ValueError(f"max_spread must be a positive number; got {max_spread!r}")
+    max_spread = context.positive_option("max_spread", MAX_SPREAD)
     with numpyro.plate("increment", n_states - 1, dim=-1):
         intercept = numpyro.sample("intercept", dist.Normal(jnp.log(context.reward_scale / 2), 1.0))
         spread = numpyro.sample("spread", dist.Uniform(0.0, float(max_spread)))
@@ -48,8 +47,7 @@ def model(data, context):
         with numpyro.plate("arm", n_arms, dim=-2):
             z = numpyro.sample("z", dist.Normal(0.0, 1.0))
     increments = numpyro.deterministic("increments", jnp.exp(intercept + features @ weights + spread * z))
-    rewards = jnp.concatenate([jnp.zeros_like(increments[:, :1]), jnp.cumsum(increments, axis=1)], axis=1)
-    numpyro.deterministic("rewards", rewards)
+    rewards = numpyro.deterministic("rewards", rewards_from_increments(increments))
     expert_factor(rewards, data, temperature=context.temperature, kind=context.kind)
 
 
@@ -59,5 +57,4 @@ def predict(posterior, features, rng_key):
     features = jnp.asarray(features)
     noise = jax.random.normal(rng_key, (intercept.shape[0], features.shape[0], intercept.shape[-1]))
     log_increments = intercept[:, None, :] + jnp.einsum("nf,dfm->dnm", features, weights) + spread[:, None, :] * noise
-    increments = jnp.exp(log_increments)
-    return jnp.concatenate([jnp.zeros_like(increments[..., :1]), jnp.cumsum(increments, axis=-1)], axis=-1)
+    return rewards_from_increments(jnp.exp(log_increments))

@@ -26,6 +26,7 @@ import numpyro
 import numpyro.distributions as dist
 
 from bayes_rmab.likelihood import expert_factor
+from bayes_rmab.modelling import rewards_from_increments
 
 MAX_SPREAD = 0.5  # default upper bound of the within-group spread of log increments
 
@@ -42,9 +43,7 @@ def model(data, context):
     if context.groups is None:
         raise ValueError("the hierarchical model needs a risk group for every arm (groups=...)")
     n_arms, n_states = data.transitions.shape[:2]
-    max_spread = context.option("max_spread", MAX_SPREAD)
-    if not (isinstance(max_spread, (int, float)) and max_spread > 0):
-        raise ValueError(f"max_spread must be a positive number; got {max_spread!r}")
+    max_spread = context.positive_option("max_spread", MAX_SPREAD)
     with numpyro.plate("increment", n_states - 1, dim=-1):
         with numpyro.plate("group", context.n_groups, dim=-2):
             mu = numpyro.sample("group_log_increment", dist.Normal(jnp.log(context.reward_scale / 2), 1.0))
@@ -53,6 +52,5 @@ def model(data, context):
             z = numpyro.sample("z", dist.Normal(0.0, 1.0))
     groups = jnp.asarray(context.groups)
     increments = numpyro.deterministic("increments", jnp.exp(mu[groups] + sigma[groups] * z))
-    rewards = jnp.concatenate([jnp.zeros_like(increments[:, :1]), jnp.cumsum(increments, axis=1)], axis=1)
-    numpyro.deterministic("rewards", rewards)
+    rewards = numpyro.deterministic("rewards", rewards_from_increments(increments))
     expert_factor(rewards, data, temperature=context.temperature, kind=context.kind)

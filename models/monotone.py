@@ -17,6 +17,7 @@ import numpyro
 import numpyro.distributions as dist
 
 from bayes_rmab.likelihood import expert_factor
+from bayes_rmab.modelling import rewards_from_increments
 
 DIMS = {"z": ["arm", "increment"], "increments": ["arm", "increment"], "rewards": ["arm", "state"]}
 PRIORS = ("halfnormal", "lognormal")
@@ -31,11 +32,6 @@ def increments_from_normal(z, context):
     if prior == "lognormal":
         return jnp.exp(jnp.log(context.reward_scale / 2) + z)
     raise ValueError(f"increment_prior must be one of {PRIORS}; got {prior!r}")
-
-
-def rewards_from_increments(increments):
-    """increments: (..., N, M-1) -> rewards (..., N, M) with a zero first column."""
-    return jnp.concatenate([jnp.zeros_like(increments[..., :1]), jnp.cumsum(increments, axis=-1)], axis=-1)
 
 
 def model(data, context):

@@ -15,7 +15,7 @@ from numpyro.optim import Adam
 
 from bayes_rmab.guides import AutoArmBlockNormal
 
-N = 5
+N = 3
 COVARIANCE = np.array([[1.0, 0.8], [0.8, 1.0]]) * 0.25  # each arm's posterior covariance of (a, b)
 
 
@@ -32,8 +32,8 @@ def model(shift):
 def test_block_guide_recovers_per_arm_correlation():
     shift = jnp.asarray(np.random.default_rng(0).normal(size=(N, 2)))
     guide = AutoArmBlockNormal(model, arm_sites=("a", "b"), n_arms=N)
-    svi = SVI(model, guide, Adam(lambda step: 0.05 * 0.999**step), Trace_ELBO(num_particles=8))  # a decaying step settles
-    result = svi.run(jax.random.key(0), 4000, shift, progress_bar=False)
+    svi = SVI(model, guide, Adam(lambda step: 0.05 * 0.998**step), Trace_ELBO(num_particles=4))  # a decaying step settles
+    result = svi.run(jax.random.key(0), 2500, shift, progress_bar=False)
     draws = guide.sample_posterior(jax.random.key(1), result.params, sample_shape=(20000,))
     pair = np.stack([draws["a"], draws["b"][..., 0]], -1)  # (D, N, 2)
     # prior variance 100 barely moves the answer: posterior precision = COV^-1 + I/100

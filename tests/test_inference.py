@@ -182,8 +182,12 @@ def test_fit_result_helpers(nuts_fit):
     np.testing.assert_allclose(nuts_fit.rewards("median"), np.median(nuts_fit.reward_draws(), axis=0))
     assert nuts_fit.reward_draws().shape == (SHORT_NUTS.num_chains * SHORT_NUTS.num_samples, N_ARMS, N_STATES)
     summary = nuts_fit.summary()
-    assert len(summary) == N_ARMS * (N_STATES - 1)  # the anchored state-0 column is not reported
-    assert all("silent" not in label.split(",")[-1] for label in summary.index)
+    rewards = [label for label in summary.index if label.startswith("rewards[")]
+    assert len(rewards) == N_ARMS * (N_STATES - 1)  # the anchored state-0 column is not reported
+    assert all("silent" not in label.split(",")[-1] for label in rewards)
+    # the rest are the parameters the diagnostics flagged (this short run has some)
+    flagged = {p.quantity for p in nuts_fit.problems if p.quantity}
+    assert set(summary.index) - set(rewards) == flagged - set(rewards)
     text = str(nuts_fit)
     assert "model='monotone'" in text and "method='nuts'" in text and "2 chain(s) x 20 draw(s)" in text
 

@@ -180,20 +180,6 @@ def test_inverted_fraction_hand_made():
 # policy value
 
 
-def test_top_k_mask_matches_lexicographic_sort():
-    """Reference: np.lexsort on (primary desc, secondary desc, arm asc); small values force ties and collisions."""
-    rng = np.random.default_rng(0)
-    for primary_high, secondary_high in ((4, 4), (1000, 2**32)):
-        primary = rng.integers(0, primary_high, size=(2, 6, 12)).astype(np.uint32)
-        secondary = rng.integers(0, secondary_high, size=(2, 6, 12), dtype=np.uint64).astype(np.uint32)
-        got = np.asarray(metrics._top_k_mask(jnp.asarray(primary), jnp.asarray(secondary), 4, 10))
-        want = np.zeros_like(got)
-        for index in np.ndindex(primary.shape[:-1]):
-            order = np.lexsort((np.arange(12), -secondary[index].astype(np.int64), -primary[index].astype(np.int64)))
-            want[index + (order[:4],)] = True
-        np.testing.assert_array_equal(got, want)
-
-
 def _top_k_subsets(scores, k):
     """The K-subsets a strict top-K with uniform random tie-breaking can choose (each equally likely)."""
     n = len(scores)

@@ -26,7 +26,7 @@ from bayes_rmab.inference import FitWarning, fit
 from bayes_rmab.likelihood import expert_data
 from bayes_rmab.methods import MAP, NUTS, VI
 from bayes_rmab.metrics import inverted_fraction
-from bayes_rmab.modelling import ModelContext, load_model
+from bayes_rmab.modelling import ModelContext, encode_groups, load_model
 from bayes_rmab.simulate import random_rewards, random_rmab, rollout
 
 ALPHA = 1e-4
@@ -119,6 +119,15 @@ def test_monotone_marks_the_sign_of_z_unidentified():
 
 
 # --- hierarchical -------------------------------------------------------------------------------------
+
+
+def test_groups_are_coded_in_order_of_first_appearance():
+    """As the user wrote them: "10" before "2" only when the data list it first; ints become labels."""
+    codes, names = encode_groups(np.array(["2", "10", "2", "b", "10"]), 5)
+    assert names == ["2", "10", "b"] and codes.tolist() == [0, 1, 0, 2, 1]
+    codes, names = encode_groups(np.array([10, 2, 2]), 3)
+    assert names == ["10", "2"] and codes.tolist() == [0, 1, 1]
+    assert encode_groups(None, 3) == (None, None)
 
 
 def test_hierarchical_needs_groups(data):

@@ -80,7 +80,7 @@ def brute_force_cells(states, actions, groups, n_states):
                 for group in ("all", groups[i]):
                     decisions, pulls = cells.get((group, states[j, h, i]), (0, 0))
                     cells[(group, states[j, h, i])] = (decisions + 1, pulls + actions[j, h, i])
-    names = ["all"] + sorted(set(groups))
+    names = ["all"] + list(dict.fromkeys(groups))  # groups in order of first appearance, as written
     return {(g, s): cells.get((g, s), (0, 0)) for g in names for s in range(n_states)}
 
 

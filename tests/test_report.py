@@ -9,6 +9,7 @@ import pytest
 from bayes_rmab._arviz import az
 from bayes_rmab.cohort import demo_cohort, simulate_current_rule
 from bayes_rmab.data import RMABDataset
+from bayes_rmab.diagnostics import Problem
 from bayes_rmab.inference import FitResult
 from bayes_rmab.planning import CallPlan
 from bayes_rmab.problem import Trajectories
@@ -100,7 +101,9 @@ def test_csv_numbers_are_the_posterior_quantiles(tmp_path, dataset, draws):
 
 
 def test_problems_are_explained(tmp_path, dataset, draws):
-    result = fake_fit(dataset, draws, problems=["R-hat up to 1.200 (> 1.01): the chains disagree; run longer"])
+    # the plain words follow the problem's code (bayes_rmab.diagnostics), not its wording
+    result = fake_fit(dataset, draws, problems=[Problem("rhat", "R-hat up to 1.200 (> 1.01): the chains disagree; "
+                                                        "run longer", "rewards[B0001, adherent]")])
     html_path, _ = write_report(tmp_path / "r.html", result, dataset)
     page = page_of(html_path)
     assert "Not yet." in page

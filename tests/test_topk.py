@@ -7,6 +7,7 @@ References used here, each written differently from `bayes_rmab.topk`:
   step, no JAX, no custom derivative rule).
 * central finite differences in float64 for every derivative (reverse and forward mode).
 * `brute_force_subset_log_prob`: the k-subset law by listing every subset with `itertools`.
+* the hard top-k against `np.lexsort` on (score descending, tie-break descending, arm ascending).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from bayes_rmab.topk import (
     log_elementary_symmetric_prefixes,
     sinkhorn_topk,
     soft_topk,
+    top_k_mask,
     topk_threshold,
     xie_soft_topk,
 )
@@ -380,3 +382,38 @@ def test_a_nan_score_spoils_only_its_own_row():
     p = soft_topk(spoiled, 5, temperature=0.2)
     assert np.isnan(np.asarray(p[0])).all()
     np.testing.assert_allclose(p[1:], soft_topk(scores[1:], 5, temperature=0.2), rtol=0, atol=1e-12)
+
+
+# --- hard top-k -------------------------------------------------------------------------------------
+
+
+def test_top_k_mask_matches_lexicographic_sort():
+    """Reference: np.lexsort on (primary desc, secondary desc, arm asc); small values force ties and collisions."""
+    rng = np.random.default_rng(0)
+    for primary_high, secondary_high in ((4, 4), (1000, 2**32)):
+        primary = rng.integers(0, primary_high, size=(2, 6, 12)).astype(np.uint32)
+        secondary = rng.integers(0, secondary_high, size=(2, 6, 12), dtype=np.uint64).astype(np.uint32)
+        got = np.asarray(top_k_mask(jnp.asarray(primary), 4, tie_break=jnp.asarray(secondary), score_bits=10))
+        want = np.zeros_like(got)
+        for index in np.ndindex(primary.shape[:-1]):
+            order = np.lexsort((np.arange(12), -secondary[index].astype(np.int64), -primary[index].astype(np.int64)))
+            want[index + (order[:4],)] = True
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("k", [0, 1, 4, 12])
+def test_top_k_mask_without_tie_break_prefers_the_lower_arm(k):
+    """Reference: a stable sort on the negated scores (equal scores keep arm order); few values force ties."""
+    rng = np.random.default_rng(1)
+    scores = rng.integers(0, 3, size=(3, 5, 12)).astype(np.float64) - 1.0
+    got = np.asarray(top_k_mask(jnp.asarray(scores), k))
+    assert got.dtype == bool and got.shape == scores.shape
+    want = np.zeros(scores.shape, bool)
+    for index in np.ndindex(scores.shape[:-1]):
+        want[index + (np.argsort(-scores[index], kind="stable")[:k],)] = True
+    np.testing.assert_array_equal(got, want)
+
+
+def test_top_k_mask_tie_break_needs_integer_ranks():
+    with pytest.raises(TypeError, match="unsigned integer ranks"):
+        top_k_mask(jnp.zeros((2, 4)), 1, tie_break=jnp.zeros((2, 4), jnp.uint32))

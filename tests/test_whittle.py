@@ -4,7 +4,7 @@
   step), within 1e-8 in float64, for M in {2, 3, 5, 10} and gamma in {0.5, 0.9, 0.99};
 * derivatives: central finite differences, of the library itself (raw and row-preserving directions)
   and of the reference (row-preserving directions only);
-* the facts of DESIGN.md section 2: shift invariance, positive homogeneity, the bound
+* the facts the solver rests on: shift invariance, positive homogeneity, the bound
   ``|W| <= gamma span(R) / (1 - gamma)``, the 2-state tables, detection of a non-indexable arm.
 """
 
