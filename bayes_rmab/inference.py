@@ -294,20 +294,14 @@ def _expert_data(dataset: RMABDataset, *, joint: bool) -> ExpertData:
 def _fit_cut(dataset, mode: CutTransitions, seed, settings_) -> FitResult:
     """The cut posterior: a fixed-transition fit per imputation (`uncertain_transitions.fit_cut`), pooled."""
 
-    coded = []  # each imputation's problems, with their codes (fit_cut pools the sentences only)
-
     def fit_fixed(imputed, imputation_seed):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FitWarning)  # reported once, pooled, below
-            result = fit(imputed, seed=imputation_seed, transitions="fixed", **settings_)
-        coded.append(result.problems)
-        return result
+            return fit(imputed, seed=imputation_seed, transitions="fixed", **settings_)
 
-    idata, pooled, _ = fit_cut(fit_fixed, dataset, mode, seed=seed)
-    # fit_cut's sentences, in its order (imputation by imputation), given back their codes
-    flat = [problem for found in coded for problem in found]
-    problems = ([problem.with_message(text) for problem, text in zip(flat, pooled)] if len(flat) == len(pooled)
-                else [Problem("unspecified", text) for text in pooled])
+    idata, results = fit_cut(fit_fixed, dataset, mode, seed=seed)
+    problems = [problem.with_message(f"imputation {d + 1} of {mode.imputations}: {problem}")
+                for d, result in enumerate(results) for problem in result.problems]
     idata.constant_data["transitions"] = (("arm", "state", "action", "next_state"), dataset.problem.transitions.copy())
     first = idata.posterior.attrs
     messages, codes = problems_to_json(problems)

@@ -69,13 +69,12 @@ def resolve_transitions(option, dataset: RMABDataset) -> str | CutTransitions:
 def fit_cut(fit_fixed: Callable, dataset: RMABDataset, option: CutTransitions, *, seed: int):
     """Multiple imputation: ``fit_fixed(dataset_d, seed_d)`` for each transition draw, pooled.
 
-    Returns (idata, problems, transition draws (D, N, M, 2, M)); every imputation's posterior keeps
-    its chains, and the draws of all imputations are concatenated along ``draw``.
+    Returns (idata, the imputations' results); every imputation's posterior keeps its chains, the
+    draws of all imputations are concatenated along ``draw``, each with its ``transitions``.
     """
     generator = np.random.default_rng([seed, 7193])  # its own stream: the fits' seeds stay seed + d
-    concentration = dataset.transition_concentration
-    draws = _dirichlet_rows(generator, concentration, option.imputations)
-    results, problems = [], []
+    draws = _dirichlet_rows(generator, dataset.transition_concentration, option.imputations)
+    results = []
     for imputation, transitions in enumerate(draws):
         imputed = dataclasses.replace(
             dataset,
@@ -84,11 +83,8 @@ def fit_cut(fit_fixed: Callable, dataset: RMABDataset, option: CutTransitions, *
             transition_concentration=None,
             group_transitions=None,
         )
-        result = fit_fixed(imputed, seed + imputation)
-        results.append(result)
-        problems += [f"imputation {imputation + 1} of {option.imputations}: {p}" for p in result.problems]
-    idata = _pool([r.idata for r in results], draws)
-    return idata, problems, draws
+        results.append(fit_fixed(imputed, seed + imputation))
+    return _pool([r.idata for r in results], draws), results
 
 
 def _dirichlet_rows(generator, concentration, count):

@@ -25,7 +25,7 @@ import pytest
 from bayes_rmab import modelling
 from bayes_rmab._arviz import az
 from bayes_rmab.data import RMABDataset
-from bayes_rmab.inference import METHODS, FitWarning, diagnose, fit, load_fit
+from bayes_rmab.inference import METHODS, FitWarning, fit, load_fit
 from bayes_rmab.likelihood import expert_data, trajectory_log_likelihood
 from bayes_rmab.methods import MAP, NUTS, VI
 from bayes_rmab.metrics import soft_k_l2_callback, soft_pull_probabilities
