@@ -185,13 +185,17 @@ def sample_k_subset(key, logits, k) -> Array:
     return chosen
 
 
-def simulate_call_logs(key: Array, transitions, *, weeks: int, call_rate: float) -> tuple[np.ndarray, np.ndarray]:
-    """Call logs under a random calling rule.  transitions: (N, M, 2, M) -> states (T, N), calls (T, N) int.
+def simulate_call_logs(key: Array, transitions, *, weeks: int, call_rate: float, risk_groups=None):
+    """Call logs under a random calling rule.  transitions: (N, M, 2, M) -> `~bayes_rmab.ingest.CallLogs`.
 
     Each week each beneficiary is called independently with probability ``call_rate`` (the rule a
-    programme without a planner might follow); first states are uniform.  For studies of how well
-    transitions estimated from such logs (`bayes_rmab.ingest.estimate_transitions`) serve a fit.
+    programme without a planner might follow); first states are uniform.  Beneficiaries are ``b0``,
+    ``b1``, ..., weeks ``0..T-1``, all in one risk group ``"all"`` unless ``risk_groups`` (N,) says
+    otherwise.  For studies of how well transitions estimated from such logs
+    (`bayes_rmab.ingest.estimate_transitions`) serve a fit.
     """
+    from bayes_rmab.ingest import CallLogs
+
     transitions = np.asarray(transitions, dtype=np.float64)
     if not (isinstance(weeks, (int, np.integer)) and weeks >= 2):
         raise ValueError(f"weeks must be an integer >= 2 (a transition needs two weeks); got {weeks!r}")
@@ -210,4 +214,6 @@ def simulate_call_logs(key: Array, transitions, *, weeks: int, call_rate: float)
         return following, states
 
     _, states = jax.lax.scan(week, start, (calls, jax.random.split(move_key, weeks)))
-    return np.asarray(states, dtype=np.int64), np.asarray(calls, dtype=np.int64)
+    groups = np.full(n_arms, "all") if risk_groups is None else np.asarray(risk_groups)
+    return CallLogs(np.array([f"b{i}" for i in range(n_arms)]), np.arange(weeks), np.asarray(states, dtype=np.int64),
+                    np.asarray(calls, dtype=np.int64), groups, n_states=n_states)

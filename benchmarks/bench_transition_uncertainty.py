@@ -18,7 +18,6 @@ import time
 import warnings
 
 import jax
-import numpy as np
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -37,16 +36,14 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def logged_dataset(seed: int, n_arms: int, budget: int):
     import bayes_rmab as br
-    from bayes_rmab.ingest import CallLogs, estimate_transitions, logs_to_dataset
+    from bayes_rmab.ingest import estimate_transitions, logs_to_dataset
     from bayes_rmab.simulate import simulate_call_logs
 
     keys = jax.random.split(jax.random.key(seed), 4)
     problem = br.random_rmab(keys[0], n_arms, 2, budget=budget, discount=0.99)
     truth = br.random_rewards(keys[1], n_arms, 2)
     experts = br.rollout(keys[2], problem, truth, n_trajectories=3, horizon=10, temperature=0.1)
-    states, calls = simulate_call_logs(keys[3], problem.transitions, weeks=26, call_rate=0.1)
-    logs = CallLogs(np.array([f"b{i}" for i in range(n_arms)]), np.arange(26), states, calls,
-                    np.array(["all"] * n_arms), n_states=2)
+    logs = simulate_call_logs(keys[3], problem.transitions, weeks=26, call_rate=0.1)
     return logs_to_dataset(logs, estimate_transitions(logs), budget=budget, discount=0.99, trajectories=experts)
 
 

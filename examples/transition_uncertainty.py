@@ -63,7 +63,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def simulate_replication(key, args, weeks):
     """(dataset from the logs, dataset with the true transitions, true rewards (N, 2))."""
     import bayes_rmab as br
-    from bayes_rmab.ingest import CallLogs, estimate_transitions, logs_to_dataset
+    from bayes_rmab.ingest import estimate_transitions, logs_to_dataset
     from bayes_rmab.simulate import random_transitions, simulate_call_logs
 
     keys = jax.random.split(key, 4)
@@ -74,9 +74,7 @@ def simulate_replication(key, args, weeks):
     problem = br.RMAB(transitions, args.budget, args.discount)
     experts = br.rollout(keys[2], problem, truth, n_trajectories=args.trajectories, horizon=args.horizon,
                          temperature=args.temperature)
-    states, calls = simulate_call_logs(keys[3], transitions, weeks=weeks, call_rate=args.call_rate)
-    logs = CallLogs(np.array([f"b{i:03d}" for i in range(n)]), np.arange(weeks), states, calls,
-                    np.array(["all"] * n), n_states=2)
+    logs = simulate_call_logs(keys[3], transitions, weeks=weeks, call_rate=args.call_rate)
     estimate = estimate_transitions(logs)
     from_logs = logs_to_dataset(logs, estimate, budget=args.budget, discount=args.discount, trajectories=experts)
     known = br.RMABDataset(problem, experts)

@@ -17,7 +17,7 @@ import reference
 
 import bayes_rmab as br
 from bayes_rmab.data import RMABDataset, load_dataset, save_dataset
-from bayes_rmab.ingest import CallLogs, estimate_prior_strength, estimate_transitions, logs_to_dataset
+from bayes_rmab.ingest import estimate_prior_strength, estimate_transitions, logs_to_dataset
 from bayes_rmab.likelihood import expert_data, non_indexable_count, trajectory_log_likelihood, with_transitions
 from bayes_rmab.simulate import simulate_call_logs
 from bayes_rmab.whittle import two_state_tables, whittle
@@ -78,9 +78,8 @@ def test_two_state_closed_form_gradient_in_transitions():
 def logged_dataset(seed=0, n_arms=12, weeks=20, prior_strength="estimate"):
     key = jax.random.key(seed)
     transitions = br.simulate.random_transitions(key, n_arms, 2)
-    states, calls = simulate_call_logs(jax.random.fold_in(key, 1), transitions, weeks=weeks, call_rate=0.3)
     groups = np.array(["high", "low", "high"] * (n_arms // 3))
-    logs = CallLogs(np.array([f"b{i}" for i in range(n_arms)]), np.arange(weeks), states, calls, groups, n_states=2)
+    logs = simulate_call_logs(jax.random.fold_in(key, 1), transitions, weeks=weeks, call_rate=0.3, risk_groups=groups)
     estimate = estimate_transitions(logs, prior_strength=prior_strength)
     problem = br.RMAB(estimate.transitions, 2, 0.9)
     experts = br.rollout(jax.random.fold_in(key, 2), problem, np.tile([0.0, 1.0], (n_arms, 1)), n_trajectories=2,
@@ -157,7 +156,8 @@ def test_prior_strength_is_the_dirichlet_multinomial_maximum():
 def test_simulated_logs_follow_their_transitions():
     """Frequencies of 20,000 simulated moves within 4.5 binomial standard errors (false alarm < 1e-4 per cell)."""
     transitions = np.array([[[[0.9, 0.1], [0.4, 0.6]], [[0.3, 0.7], [0.1, 0.9]]]] * 50)
-    states, calls = simulate_call_logs(jax.random.key(3), transitions, weeks=400, call_rate=0.5)
+    logs = simulate_call_logs(jax.random.key(3), transitions, weeks=400, call_rate=0.5)
+    states, calls = logs.states, logs.calls
     counts = np.zeros((2, 2, 2))
     np.add.at(counts, (states[:-1].ravel(), calls[:-1].ravel(), states[1:].ravel()), 1)
     frequencies = counts[..., 1] / counts.sum(-1)
