@@ -5,29 +5,27 @@ and the command line's input errors answer without importing JAX, NumPyro and Ar
 """
 
 import importlib
-import sys
-import types
 
 # module -> the public names it defines; every name here is in __all__ and the other way round
 _DEFINED_IN = {
-    "bayes_rmab.data": ("RMABDataset", "load_dataset", "save_dataset"),
-    "bayes_rmab.diagnostics": ("Problem", "Verdict", "verdict"),
-    "bayes_rmab.dfirl": ("DFIRLInfo", "DFIRLState", "STOP_REASONS", "dfirl_init", "dfirl_rewards", "dfirl_run", "dfirl_step"),
-    "bayes_rmab.inference": ("FitResult", "FitWarning", "fit", "load_fit"),
-    "bayes_rmab.likelihood": ("ExpertData", "expert_data", "expert_factor", "log_likelihood", "trajectory_log_likelihood"),
-    "bayes_rmab.maxent": ("MaxEntResult", "maxent_irl"),
-    "bayes_rmab.methods": ("MAP", "NUTS", "VI"),
-    "bayes_rmab.metrics": (
+    "bayes_rmab.core.data": ("RMABDataset", "load_dataset", "save_dataset"),
+    "bayes_rmab.inference.diagnostics": ("Problem", "Verdict", "verdict"),
+    "bayes_rmab.inference.dfirl": ("DFIRLInfo", "DFIRLState", "STOP_REASONS", "dfirl_init", "dfirl_rewards", "dfirl_run", "dfirl_step"),
+    "bayes_rmab.inference.fitting": ("FitResult", "FitWarning", "fit", "load_fit"),
+    "bayes_rmab.core.likelihood": ("ExpertData", "expert_data", "expert_factor", "log_likelihood", "trajectory_log_likelihood"),
+    "bayes_rmab.baseline.maxent": ("MaxEntResult", "maxent_irl"),
+    "bayes_rmab.inference.methods": ("MAP", "NUTS", "VI"),
+    "bayes_rmab.core.metrics": (
         "PolicyValue", "inverted_fraction", "normalised_value", "policy_value", "reward_difference_error", "soft_k_l2",
         "soft_k_l2_callback",
     ),
-    "bayes_rmab.modelling": ("ModelContext", "load_model", "rewards_from_increments"),
-    "bayes_rmab.ppc": ("PPCResult", "posterior_predictive_check"),
-    "bayes_rmab.problem": ("RMAB", "Trajectories"),
-    "bayes_rmab.simulate": ("random_rewards", "random_rmab", "rollout", "simulate_call_logs"),
-    "bayes_rmab.uncertain_transitions": ("CutTransitions",),
-    "bayes_rmab.topk": ("k_subset_log_prob", "soft_topk"),
-    "bayes_rmab.whittle": ("WhittleResult", "non_indexable_arms", "whittle", "whittle_indices"),
+    "bayes_rmab.inference.modelling": ("ModelContext", "load_model", "rewards_from_increments"),
+    "bayes_rmab.inference.ppc": ("PPCResult", "posterior_predictive_check"),
+    "bayes_rmab.core.problem": ("RMAB", "Trajectories"),
+    "bayes_rmab.core.simulate": ("random_rewards", "random_rmab", "rollout", "simulate_call_logs"),
+    "bayes_rmab.inference.uncertain_transitions": ("CutTransitions",),
+    "bayes_rmab.core.topk": ("k_subset_log_prob", "soft_topk"),
+    "bayes_rmab.core.whittle": ("WhittleResult", "non_indexable_arms", "whittle", "whittle_indices"),
 }
 _MODULE_OF = {name: module for module, names in _DEFINED_IN.items() for name in names}
 
@@ -44,21 +42,6 @@ def __getattr__(name):
 def __dir__():
     return sorted(set(globals()) | set(_MODULE_OF))
 
-
-class _Package(types.ModuleType):
-    """Keeps a public function ahead of the submodule of the same name (``whittle``), as eager imports did.
-
-    Importing ``bayes_rmab.whittle`` binds the submodule as the package's attribute ``whittle``; that
-    would hide the function from ``from bayes_rmab import whittle``.
-    """
-
-    def __setattr__(self, name, value):
-        if isinstance(value, types.ModuleType) and name in _MODULE_OF:
-            return
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package
 
 __version__ = "0.1.0"
 

@@ -25,7 +25,7 @@ import time
 TARGET_S = 1.5
 HEAVY = ("jax", "numpyro", "arviz")
 # the console script's own lines, so that the timing does not depend on where the venv put it
-ENTRY = "import sys; from bayes_rmab.cli import main; sys.exit(main())"
+ENTRY = "import sys; from bayes_rmab.workflow.cli import main; sys.exit(main())"
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -123,7 +123,7 @@ def _write_data(path: Path, args, n_arms: int, budget: int) -> Path:
     import jax
     import numpy as np
 
-    from bayes_rmab.simulate import random_rewards, random_rmab, rollout
+    from bayes_rmab.core.simulate import random_rewards, random_rmab, rollout
 
     problem_key, rewards_key, rollout_key = jax.random.split(jax.random.key(args.seed), 3)
     problem = random_rmab(problem_key, n_arms, 2, budget=budget, discount=args.discount)
@@ -271,10 +271,10 @@ def _worker(job: dict) -> dict:
     sys.path.insert(0, str(ROOT))
     import numpy as np
 
-    from bayes_rmab._arviz import az
-    from bayes_rmab.inference import fit
-    from bayes_rmab.methods import MAP, NUTS, VI
-    from bayes_rmab.problem import RMAB, Trajectories
+    from bayes_rmab.inference._arviz import az
+    from bayes_rmab.inference.fitting import fit
+    from bayes_rmab.inference.methods import MAP, NUTS, VI
+    from bayes_rmab.core.problem import RMAB, Trajectories
 
     imported = time.perf_counter()
     data = np.load(job["data"])
@@ -324,7 +324,7 @@ def _start_profile(job) -> dict:
 
     import jax
 
-    import bayes_rmab.inference as inference
+    import bayes_rmab.inference.fitting as inference
 
     phases = {}
 

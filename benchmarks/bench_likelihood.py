@@ -234,8 +234,8 @@ def _measure(args, n_arms: int, n_states: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from bayes_rmab.likelihood import expert_data, log_likelihood
-    from bayes_rmab.simulate import random_rmab, rollout
+    from bayes_rmab.core.likelihood import expert_data, log_likelihood
+    from bayes_rmab.core.simulate import random_rmab, rollout
 
     budget = max(1, round(args.budget_fraction * n_arms))
     key = jax.random.fold_in(jax.random.key(args.seed), n_arms * 100 + n_states)
@@ -298,8 +298,8 @@ def _indexable_rewards(key, problem, *, tries=20):
     """
     import jax
 
-    from bayes_rmab.simulate import random_rewards
-    from bayes_rmab.whittle import non_indexable_arms
+    from bayes_rmab.core.simulate import random_rewards
+    from bayes_rmab.core.whittle import non_indexable_arms
 
     n_arms, n_states = problem.n_arms, problem.n_states
     rewards = random_rewards(key, n_arms, n_states)
@@ -337,9 +337,9 @@ def _profile(args, data, objective, fresh_rewards, budget) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from bayes_rmab.likelihood import index_scores
-    from bayes_rmab.topk import topk_threshold
-    from bayes_rmab.whittle import two_state_indices, whittle_indices
+    from bayes_rmab.core.likelihood import index_scores
+    from bayes_rmab.core.topk import topk_threshold
+    from bayes_rmab.core.whittle import two_state_indices, whittle_indices
 
     temperature = args.temperature
 
@@ -397,7 +397,7 @@ def _threshold_iterations(scores, budget, temperature) -> int:
     """
     import jax
 
-    from bayes_rmab.topk import topk_threshold
+    from bayes_rmab.core.topk import topk_threshold
 
     original = jax.lax.while_loop
     seen = []

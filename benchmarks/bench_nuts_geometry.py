@@ -4,7 +4,7 @@ Problems, at the demo's and the seed's settings (temperature 0.1, Bernoulli like
 
 * ``demo``: the cohort of ``bayes-rmab demo`` (100 beneficiaries in three risk groups, 26 weeks of
   logs, transitions estimated with prior strength 10, the experts' edit moving calls low -> high at
-  rate 0.5), built from the library pieces exactly as ``bayes_rmab.cli`` does, for each ``--demo-seeds``
+  rate 0.5), built from the library pieces exactly as ``bayes_rmab.workflow.cli`` does, for each ``--demo-seeds``
   (the demo's ``--seed``); its default fit is the ``hierarchical`` model.
 * ``seed``: the seed paper's N = 100, M = 2, K = 20, J = 3, H = 10, discount 0.99 problem
   (`random_rmab`, `random_rewards`, `rollout`), with three risk groups (arm i in group i mod 3) and
@@ -12,7 +12,7 @@ Problems, at the demo's and the seed's settings (temperature 0.1, Bernoulli like
 
 Each fit is ``fit(dataset, model=..., method="nuts")`` with the demo's 4 chains x (500 + 500), and
 reports its divergences, the largest R-hat and smallest bulk / tail ESS over every identified site
-(the sites `bayes_rmab.inference.diagnose` checks), the wall time (compilation included for the
+(the sites `bayes_rmab.inference.fitting.diagnose` checks), the wall time (compilation included for the
 first fit of a model and shape), and the problems ``fit`` reported.  ``--model-dir`` fits the model
 files of another folder under the same names (e.g. an earlier version, for a before/after table).
 
@@ -62,9 +62,9 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def demo_dataset(seed: int, quick: bool = False):
     """The dataset ``bayes-rmab demo --seed SEED`` fits (its defaults: rate 0.5, prior strength 10)."""
-    from bayes_rmab.cohort import demo_cohort, write_demo_csvs
-    from bayes_rmab.experts import edit_weeks
-    from bayes_rmab.ingest import estimate_transitions, logs_to_dataset, read_logs
+    from bayes_rmab.workflow.cohort import demo_cohort, write_demo_csvs
+    from bayes_rmab.workflow.experts import edit_weeks
+    from bayes_rmab.workflow.ingest import estimate_transitions, logs_to_dataset, read_logs
 
     sizes, weeks = ((4, 4, 4), 8) if quick else ((30, 40, 30), 26)
     cohort = demo_cohort(seed, n_per_group=sizes, weeks=weeks)
@@ -117,7 +117,7 @@ def diagnostics(result, model) -> dict:
     import numpy as np
     import xarray as xr
 
-    from bayes_rmab.modelling import load_model
+    from bayes_rmab.inference.modelling import load_model
 
     posterior = result.idata.posterior
     skip = load_model(model).unidentified

@@ -130,7 +130,7 @@ def _worker(job: dict) -> dict:
     import numpy as np
 
     import bayes_rmab as br
-    from bayes_rmab.likelihood import expert_data, log_likelihood
+    from bayes_rmab.core.likelihood import expert_data, log_likelihood
 
     n_arms = job["n_arms"]
     problem_key, rewards_key, rollout_key = jax.random.split(jax.random.key(job["seed"]), 3)

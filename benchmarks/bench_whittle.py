@@ -35,7 +35,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bayes_rmab.whittle import whittle  # noqa: E402
+from bayes_rmab.core.whittle import whittle  # noqa: E402
 
 # Speed-ups asked of us at N = 10,000 (peer time / our time), by number of states.
 TARGETS = {2: 200.0, 10: 20.0}
@@ -123,7 +123,7 @@ def main(args: argparse.Namespace) -> list[dict]:
     np.seterr(**saved)
     rng = np.random.default_rng(args.seed)
     print(
-        f"bayes_rmab.whittle vs markovianbandit-pkg; discount {args.discount}; jax {jax.__version__} on "
+        f"bayes_rmab.core.whittle vs markovianbandit-pkg; discount {args.discount}; jax {jax.__version__} on "
         f"{jax.devices()[0].platform} ({os.cpu_count()} CPUs, {platform.processor() or platform.machine()}); "
         f"load average {os.getloadavg()[0]:.1f}; OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}"
     )

@@ -9,7 +9,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-from bayes_rmab.files import atomic_path  # noqa: E402
+from bayes_rmab.core.files import atomic_path  # noqa: E402
 
 
 def write_csv(path: Path, rows: list[dict]) -> Path:

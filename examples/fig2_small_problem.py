@@ -5,7 +5,7 @@ seed's generator, instance i seeded with ``seed + i``) and each J, J expert traj
 fitted by
 
 * DF-IRL: our MAP (``br.fit(method=br.MAP.seed())``, 30 epochs of Adam), the seed's decision-focused IRL;
-* ME-IRL: maximum causal entropy IRL on the joint MDP (``bayes_rmab.maxent.maxent_irl``); its
+* ME-IRL: maximum causal entropy IRL on the joint MDP (``bayes_rmab.baseline.maxent.maxent_irl``); its
   ``converged`` flag is a CSV column (its maximum-likelihood reward often does not exist from few
   trajectories; ``--maxent-l2`` adds its L2 penalty).
 
@@ -77,8 +77,8 @@ def _interval(draws: np.ndarray, true_rewards: np.ndarray, level: float = 0.9) -
 
 def main(args: argparse.Namespace) -> dict:
     import bayes_rmab as br
-    from bayes_rmab.maxent import maxent_irl
-    from bayes_rmab.metrics import all_joint_states
+    from bayes_rmab.baseline.maxent import maxent_irl
+    from bayes_rmab.core.metrics import all_joint_states
 
     n_arms, n_states, budget, discount = 2, 2, 1, 0.99
     states = all_joint_states(n_arms, n_states)

@@ -4,11 +4,11 @@ Both methods run in ONE process on the same machine, M = 2, budget K = max(1, N 
 J = 3 expert trajectories of H = 10 steps, gamma = 0.99, temperature 0.1, JAX's default precision
 (float32 unless x64 is enabled).
 
-* DF-IRL: one jitted ``jax.value_and_grad`` of ``bayes_rmab.likelihood.log_likelihood`` at random
+* DF-IRL: one jitted ``jax.value_and_grad`` of ``bayes_rmab.core.likelihood.log_likelihood`` at random
   rewards, for N = 2, 4, 8, ... (powers of two) and the cap itself, up to ``--max-arms`` (10,000 by
   default, 100,000 with ``--paper``).  For M = 2 the per-arm Whittle index tables are built once by
   ``expert_data`` (outside the timed step), as in fitting.
-* ME-IRL: one jitted ``bayes_rmab.maxent.maxent_step`` (the joint-MDP gradient and an Adam update),
+* ME-IRL: one jitted ``bayes_rmab.baseline.maxent.maxent_step`` (the joint-MDP gradient and an Adam update),
   for N = 2, 3, 4, ... until a step takes more than ``--maxent-cap`` seconds (10 s by default, 60 s with
   ``--paper``) or ``maxent`` refuses the size for memory (its ``ValueError`` is recorded as
   ``refused: <message>`` in the CSV's note).
@@ -92,7 +92,7 @@ def _instance(args, n_arms):
 
 
 def time_df_irl(args, n_arms: int) -> dict:
-    from bayes_rmab.likelihood import expert_data, log_likelihood
+    from bayes_rmab.core.likelihood import expert_data, log_likelihood
 
     seed, problem, rewards, trajectories = _instance(args, n_arms)
     data = expert_data(problem, trajectories)
@@ -104,7 +104,7 @@ def time_df_irl(args, n_arms: int) -> dict:
 
 
 def time_me_irl(args, n_arms: int) -> dict:
-    from bayes_rmab.maxent import empirical_statistics, maxent_init, maxent_step, memory_estimate_gb
+    from bayes_rmab.baseline.maxent import empirical_statistics, maxent_init, maxent_step, memory_estimate_gb
 
     seed, problem, rewards, trajectories = _instance(args, n_arms)
     row = dict(method="me-irl", N=n_arms, K=problem.budget, seed=seed)

@@ -46,7 +46,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(args: argparse.Namespace) -> dict:
     import bayes_rmab as br
-    from bayes_rmab.modelling import load_model
+    from bayes_rmab.inference.modelling import load_model
 
     args.out.mkdir(parents=True, exist_ok=True)
     nuts = dict(method=br.NUTS(num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples),

@@ -25,8 +25,8 @@ import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
 
-from bayes_rmab.likelihood import expert_factor
-from bayes_rmab.modelling import rewards_from_increments
+from bayes_rmab.core.likelihood import expert_factor
+from bayes_rmab.inference.modelling import rewards_from_increments
 
 MAX_SPREAD = 0.5  # default upper bound of the within-group spread of log increments
 

@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
 
-from bayes_rmab.likelihood import expert_factor
-from bayes_rmab.modelling import rewards_from_increments
+from bayes_rmab.core.likelihood import expert_factor
+from bayes_rmab.inference.modelling import rewards_from_increments
 
 DIMS = {"z": ["arm", "increment"], "increments": ["arm", "increment"], "rewards": ["arm", "state"]}
 PRIORS = ("halfnormal", "lognormal")

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
 
-from bayes_rmab.likelihood import expert_factor
+from bayes_rmab.core.likelihood import expert_factor
 
 DIMS = {"free_rewards": ["arm", "increment"], "rewards": ["arm", "state"]}
 

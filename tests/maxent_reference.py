@@ -5,7 +5,7 @@ enumerated with ``itertools.product`` (arm 0 most significant, the library's ord
 with ``itertools.combinations``, and for each joint action the full ``M^N x M^N`` transition matrix
 is filled entry by entry as a product of per-arm probabilities.  Soft value iteration, the policy,
 the visitation frequencies and the feature counts are plain loops over steps, states and actions,
-in float64 NumPy.  It shares no code with `bayes_rmab.maxent` (which never builds these matrices).
+in float64 NumPy.  It shares no code with `bayes_rmab.baseline.maxent` (which never builds these matrices).
 
 Horizon convention (the same as the library's): decision steps ``h = 0 .. H-1``, reward of every
 observed state ``s_h`` discounted by ``gamma^h``, ``V_H = 0``, counts of ``s_0 .. s_{H-1}``.

@@ -1,7 +1,7 @@
 """Brute-force Whittle indices and indexability, written for the tests.
 
 Plain NumPy and Python loops, one arm and one state at a time, deliberately unlike
-`bayes_rmab.whittle` (no affine-in-subsidy bookkeeping, no greedy order of states, no JAX):
+`bayes_rmab.core.whittle` (no affine-in-subsidy bookkeeping, no greedy order of states, no JAX):
 
 * `solve_subsidised_mdp` solves the discounted single-arm MDP with passive subsidy ``m`` *exactly*
   by policy iteration: every evaluation is a linear solve, and the loop stops only when no action

@@ -1,4 +1,4 @@
-"""Run by tests/test_sharding.py in a child interpreter with several virtual CPU devices.
+"""Run by tests/inference/test_sharding.py in a child interpreter with several virtual CPU devices.
 
 Prints one JSON object: for each case the largest relative difference between the sharded and the
 single-device result, and how many devices the sharded inputs really span.  Usage:
@@ -20,8 +20,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import bayes_rmab as br  # noqa: E402
-from bayes_rmab.likelihood import expert_data, log_likelihood  # noqa: E402
-from bayes_rmab.sharding import arm_mesh, shard_along_arms, shard_expert_data  # noqa: E402
+from bayes_rmab.core.likelihood import expert_data, log_likelihood  # noqa: E402
+from bayes_rmab.inference.sharding import arm_mesh, shard_along_arms, shard_expert_data  # noqa: E402
 
 
 def relative(a, b) -> float:
@@ -63,7 +63,7 @@ def main() -> dict:
                            progress_bar=False)
             for switch in (False, True)
         }
-    from bayes_rmab.inference import _mesh
+    from bayes_rmab.inference.fitting import _mesh
 
     out["map"] = {
         "mesh_devices": int(_mesh(problem.n_arms, br.MAP(), True).devices.size),

@@ -80,7 +80,7 @@ def test_fig4_timing(tmp_path):
 
 
 def test_fig4_records_maxent_refusal(tmp_path, monkeypatch):
-    import bayes_rmab.maxent as maxent
+    import bayes_rmab.baseline.maxent as maxent
 
     fig4 = load_example("fig4_timing")
     monkeypatch.setattr(maxent, "_machine_memory_gb", lambda: 1e-9)  # every size is refused

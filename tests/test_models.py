@@ -21,13 +21,13 @@ import pytest
 from numpyro.infer import Predictive
 from scipy import stats
 
-from bayes_rmab.data import RMABDataset
-from bayes_rmab.inference import FitWarning, fit
-from bayes_rmab.likelihood import expert_data
-from bayes_rmab.methods import MAP, NUTS, VI
-from bayes_rmab.metrics import inverted_fraction
-from bayes_rmab.modelling import ModelContext, encode_groups, load_model
-from bayes_rmab.simulate import random_rewards, random_rmab, rollout
+from bayes_rmab.core.data import RMABDataset
+from bayes_rmab.inference.fitting import FitWarning, fit
+from bayes_rmab.core.likelihood import expert_data
+from bayes_rmab.inference.methods import MAP, NUTS, VI
+from bayes_rmab.core.metrics import inverted_fraction
+from bayes_rmab.inference.modelling import ModelContext, encode_groups, load_model
+from bayes_rmab.core.simulate import random_rewards, random_rmab, rollout
 
 ALPHA = 1e-4
 Z = stats.norm.ppf(1 - ALPHA / 2)  # 3.89

@@ -1,0 +1,1 @@
+"""The Maximum-Entropy IRL baseline the seed paper compares against."""

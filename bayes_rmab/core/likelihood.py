@@ -1,0 +1,352 @@
+"""Log-likelihood of expert actions under the soft Whittle-index policy, and its NumPyro factor.
+
+At each step the expert pulls arm ``i`` with probability ``soft_topk(W[i, s_i] for all i)``: the
+Whittle index of every arm in its current state, passed through the soft top-k with an explicit
+temperature (the expert's rationality, in reward units).  Two observation models:
+
+* ``"bernoulli"`` — the seed's Eq. 7: arms independent given the step, every step included.
+* ``"exact_k"`` — the observed set of exactly ``K`` pulled arms, ``P(A) ∝ exp(sum_{i in A} W_i / t)``.
+
+Transition terms of Eq. 7 do not depend on the rewards when the transitions are known, so they
+are left out: the value is the log-likelihood up to a reward-independent constant.
+
+Uncertain transitions
+---------------------
+When `ExpertData` carries ``transition_prior`` (the Dirichlet parameters of each transition row,
+estimated from call logs), `expert_factor` makes the transitions a latent site ``"transitions"``
+``(N, M, 2, M)`` with that prior and computes the Whittle indices from each sampled value: rewards
+and transitions are then inferred together (the ``"joint"`` option of `bayes_rmab.fit`).  Every
+model that adds the likelihood through `expert_factor` gets this without a change.  For ``M = 2``
+the indices are a closed form in the transitions (`bayes_rmab.core.whittle.two_state_tables`), so a
+sampled value costs O(N) more; for ``M > 2`` the exact solver runs at every evaluation.
+
+A draw at which some arm is not indexable has no Whittle policy: its log-likelihood is ``-inf``
+(zero posterior mass, so the posterior is restricted to indexable transitions and rewards), never
+NaN; samplers count such proposals as divergences, and `non_indexable_count` tells how many arms.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from bayes_rmab.core.problem import RMAB, Trajectories
+from bayes_rmab.core.topk import k_subset_log_prob, soft_topk, topk_threshold
+from bayes_rmab.core.whittle import two_state_indices, two_state_tables, whittle_indices
+
+__all__ = [
+    "ExpertData",
+    "expert_data",
+    "index_scores",
+    "policy_probabilities",
+    "log_likelihood",
+    "trajectory_log_likelihood",
+    "expert_factor",
+    "arm_indices",
+    "with_transitions",
+    "sample_transitions",
+    "non_indexable_count",
+]
+
+KINDS = ("bernoulli", "exact_k")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ExpertData:
+    """What the likelihood needs, as arrays, built once per dataset by `expert_data`.
+
+    ``budget``, ``discount`` and ``exactly_k`` are static: a jitted likelihood compiles once per
+    problem, not once per call.
+    """
+
+    transitions: Array  # (N, M, 2, M)
+    tables: Array | None  # (N, 2, 2) index tables when M == 2, else None
+    states: Array  # (J, H, N) int8 or int32
+    actions: Array  # (J, H, N) int8
+    budget: int = dataclasses.field(metadata=dict(static=True))
+    discount: float = dataclasses.field(metadata=dict(static=True))
+    exactly_k: bool = dataclasses.field(metadata=dict(static=True))  # every step pulls exactly K arms
+    # (N, M, 2, M) Dirichlet parameters of each transition row when the transitions are uncertain
+    # (`expert_factor` then samples them); None when they are taken as known
+    transition_prior: Array | None = None
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """``(J, H, N)``."""
+        return self.states.shape
+
+
+def expert_data(problem: RMAB, trajectories: Trajectories, *, dtype=None, transition_prior=None) -> ExpertData:
+    """Pack a problem and its expert trajectories for the jitted likelihood.
+
+    For 2-state problems the index tables are computed here, once, so that each likelihood
+    evaluation costs O(J H N) with no linear solves.  ``transition_prior`` (N, M, 2, M), positive:
+    the Dirichlet parameters of each transition row, which makes the transitions uncertain (module
+    docstring); None takes ``problem.transitions`` as known.
+    """
+    trajectories.check_against(problem)
+    transitions = jnp.asarray(problem.transitions, dtype=dtype)
+    if transition_prior is not None:
+        transition_prior = np.asarray(transition_prior, dtype=np.float64)
+        if transition_prior.shape != transitions.shape:
+            raise ValueError(
+                f"transition_prior must have the shape of the transitions (N, M, 2, M) = {transitions.shape}; "
+                f"got {transition_prior.shape}"
+            )
+        bad = np.argwhere(~(transition_prior > 0) | ~np.isfinite(transition_prior))
+        if bad.size:
+            arm, state, action, next_state = bad[0]
+            raise ValueError(
+                f"transition_prior[{arm}, {state}, {action}, {next_state}] = "
+                f"{transition_prior[arm, state, action, next_state]:g}: Dirichlet parameters must be "
+                f"positive and finite ({len(bad)} entries like this)"
+            )
+        transition_prior = jnp.asarray(transition_prior, dtype=transitions.dtype)
+    tables = None
+    if problem.n_states == 2:
+        result = two_state_tables(transitions, problem.discount)
+        bad = np.flatnonzero(~np.asarray(result.indexable).all(axis=1))
+        if bad.size:
+            raise ValueError(f"arms {bad[:10].tolist()} are not indexable; Whittle indices are undefined for them")
+        tables = result.indices
+    state_dtype = jnp.int8 if problem.n_states <= 127 else jnp.int32
+    return ExpertData(
+        transitions=transitions,
+        tables=tables,
+        states=jnp.asarray(trajectories.states, dtype=state_dtype),
+        actions=jnp.asarray(trajectories.actions, dtype=jnp.int8),
+        budget=problem.budget,
+        discount=problem.discount,
+        exactly_k=bool((trajectories.actions.sum(-1) == problem.budget).all()),
+        transition_prior=transition_prior,
+    )
+
+
+def with_transitions(data: ExpertData, transitions: Array) -> ExpertData:
+    """``data`` at other transitions (N, M, 2, M), e.g. a sampled value; 2-state index tables recomputed.
+
+    The result has no ``transition_prior``: its transitions are the given ones.
+    """
+    tables = None if data.tables is None else two_state_tables(transitions, data.discount).indices
+    return dataclasses.replace(data, transitions=transitions, tables=tables, transition_prior=None)
+
+
+@jax.custom_vjp
+def index_scores(indices: Array, states: Array) -> Array:
+    """Each arm's index in its current state.  indices: (N, M), states: (..., N) -> (..., N)."""
+    if indices.shape[1] > 16:
+        return indices[jnp.arange(indices.shape[0]), states.astype(jnp.int32)]
+    # a select per state: XLA's CPU gather took 25x longer at N = 1e6 than at 1e5
+    scores = jnp.broadcast_to(indices[:, 0], states.shape)
+    for state in range(1, indices.shape[1]):
+        scores = jnp.where(states == state, indices[:, state], scores)
+    return scores
+
+
+def _index_scores_fwd(indices, states):
+    return index_scores(indices, states), (states, jnp.zeros((0, indices.shape[1]), indices.dtype))  # M and dtype
+
+
+def _index_scores_bwd(residuals, cotangent):
+    # The transpose of the gather is a scatter-add, and a sum over the leading (J, H) axes is a
+    # reduction over major dimensions; both are slow on XLA's CPU backend at N = 100,000 (a sum of a
+    # (30, N) array took 35x the time of the same sum as a loop of row additions).  So: one loop
+    # over the rows, each adding its cotangent into the column of its arm's state.
+    states, template = residuals
+    n_arms, (n_states, dtype) = states.shape[-1], (template.shape[1], template.dtype)
+    rows = states.reshape(-1, n_arms)
+    cotangent = cotangent.reshape(-1, n_arms).astype(dtype)
+    columns = jnp.arange(n_states, dtype=rows.dtype)
+
+    def add_row(row, total):
+        return total + jnp.where(rows[row][:, None] == columns, cotangent[row][:, None], 0)
+
+    total = jax.lax.fori_loop(0, rows.shape[0], add_row, jnp.zeros((n_arms, n_states), dtype))
+    return total, np.zeros(states.shape, jax.dtypes.float0)
+
+
+index_scores.defvjp(_index_scores_fwd, _index_scores_bwd)
+
+
+def arm_indices(rewards: Array, data: ExpertData) -> Array:
+    """Whittle indices (N, M) at ``data``'s transitions; NaN on arms that are not indexable."""
+    if data.tables is not None:
+        return two_state_indices(data.tables.astype(rewards.dtype), rewards)
+    return whittle_indices(data.transitions.astype(rewards.dtype), rewards, data.discount)
+
+
+def non_indexable_count(rewards: Array, data: ExpertData) -> Array:
+    """How many arms have no Whittle index at these rewards and ``data``'s transitions (a scalar int)."""
+    return jnp.sum(~jnp.all(jnp.isfinite(arm_indices(rewards, data)), axis=-1))
+
+
+def _finite_indices(rewards, data):
+    """(indices with NaN rows zeroed, all arms indexable): zeroed so no NaN reaches a gradient."""
+    indices = arm_indices(rewards, data)
+    finite = jnp.isfinite(indices)
+    return jnp.where(finite, indices, 0), jnp.all(finite)
+
+
+def policy_probabilities(rewards: Array, data: ExpertData, *, temperature) -> Array:
+    """Soft Whittle policy at the observed states.  rewards: (N, M) -> (J, H, N) pull probabilities."""
+    scores = index_scores(arm_indices(rewards, data), data.states)
+    return soft_topk(scores, data.budget, temperature=temperature)
+
+
+def trajectory_log_likelihood(
+    rewards: Array, data: ExpertData, *, temperature, kind: str = "bernoulli", min_probability: float = 1e-10
+) -> Array:
+    """Log-likelihood of each expert trajectory.  rewards: (N, M) -> (J,).
+
+    Parameters
+    ----------
+    rewards : (N, M) array
+    data : ExpertData from `expert_data`
+    temperature : positive float, reward units
+    kind : ``"bernoulli"`` (seed's Eq. 7) or ``"exact_k"`` (the observed K-subset)
+    min_probability : probabilities are clamped to ``[min_probability, 1 - min_probability]`` before
+        the log (Bernoulli model), so one contradicting action cannot send the log-likelihood to -inf.
+
+    Where some arm is not indexable (only possible for M > 2) every trajectory's value is ``-inf``.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}; got {kind!r}")
+    rewards = jnp.asarray(rewards)
+    if rewards.shape != data.transitions.shape[:2]:
+        raise ValueError(f"rewards must have shape (N, M) = {data.transitions.shape[:2]}; got {rewards.shape}")
+    if kind == "exact_k" and not data.exactly_k:
+        raise ValueError(
+            f"kind='exact_k' needs every step to pull exactly K={data.budget} arms; these trajectories "
+            "have steps that pull fewer (use kind='bernoulli')"
+        )
+    return _trajectory_log_likelihood(rewards, data, temperature, kind, min_probability)
+
+
+@partial(jax.jit, static_argnums=(3, 4))
+def _trajectory_log_likelihood(rewards, data, temperature, kind, min_probability):
+    indices, indexable = _finite_indices(rewards, data)
+    scores = index_scores(indices, data.states)  # (J, H, N)
+    if kind == "exact_k":
+        values = jnp.sum(k_subset_log_prob(scores, data.actions, data.budget, temperature=temperature), axis=-1)
+    elif data.budget == scores.shape[-1]:
+        values = jnp.zeros(scores.shape[0], scores.dtype)
+    else:
+        # log p = log sigmoid(z): exact for any finite z; clamping p is clamping z
+        bound = float(np.log((1 - min_probability) / min_probability))
+        temperature = jnp.asarray(temperature, scores.dtype)
+        values = jnp.sum(_bernoulli_step_log_likelihood(scores, data.actions, data.budget, bound, temperature), axis=-1)
+    return jnp.where(indexable, values, -jnp.inf)
+
+
+# CPU blocking of the (J*H, N) rows: a block and its gradient stay in cache (2 MiB of L2 per core here)
+# through every Newton iteration of the threshold instead of re-reading a (J, H, N) array that has left
+# the cache; at least a few rows per block, because XLA's CPU reductions over a single long row are slow.
+_CPU_BLOCK_BYTES = 2**21
+_CPU_BLOCK_MIN_ROWS = 4
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _bernoulli_step_log_likelihood(scores, actions, budget, bound, temperature):
+    """Eq. 7 at every step: ``sum_i log P(a_i | soft top-k)``.  scores, actions: (..., N) -> (...,)."""
+    return _bernoulli_forward(scores, actions, budget, bound, temperature)[0]
+
+
+def _bernoulli_forward(scores, actions, budget, bound, temperature):
+    """Value and gradient, block by block of rows.  scores: (..., N) -> (...,), ((..., N), (...,))."""
+    batch, n = scores.shape[:-1], scores.shape[-1]
+    rows = scores.reshape(-1, n)
+    block = rows.shape[0]
+    if jax.default_backend() == "cpu":
+        block = min(block, max(_CPU_BLOCK_MIN_ROWS, _CPU_BLOCK_BYTES // (n * rows.dtype.itemsize)))
+    values, d_scores, d_temperature = jax.lax.map(
+        lambda row: _bernoulli_row(row[0], row[1], budget, bound, temperature),
+        (rows, actions.reshape(-1, n)),
+        batch_size=block,
+    )
+    values = values.reshape(batch)
+    return values, (d_scores.reshape(scores.shape), d_temperature.reshape(batch))
+
+
+def _bernoulli_row(scores, actions, budget, bound, temperature):
+    """One row's value, d/d scores and d/d temperature in closed form.  scores: (N,).
+
+    With ``z_i = (x_i - lam) / t`` and ``lam`` the threshold, ``dz_j/dx_i = (delta_ij - w_i / sum w) / t``
+    (implicit function theorem on ``sum_i sigmoid(z_i) = K``, ``w = p (1 - p)``), so the gradient of
+    ``sum_j f(z_j)`` is ``(g_i - w_i sum g / sum w) / t`` with ``g = f'(z)``: one pass, no transpose.
+    """
+    lam = topk_threshold(scores, budget, temperature)
+    z = (scores - lam[..., None]) / temperature
+    clipped = jnp.clip(z, -bound, bound)
+    pulled = actions > 0
+    values = jnp.sum(jnp.where(pulled, jax.nn.log_sigmoid(clipped), jax.nn.log_sigmoid(-clipped)), axis=-1)
+    p = jax.nn.sigmoid(z)
+    g = jnp.where(jnp.abs(z) < bound, pulled - p, 0)  # d log P / dz; zero where the clamp holds
+    w = p * (1 - p)
+    total_w = jnp.maximum(jnp.sum(w, axis=-1, keepdims=True), jnp.finfo(scores.dtype).tiny)
+    d_scores = (g - w * (jnp.sum(g, axis=-1, keepdims=True) / total_w)) / temperature
+    # dz_j/dt = (sum_i w_i z_i / sum w - z_j) / t
+    mean_z = jnp.sum(w * z, axis=-1, keepdims=True) / total_w
+    d_temperature = jnp.sum(g * (mean_z - z), axis=-1) / temperature
+    return values, d_scores, d_temperature
+
+
+def _bernoulli_bwd(budget, bound, residuals, cotangent):
+    d_scores, d_temperature = residuals
+    # actions are integers: their cotangent is float0 zeros
+    d_actions = np.zeros(d_scores.shape, jax.dtypes.float0)
+    return cotangent[..., None] * d_scores, d_actions, jnp.sum(cotangent * d_temperature)
+
+
+_bernoulli_step_log_likelihood.defvjp(_bernoulli_forward, _bernoulli_bwd)
+
+
+def log_likelihood(rewards: Array, data: ExpertData, *, temperature, kind: str = "bernoulli", **options) -> Array:
+    """Total log-likelihood of all expert trajectories (a scalar).  rewards: (N, M)."""
+    return jnp.sum(trajectory_log_likelihood(rewards, data, temperature=temperature, kind=kind, **options))
+
+
+def expert_factor(rewards: Array, data: ExpertData, *, temperature, kind: str = "bernoulli", name: str = "expert_actions"):
+    """Add the expert-action likelihood to a NumPyro model, one factor per trajectory.
+
+    The factor sits inside ``numpyro.plate("trajectory", J)``, so ArviZ receives a pointwise
+    log-likelihood of shape (chain, draw, trajectory) and ``az.loo`` treats trajectories as
+    observations.  With ``data.transition_prior`` set, the transitions are first sampled as the site
+    ``"transitions"`` (N, M, 2, M), each row from its Dirichlet prior, and the indices follow them.
+    """
+    import numpyro
+
+    if data.transition_prior is not None:
+        data = with_transitions(data, sample_transitions(data.transition_prior))
+    per_trajectory = trajectory_log_likelihood(rewards, data, temperature=temperature, kind=kind)
+    with numpyro.plate("trajectory", data.states.shape[0]):
+        numpyro.factor(name, per_trajectory)
+
+
+def sample_transitions(transition_prior: Array, name: str = "transitions") -> Array:
+    """Uncertain transitions in a NumPyro model: every row ``[i, s, a, :]`` Dirichlet.  (N, M, 2, M) -> same.
+
+    The latent site is ``"<name>_unconstrained"`` (N, M, 2, M-1), the stick-breaking coordinates of
+    the rows, with the Dirichlet density and the transform's Jacobian as the factor
+    ``"<name>_prior"``; the rows are the deterministic site ``name``.  NUTS and VI see exactly the
+    density they would for a Dirichlet sample site (they work in these coordinates anyway), and MAP
+    (`AutoDelta`, a mode in the sampled coordinates) finds an interior mode: in stick-breaking
+    coordinates a Dirichlet's mode is its mean, while in the simplex a row with a parameter below 1
+    has its mode on the boundary, where an optimiser never arrives.
+    """
+    import numpyro
+    import numpyro.distributions as dist
+    from numpyro.distributions import constraints
+
+    to_simplex = dist.biject_to(constraints.simplex)
+    shape = transition_prior.shape[:-1] + (transition_prior.shape[-1] - 1,)
+    unconstrained = numpyro.sample(f"{name}_unconstrained", dist.ImproperUniform(constraints.real_vector, (), shape))
+    rows = to_simplex(unconstrained)
+    log_density = dist.Dirichlet(transition_prior).log_prob(rows) + to_simplex.log_abs_det_jacobian(unconstrained, rows)
+    numpyro.factor(f"{name}_prior", jnp.sum(log_density))
+    return numpyro.deterministic(name, rows)

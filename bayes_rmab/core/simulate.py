@@ -1,0 +1,219 @@
+"""Synthetic RMABs (the seed paper's generator) and expert rollouts under the soft Whittle policy."""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from bayes_rmab.core.problem import RMAB, Trajectories, parse_initial_states
+from bayes_rmab.core.topk import log_elementary_symmetric_prefixes, soft_topk, top_k_mask
+from bayes_rmab.core.whittle import whittle
+
+__all__ = [
+    "random_rmab",
+    "random_rewards",
+    "random_transitions",
+    "rollout",
+    "start_states",
+    "sample_k_subset",
+    "simulate_call_logs",
+    "SAMPLINGS",
+]
+
+SAMPLINGS = ("bernoulli", "exact_k", "top_k")
+
+
+def random_transitions(key: Array, n_arms: int, n_states: int) -> np.ndarray:
+    """Uniformly random transitions where pulling is strictly better.  -> (N, M, 2, M) float64.
+
+    "Better" is first-order stochastic dominance: for every arm, state and threshold ``t``,
+    ``P(next >= t | pull) > P(next >= t | passive)``.  Two sorted uniform vectors make the two
+    cumulative distributions of each row; the elementwise minimum goes to the pull action.  Drawn
+    in float32 so that a key gives the same problem with and without ``jax_enable_x64``.
+    """
+    cut_points = jnp.sort(jax.random.uniform(key, (2, n_arms, n_states, n_states - 1), jnp.float32), axis=-1)
+    cdf = jnp.stack([jnp.max(cut_points, axis=0), jnp.min(cut_points, axis=0)], axis=2)  # (N, M, 2, M-1)
+    cdf = np.asarray(cdf, dtype=np.float64)
+    edges = np.concatenate([np.zeros(cdf.shape[:-1] + (1,)), cdf, np.ones(cdf.shape[:-1] + (1,))], axis=-1)
+    return np.diff(edges, axis=-1)
+
+
+def random_rmab(key: Array, n_arms: int, n_states: int, *, budget: int, discount: float) -> RMAB:
+    """The seed's synthetic problem: uniform transitions with pulling strictly better (see `random_transitions`)."""
+    return RMAB(random_transitions(key, n_arms, n_states), budget, discount)
+
+
+def random_rewards(key: Array, n_arms: int, n_states: int) -> np.ndarray:
+    """The seed's rewards: uniform on [0, 1], strictly increasing in the state.  -> (N, M) float64."""
+    values = jax.random.uniform(key, (n_arms, n_states), jnp.float32)
+    return np.asarray(jnp.sort(values, axis=-1), dtype=np.float64)
+
+
+def rollout(
+    key: Array,
+    problem: RMAB,
+    rewards,
+    *,
+    n_trajectories: int,
+    horizon: int,
+    temperature: float,
+    sampling: str = "bernoulli",
+    initial_states=None,
+) -> Trajectories:
+    """Expert trajectories under the soft Whittle policy for ``rewards``.
+
+    Parameters
+    ----------
+    key : JAX PRNG key; the same key gives the same trajectories
+    problem : RMAB
+    rewards : (N, M) the expert's rewards
+    n_trajectories, horizon : ``J`` and ``H``
+    temperature : soft top-k temperature, reward units
+    sampling : how the expert acts on the pull probabilities ``p = soft_topk(W, K)``:
+        ``"bernoulli"`` pulls each arm independently with ``p_i`` (exactly the default likelihood's
+        model; a step may pull more or fewer than K arms), ``"exact_k"`` draws exactly K arms from the
+        same scores conditioned on K pulls, ``"top_k"`` pulls the K largest indices (ties at random).
+    initial_states : None (every arm starts in state 0, as in the seed), ``"uniform"``, or an int
+        array (N,) or (J, N).
+
+    Returns
+    -------
+    Trajectories with states and actions of shape (J, H, N).
+    """
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"sampling must be one of {SAMPLINGS}; got {sampling!r}")
+    if not (isinstance(horizon, int) and horizon >= 1 and isinstance(n_trajectories, int) and n_trajectories >= 1):
+        raise ValueError(f"horizon and n_trajectories must be positive integers; got {horizon!r}, {n_trajectories!r}")
+    n, m = problem.n_arms, problem.n_states
+    rewards = np.asarray(rewards, dtype=np.float64)
+    if rewards.shape != (n, m):
+        raise ValueError(f"rewards must have shape (N, M) = {(n, m)}; got {rewards.shape}")
+    result = whittle(problem.transitions, rewards, problem.discount)
+    bad = np.flatnonzero(~np.asarray(result.indexable))
+    if bad.size:
+        raise ValueError(f"arms {bad[:10].tolist()} are not indexable for these rewards; the Whittle policy is undefined")
+    start_key, key = jax.random.split(key)
+    start = start_states(start_key, initial_states, n_trajectories, n, m)
+    states, actions = _simulate(
+        key,
+        jnp.asarray(problem.transitions),
+        result.indices,
+        start,
+        jnp.asarray(temperature, result.indices.dtype),
+        horizon=horizon,
+        budget=problem.budget,
+        sampling=sampling,
+    )
+    return Trajectories(
+        np.asarray(states), np.asarray(actions), m, problem.budget, allow_over_budget=sampling == "bernoulli"
+    )
+
+
+def start_states(key: Array, initial_states, n_trajectories: int, n_arms: int, n_states: int) -> Array:
+    """First states of ``J`` simulated trajectories.  -> (J, N) int32.
+
+    ``initial_states`` : None (every arm starts in state 0, as in the seed), ``"uniform"``
+    (independent uniform states drawn from ``key``), or an int array (N,) or (J, N); checked by
+    `bayes_rmab.core.problem.parse_initial_states`.
+    """
+    start = parse_initial_states(initial_states, n_trajectories, n_arms, n_states)
+    if start is None:
+        return jnp.zeros((n_trajectories, n_arms), jnp.int32)
+    if isinstance(start, str):  # "uniform"
+        # int32: the scan carry is int32
+        return jax.random.randint(key, (n_trajectories, n_arms), 0, n_states, dtype=jnp.int32)
+    return jnp.asarray(start)
+
+
+@partial(jax.jit, static_argnames=("horizon", "budget", "sampling"))
+def _simulate(key, transitions, indices, start, temperature, *, horizon, budget, sampling):
+    n = transitions.shape[0]
+    arms = jnp.arange(n)
+
+    def step(states, step_key):  # states: (J, N)
+        action_key, move_key = jax.random.split(step_key)
+        scores = indices[arms, states]
+        actions = _sample_actions(action_key, scores, budget, temperature, sampling)
+        next_distribution = transitions[arms, states, actions]  # (J, N, M)
+        next_states = jax.random.categorical(move_key, jnp.log(next_distribution), axis=-1)
+        return next_states.astype(jnp.int32), (states, actions)
+
+    _, (states, actions) = jax.lax.scan(step, start, jax.random.split(key, horizon))
+    return jnp.swapaxes(states, 0, 1), jnp.swapaxes(actions, 0, 1)  # (J, H, N)
+
+
+def _sample_actions(key, scores, budget, temperature, sampling) -> Array:
+    """scores: (J, N) -> actions (J, N) int32."""
+    if sampling == "bernoulli":
+        p = soft_topk(scores, budget, temperature=temperature)
+        return jax.random.bernoulli(key, p).astype(jnp.int32)
+    if sampling == "top_k":
+        # random tie-breaking, drawn afresh for every trajectory (one shared order would make
+        # all trajectories break a tie the same way at each step)
+        keys = jax.random.split(key, scores.shape[0])
+        order = jax.vmap(lambda k: jax.random.permutation(k, scores.shape[-1]))(keys)  # (J, N)
+        # the top-k of the shuffled scores prefers the earlier shuffled position: a random arm
+        chosen = top_k_mask(jnp.take_along_axis(scores, order, axis=-1), budget)
+        rows = jnp.arange(scores.shape[0])[:, None]
+        return jnp.zeros(scores.shape, jnp.int32).at[rows, order].set(chosen.astype(jnp.int32))
+    keys = jax.random.split(key, scores.shape[0])
+    return jax.vmap(sample_k_subset, in_axes=(0, 0, None))(keys, scores / temperature, budget)
+
+
+def sample_k_subset(key, logits, k) -> Array:
+    """One draw of exactly ``k`` arms with ``P(A) ∝ exp(sum_{i in A} logits_i)``.  logits: (N,) -> (N,).
+
+    Backward sampling through the prefix tables ``log e_j(logits_1..i)``: arm ``i`` is included with
+    probability ``exp(logit_i) e_{r-1}(first i-1) / e_r(first i)`` where ``r`` arms remain to pick.
+    """
+    n = logits.shape[0]
+    _, before = log_elementary_symmetric_prefixes(logits, k)  # (N, k+1): log e_j over arms < i
+    uniforms = jax.random.uniform(key, (n,), logits.dtype)
+
+    def pick(remaining, inputs):
+        logit, table_before, u = inputs
+        total = jnp.logaddexp(table_before[remaining], table_before[jnp.maximum(remaining - 1, 0)] + logit)
+        include_log_p = jnp.where(remaining > 0, table_before[jnp.maximum(remaining - 1, 0)] + logit - total, -jnp.inf)
+        take = jnp.log(u) < include_log_p
+        return remaining - take.astype(jnp.int32), take.astype(jnp.int32)
+
+    _, chosen = jax.lax.scan(pick, jnp.int32(k), (logits, before, uniforms), reverse=True)
+    return chosen
+
+
+def simulate_call_logs(key: Array, transitions, *, weeks: int, call_rate: float, risk_groups=None):
+    """Call logs under a random calling rule.  transitions: (N, M, 2, M) -> `~bayes_rmab.workflow.ingest.CallLogs`.
+
+    Each week each beneficiary is called independently with probability ``call_rate`` (the rule a
+    programme without a planner might follow); first states are uniform.  Beneficiaries are ``b0``,
+    ``b1``, ..., weeks ``0..T-1``, all in one risk group ``"all"`` unless ``risk_groups`` (N,) says
+    otherwise.  For studies of how well transitions estimated from such logs
+    (`bayes_rmab.workflow.ingest.estimate_transitions`) serve a fit.
+    """
+    from bayes_rmab.workflow.ingest import CallLogs
+
+    transitions = np.asarray(transitions, dtype=np.float64)
+    if not (isinstance(weeks, (int, np.integer)) and weeks >= 2):
+        raise ValueError(f"weeks must be an integer >= 2 (a transition needs two weeks); got {weeks!r}")
+    if not 0 < call_rate <= 1:
+        raise ValueError(f"call_rate must be in (0, 1]; got {call_rate!r}")
+    n_arms, n_states = transitions.shape[:2]
+    state_key, call_key, move_key = jax.random.split(key, 3)
+    start = jax.random.randint(state_key, (n_arms,), 0, n_states)
+    calls = jax.random.bernoulli(call_key, call_rate, (weeks, n_arms)).astype(jnp.int32)
+    arms = jnp.arange(n_arms)
+    table = jnp.log(jnp.asarray(transitions))
+
+    def week(states, inputs):
+        called, week_key = inputs
+        following = jax.random.categorical(week_key, table[arms, states, called], axis=-1)
+        return following, states
+
+    _, states = jax.lax.scan(week, start, (calls, jax.random.split(move_key, weeks)))
+    groups = np.full(n_arms, "all") if risk_groups is None else np.asarray(risk_groups)
+    return CallLogs(np.array([f"b{i}" for i in range(n_arms)]), np.arange(weeks), np.asarray(states, dtype=np.int64),
+                    np.asarray(calls, dtype=np.int64), groups, n_states=n_states)

@@ -1,0 +1,216 @@
+"""DF-IRL as a kernel: ``dfirl_init`` / ``dfirl_step`` / ``dfirl_run``, pure and jittable.
+
+The objective is the one ``fit(method=MAP())`` minimises: the loss of NumPyro's ``Trace_ELBO`` with
+an ``AutoDelta`` guide, which is the negative log joint density ``-log p(theta, actions)`` of the
+model with its parameters in their constrained space (increments positive, ...), optimised over the
+unconstrained parameters (each site's support mapped by ``biject_to``).  The optimiser is an Optax
+transformation chosen by the `MAP` settings; L-BFGS gets the loss function for its line search.
+
+The stopping rule is part of the state: a step at a point where the method's rule holds (gradient
+small, loss no longer changing, ``max_epochs`` reached, or a non-finite loss) records why in
+``state.stop`` and leaves the state as it is, so a loop may simply run until ``state.stop``.
+
+Example: a user-written loop (``dfirl_run`` does the same inside one compiled ``lax.scan``)::
+
+    import jax, bayes_rmab as br
+
+    keys = jax.random.split(jax.random.key(0), 3)
+    problem = br.random_rmab(keys[0], 20, 2, budget=4, discount=0.9)
+    truth = br.random_rewards(keys[1], 20, 2)
+    expert = br.rollout(keys[2], problem, truth, n_trajectories=3, horizon=10, temperature=0.1)
+
+    spec = br.load_model("monotone")
+    data = br.expert_data(problem, expert)
+    context = br.ModelContext(temperature=0.1)
+    method = br.MAP(max_epochs=200)
+    state = br.dfirl_init(data, context, model=spec.model, method=method,
+                          init_values=spec.init_values(data, context))
+    while not state.stop:  # 0 while running; STOP_REASONS[state.stop] says why it stopped
+        state, info = br.dfirl_step(state, data, context, model=spec.model, method=method)
+    print(int(state.step), br.STOP_REASONS[int(state.stop)], float(info.gradient_norm))
+    rewards = br.dfirl_rewards(state, data, context, model=spec.model)  # (N, M)
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpyro
+import optax
+from jax import Array
+from numpyro.infer import SVI, Trace_ELBO, init_to_median, init_to_value
+from numpyro.infer.autoguide import AutoDelta
+
+from bayes_rmab.inference.methods import MAP
+
+__all__ = ["DFIRLState", "DFIRLInfo", "STOP_REASONS", "dfirl_init", "dfirl_step", "dfirl_run", "dfirl_latents",
+           "dfirl_rewards"]
+
+# "gradient" and "loss" are convergence (the loss rule catches optima on a kink of the parameterisation,
+# e.g. the monotone model's ``|z|`` at zero, where the gradient never vanishes)
+STOP_REASONS = ("running", "gradient", "loss", "max_epochs", "non-finite")
+RUNNING, GRADIENT, LOSS, MAX_EPOCHS, NON_FINITE = range(len(STOP_REASONS))
+CONVERGED = (GRADIENT, LOSS)
+# the loss rule looks at the change over this many steps: L-BFGS can make one small step and go on
+LOSS_WINDOW = 10
+
+
+class DFIRLState(NamedTuple):
+    """Where the optimisation is."""
+
+    params: dict  # the AutoDelta guide's unconstrained locations, "<site>_auto_loc" -> array
+    optimizer_state: Any  # the Optax state
+    recent_losses: Array  # (LOSS_WINDOW,), the losses before the last updates, newest last (inf before them)
+    step: Array  # (), int32, updates made
+    stop: Array  # (), int32, index into STOP_REASONS; 0 while running
+
+
+class DFIRLInfo(NamedTuple):
+    """Diagnostics of one step, at the parameters *before* its update (stacked by `dfirl_run`)."""
+
+    loss: Array  # (), negative log joint density
+    gradient_norm: Array  # (), largest absolute component of its gradient (unconstrained parameters)
+
+
+def _guide(model, init_values):
+    init = init_to_value(values=init_values) if init_values is not None else init_to_median
+    return AutoDelta(model, init_loc_fn=init)
+
+
+def _objective(model, data, context, key=None, init_values=None):
+    """(start params, loss of unconstrained params, the SVI whose guide knows its sites)."""
+    guide = _guide(model, init_values)
+    svi = SVI(model, guide, numpyro.optim.SGD(1.0), Trace_ELBO())  # the optimiser here is never used
+    svi_state = svi.init(jax.random.key(0) if key is None else key, data, context)
+    params = svi.optim.get_params(svi_state.optim_state)
+    loss_key = jax.random.key(0)  # AutoDelta draws nothing: the loss is deterministic
+
+    def loss(params):
+        return Trace_ELBO().loss(loss_key, svi.constrain_fn(params), model, guide, data, context)
+
+    return params, loss, svi
+
+
+def _seed_adam(learning_rate=None):
+    """The seed's Adam: step 0.1, light momentum (large steps reach the optimum's neighbourhood fast)."""
+    return optax.adam(learning_rate or 0.1, b1=0.5)
+
+
+def _transformation(method: MAP) -> optax.GradientTransformationExtraArgs:
+    if method.optimizer == "lbfgs":
+        return _warm_started(optax.lbfgs(), method.warmup) if method.warmup else optax.lbfgs()
+    if method.optimizer == "adam":
+        return optax.with_extra_args_support(_seed_adam(method.learning_rate))
+    return optax.with_extra_args_support(method.optimizer)
+
+
+def _warm_started(main: optax.GradientTransformationExtraArgs, warmup: int) -> optax.GradientTransformationExtraArgs:
+    """``warmup`` steps of the seed's Adam, then ``main``.  ``main``'s state is untouched until its
+    turn, so its line search starts with no stored value (and recomputes it) and its memory is empty."""
+    adam = _seed_adam()
+
+    def init(params):
+        return adam.init(params), main.init(params), jnp.zeros((), jnp.int32)
+
+    def update(updates, state, params=None, **extra):
+        adam_state, main_state, count = state
+
+        def warm(_):
+            out, new = adam.update(updates, adam_state, params)
+            return out, (new, main_state, count + 1)
+
+        def proper(_):
+            out, new = main.update(updates, main_state, params, **extra)
+            return out, (adam_state, new, count + 1)
+
+        return jax.lax.cond(count < warmup, warm, proper, None)
+
+    return optax.GradientTransformationExtraArgs(init, update)
+
+
+def _value_and_grad(loss, params, optimizer_state):
+    """Reuse the value and gradient a line search left in the state (L-BFGS), else compute them."""
+    try:
+        stored = optax.tree_utils.tree_get(optimizer_state, "value") is not None
+    except (KeyError, ValueError):
+        stored = False
+    if stored:
+        return optax.value_and_grad_from_state(loss)(params, state=optimizer_state)
+    return jax.value_and_grad(loss)(params)
+
+
+@partial(jax.jit, static_argnames=("model", "method"))
+def dfirl_init(data, context, *, model, method: MAP = MAP(), init_values: dict | None = None, key=None) -> DFIRLState:
+    """The state at the model's start: ``init_values`` (site -> constrained value, as a model's
+    ``init_values(data, context)`` returns), else the prior median (drawn with ``key``)."""
+    params, _, _ = _objective(model, data, context, key, init_values)
+    leaf = jax.tree_util.tree_leaves(params)[0]
+    return DFIRLState(
+        params=params,
+        optimizer_state=_transformation(method).init(params),
+        recent_losses=jnp.full((LOSS_WINDOW,), jnp.inf, leaf.dtype),
+        step=jnp.zeros((), jnp.int32),
+        stop=jnp.zeros((), jnp.int32),
+    )
+
+
+def _stop_reason(method: MAP, loss, gradient_norm, recent_losses):
+    # the largest change from any of the last LOSS_WINDOW losses, relative to the loss
+    change = jnp.max(jnp.abs(recent_losses - loss)) / jnp.maximum(jnp.abs(loss), 1.0)
+    reason = jnp.int32(RUNNING)
+    if method.loss_tolerance is not None:
+        # a change of a few rounding errors is no change (float32 cannot resolve 1e-10 of the loss)
+        floor = max(method.loss_tolerance, 10 * float(jnp.finfo(loss.dtype).eps))
+        reason = jnp.where(jnp.isfinite(recent_losses[0]) & (change <= floor), LOSS, reason)
+    if method.tolerance is not None:
+        reason = jnp.where(gradient_norm <= method.tolerance, GRADIENT, reason)
+    return jnp.where(jnp.isfinite(loss) & jnp.isfinite(gradient_norm), reason, NON_FINITE).astype(jnp.int32)
+
+
+@partial(jax.jit, static_argnames=("model", "method"))
+def dfirl_step(state: DFIRLState, data, context, *, model, method: MAP = MAP()) -> tuple[DFIRLState, DFIRLInfo]:
+    """One optimiser update, unless the stopping rule holds at ``state`` (then ``state.stop`` says why
+    and nothing else changes; a stopped state stays as it is)."""
+    _, loss_fn, _ = _objective(model, data, context)
+    loss, gradient = _value_and_grad(loss_fn, state.params, state.optimizer_state)
+    gradient_norm = jnp.max(jnp.stack([jnp.max(jnp.abs(g)) for g in jax.tree_util.tree_leaves(gradient)]))
+    reason = jnp.where(state.stop != RUNNING, state.stop, _stop_reason(method, loss, gradient_norm, state.recent_losses))
+    running = reason == RUNNING
+
+    def advance(_):
+        updates, optimizer_state = _transformation(method).update(
+            gradient, state.optimizer_state, state.params, value=loss, grad=gradient, value_fn=loss_fn
+        )
+        return optax.apply_updates(state.params, updates), optimizer_state
+
+    params, optimizer_state = jax.lax.cond(running, advance, lambda _: (state.params, state.optimizer_state), None)
+    step = state.step + running.astype(jnp.int32)
+    reason = jnp.where(running & (step >= method.max_epochs), MAX_EPOCHS, reason).astype(jnp.int32)
+    recent_losses = jnp.where(running, jnp.append(state.recent_losses[1:], loss), state.recent_losses)
+    return DFIRLState(params, optimizer_state, recent_losses, step, reason), DFIRLInfo(loss, gradient_norm)
+
+
+@partial(jax.jit, static_argnames=("model", "method", "num_steps"))
+def dfirl_run(state: DFIRLState, data, context, *, model, method: MAP = MAP(), num_steps: int) -> tuple[DFIRLState, DFIRLInfo]:
+    """``num_steps`` calls of `dfirl_step` in one ``lax.scan``; info fields (num_steps,).  Entries after
+    the stop repeat the stopped point's values: ``state.step`` (+1 when it stopped by a rule) are real."""
+    return jax.lax.scan(lambda s, _: dfirl_step(s, data, context, model=model, method=method), state, None,
+                        length=num_steps)
+
+
+@partial(jax.jit, static_argnames="model")
+def dfirl_latents(state: DFIRLState, data, context, *, model) -> dict:
+    """Every sample site of the model at the state's point, in its constrained space."""
+    _, _, svi = _objective(model, data, context)
+    return svi.guide.median(svi.constrain_fn(state.params))
+
+
+@partial(jax.jit, static_argnames="model")
+def dfirl_rewards(state: DFIRLState, data, context, *, model) -> Array:
+    """The reward table at the state's point.  -> (N, M)"""
+    latent = dfirl_latents(state, data, context, model=model)
+    trace = numpyro.handlers.trace(numpyro.handlers.substitute(numpyro.handlers.seed(model, 0), data=latent))
+    return trace.get_trace(data, context)["rewards"]["value"]

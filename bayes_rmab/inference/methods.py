@@ -1,0 +1,192 @@
+"""How `fit` infers: one small, frozen settings object per method.
+
+``MAP()``, ``VI()`` and ``NUTS()`` hold that method's settings and nothing else, in the style of
+NumPyro's kernels and Optax's transformations: a setting another method has (``MAP(num_chains=4)``)
+is a ``TypeError``, and the objects are hashable, so they are static arguments of the compiled
+programs (two equal settings objects share one compilation).
+
+    br.fit(dataset, method=br.MAP())                            # DF-IRL to convergence (L-BFGS)
+    br.fit(dataset, method=br.MAP.seed())                       # the seed paper's 30 epochs of Adam
+    br.fit(dataset, method=br.NUTS(num_chains=4, num_warmup=1000))
+    br.fit(dataset, method=br.VI(num_steps=5000))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+__all__ = ["MAP", "VI", "NUTS", "Method", "as_method"]
+
+_OPTIMIZERS = ("lbfgs", "adam")
+_GUIDES = ("arm_blocks", "normal", "lowrank")
+
+
+def _check_positive_int(owner, name, value):
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{owner}({name}=...) must be a positive integer; got {value!r}")
+
+
+def _check_positive(owner, name, value, *, optional=True):
+    if value is None and optional:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        raise ValueError(f"{owner}({name}=...) must be a positive number{' or None' if optional else ''}; got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class MAP:
+    """The posterior mode (the seed's DF-IRL): a deterministic full-batch optimisation that stops
+    when it has converged.
+
+    Parameters
+    ----------
+    optimizer : ``"lbfgs"`` (default: ``optax.lbfgs`` with a zoom line search, suited to a smooth
+        deterministic objective; no step size to tune; after ``warmup_epochs`` of the seed's Adam),
+        ``"adam"`` (``optax.adam(learning_rate, b1=0.5)``: the seed's), or any
+        ``optax.GradientTransformation`` (pass the same object again to reuse the compiled program)
+    learning_rate : Adam's step size (default 0.1); with ``"lbfgs"`` None (the line search chooses)
+    max_epochs : most optimiser steps (one full-batch gradient each, plus line-search evaluations)
+    warmup_epochs : with ``"lbfgs"``, this many first steps are Adam's (step 0.1, ``b1 = 0.5``; default
+        10).  Adam moves every parameter at about the same pace; from the prior median, L-BFGS's
+        first steps follow the steepest directions (the group-level sites, which sum over many arms)
+        and can settle in a poorer local optimum: on the hierarchical model at N = 10,000 about 900
+        nats worse than after the warm-up (``benchmarks/bench_map_convergence.py``).  0: none
+    tolerance : stop, converged, when the largest absolute component of the gradient of the loss
+        (the negative log joint density, in the unconstrained parameters) is at most this; None: no
+        gradient rule
+    loss_tolerance : stop, converged, when the last 10 steps changed the loss by at most this relative
+        to ``max(|loss|, 1)`` (or by ten rounding errors of the dtype, if that is more): the optimiser
+        can make no more progress, as at an optimum on a kink of the parameterisation (the monotone
+        model's ``|z|`` at zero increment, where the gradient never vanishes).  None: no such rule
+
+    With both tolerances None the optimisation runs exactly ``max_epochs`` steps (`MAP.seed`).
+    """
+
+    optimizer: Any = "lbfgs"
+    learning_rate: float | None = None
+    max_epochs: int = 1000
+    warmup_epochs: int | None = None
+    tolerance: float | None = 1e-3
+    loss_tolerance: float | None = 1e-10
+
+    def __post_init__(self):
+        if isinstance(self.optimizer, str):
+            if self.optimizer not in _OPTIMIZERS:
+                raise ValueError(f"MAP(optimizer=...) must be one of {_OPTIMIZERS} or an optax transformation; "
+                                 f"got {self.optimizer!r}")
+            if self.optimizer == "lbfgs" and self.learning_rate is not None:
+                raise ValueError("MAP(optimizer='lbfgs') takes no learning_rate: its line search chooses each step")
+        elif not callable(getattr(self.optimizer, "update", None)):
+            raise ValueError(f"MAP(optimizer=...) must be a name or an optax GradientTransformation; got {self.optimizer!r}")
+        _check_positive("MAP", "learning_rate", self.learning_rate)
+        _check_positive_int("MAP", "max_epochs", self.max_epochs)
+        if self.warmup_epochs is not None:
+            if self.optimizer != "lbfgs" and self.warmup_epochs:
+                raise ValueError("MAP(warmup_epochs=...) applies to optimizer='lbfgs' (the warm-up is Adam's)")
+            if isinstance(self.warmup_epochs, bool) or not isinstance(self.warmup_epochs, int) or self.warmup_epochs < 0:
+                raise ValueError(f"MAP(warmup_epochs=...) must be a non-negative integer; got {self.warmup_epochs!r}")
+        _check_positive("MAP", "tolerance", self.tolerance)
+        _check_positive("MAP", "loss_tolerance", self.loss_tolerance)
+
+    @classmethod
+    def seed(cls, max_epochs: int = 30) -> "MAP":
+        """The seed paper's DF-IRL: Adam (step 0.1, ``b1 = 0.5``), a fixed number of epochs, no stopping rule."""
+        return cls(optimizer="adam", learning_rate=0.1, max_epochs=max_epochs, tolerance=None, loss_tolerance=None)
+
+    @property
+    def warmup(self) -> int:
+        """The Adam steps before L-BFGS (0 for other optimisers)."""
+        if self.optimizer != "lbfgs":
+            return 0
+        return 10 if self.warmup_epochs is None else self.warmup_epochs
+
+    @property
+    def name(self) -> str:
+        return "map"
+
+
+@dataclasses.dataclass(frozen=True)
+class VI:
+    """Variational inference: ``num_steps`` Adam steps on a one-particle ELBO, then ``num_samples``
+    draws from the fitted guide.
+
+    Parameters
+    ----------
+    num_steps : optimiser steps (the ELBO is checked for a plateau at the end, its noise allowed for)
+    learning_rate : Adam's step size (``b1 = 0.9``)
+    num_samples : posterior draws from the guide
+    guide : ``"arm_blocks"`` (default: each arm's parameters, its transition rows included when they
+        are uncertain, jointly Gaussian in the unconstrained space with their own covariance, the
+        group-level ones mean-field; `bayes_rmab.inference.guides.AutoArmBlockNormal`, O(N)), ``"normal"``
+        (mean-field Gaussian, `AutoNormal`) or ``"lowrank"`` (`AutoLowRankMultivariateNormal`:
+        correlations through a low-rank factor)
+    """
+
+    num_steps: int = 2000
+    learning_rate: float = 0.02
+    num_samples: int = 500
+    guide: str = "arm_blocks"
+
+    def __post_init__(self):
+        _check_positive_int("VI", "num_steps", self.num_steps)
+        _check_positive("VI", "learning_rate", self.learning_rate, optional=False)
+        _check_positive_int("VI", "num_samples", self.num_samples)
+        if self.guide not in _GUIDES:
+            raise ValueError(f"VI(guide=...) must be one of {_GUIDES}; got {self.guide!r}")
+
+    @property
+    def name(self) -> str:
+        return "vi"
+
+
+@dataclasses.dataclass(frozen=True)
+class NUTS:
+    """NumPyro's No-U-Turn sampler: ``num_chains`` x (``num_warmup`` + ``num_samples``) draws.
+
+    Parameters
+    ----------
+    chain_method : ``"parallel"`` (one chain per device), ``"vectorized"`` or ``"sequential"``;
+        None: parallel when there are at least ``num_chains`` devices, else vectorised
+    target_accept_prob : the step-size adaptation's target acceptance rate
+    """
+
+    num_chains: int = 4
+    num_warmup: int = 500
+    num_samples: int = 500
+    chain_method: str | None = None
+    target_accept_prob: float = 0.8
+
+    def __post_init__(self):
+        for name in ("num_chains", "num_warmup", "num_samples"):
+            _check_positive_int("NUTS", name, getattr(self, name))
+        if self.chain_method not in (None, "parallel", "vectorized", "sequential"):
+            raise ValueError(f"NUTS(chain_method=...) must be 'parallel', 'vectorized', 'sequential' or None; "
+                             f"got {self.chain_method!r}")
+        if not 0 < self.target_accept_prob < 1:
+            raise ValueError(f"NUTS(target_accept_prob=...) must lie in (0, 1); got {self.target_accept_prob!r}")
+
+    @property
+    def name(self) -> str:
+        return "nuts"
+
+
+Method = MAP | VI | NUTS
+METHODS = {"map": MAP, "nuts": NUTS, "vi": VI}
+
+
+def as_method(method) -> MAP | VI | NUTS:
+    """A settings object, or ``"map"``/``"nuts"``/``"vi"`` for that method's defaults."""
+    if isinstance(method, (MAP, VI, NUTS)):
+        return method
+    if isinstance(method, str) and method in METHODS:
+        return METHODS[method]()
+    raise ValueError(f"method must be MAP(...), VI(...), NUTS(...) or one of {tuple(METHODS)}; got {method!r}")
+
+
+def settings(method: MAP | VI | NUTS) -> dict:
+    """The method's settings as JSON-friendly values (a custom optax optimiser is named by its type)."""
+    values = dataclasses.asdict(method)
+    if not isinstance(values.get("optimizer", ""), str):
+        values["optimizer"] = type(method.optimizer).__name__
+    return values

@@ -1,0 +1,126 @@
+"""Next week's call list under posterior uncertainty.
+
+For every posterior draw of the rewards, each beneficiary's Whittle index in their current state is
+computed, and the K largest indices are that draw's call list.  A beneficiary's *posterior
+probability of being called* is the fraction of draws whose list includes them; the plan calls the
+K beneficiaries with the highest such probability (ties broken by the posterior-mean index).
+When the fit had uncertain transitions, each draw's indices use that draw's transitions, so the
+probabilities include what the call logs leave unknown.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bayes_rmab.core.files import atomic_path
+from bayes_rmab.core.problem import RMAB
+from bayes_rmab.core.topk import top_k_mask
+from bayes_rmab.core.whittle import whittle
+
+__all__ = ["CallPlan", "plan_calls"]
+
+
+class CallPlan(NamedTuple):
+    """A call list and the evidence behind it."""
+
+    table: object  # pandas DataFrame, one row per beneficiary, sorted by probability of being called
+    called: np.ndarray  # (N,) bool: the K beneficiaries to call
+    probability: np.ndarray  # (N,) posterior probability of being among the top K
+    index_mean: np.ndarray  # (N,) posterior mean of the index in the current state
+    index_interval: np.ndarray  # (N, 2) 5% and 95% posterior quantiles of that index
+
+    def to_csv(self, path: str | Path, *, overwrite: bool = False) -> Path:
+        """Write the table atomically; an existing file is kept unless ``overwrite``."""
+        with atomic_path(path, overwrite=overwrite) as temporary:
+            self.table.to_csv(temporary, index=False)
+        return Path(path)
+
+
+def plan_calls(
+    problem: RMAB,
+    reward_draws,
+    current_states,
+    *,
+    budget: int | None = None,
+    arm_ids=None,
+    risk_groups=None,
+    max_draws: int = 1000,
+    seed: int = 0,
+    transition_draws=None,
+) -> CallPlan:
+    """Plan the next step's calls from posterior reward draws.
+
+    Parameters
+    ----------
+    problem : RMAB
+    reward_draws : (D, N, M) posterior draws of the rewards (e.g. ``FitResult.reward_draws()``)
+    current_states : (N,) each beneficiary's state now
+    budget : calls to make; default ``problem.budget``
+    arm_ids, risk_groups : (N,) labels for the table
+    max_draws : at most this many draws are used (a seeded random subset)
+    transition_draws : (D, N, M, 2, M) the transitions of each draw (``FitResult.transition_draws()``
+        of a fit with uncertain transitions); None uses ``problem.transitions`` for every draw
+    """
+    import pandas as pd
+
+    draws = np.asarray(reward_draws, dtype=np.float64)
+    n, m = problem.n_arms, problem.n_states
+    if draws.ndim != 3 or draws.shape[1:] != (n, m):
+        raise ValueError(f"reward_draws must have shape (D, N, M) with (N, M) = {(n, m)}; got {draws.shape}")
+    states = np.asarray(current_states)
+    if states.shape != (n,) or not np.issubdtype(states.dtype, np.integer):
+        raise ValueError(f"current_states must be {n} integer states, one per arm; got shape {states.shape}")
+    bad = np.flatnonzero((states < 0) | (states >= m))
+    if bad.size:
+        raise ValueError(f"current_states[{bad[0]}] = {states[bad[0]]} is outside 0..{m - 1}")
+    budget = problem.budget if budget is None else int(budget)
+    if not 1 <= budget <= n:
+        raise ValueError(f"budget must be between 1 and N={n}; got {budget}")
+    if transition_draws is not None:
+        transition_draws = np.asarray(transition_draws, dtype=np.float64)
+        if transition_draws.shape != (draws.shape[0], *problem.transitions.shape):
+            raise ValueError(
+                f"transition_draws must have shape (D, N, M, 2, M) = {(draws.shape[0], *problem.transitions.shape)}, "
+                f"one per reward draw; got {transition_draws.shape}"
+            )
+    if draws.shape[0] > max_draws:
+        subset = np.random.default_rng(seed).choice(draws.shape[0], max_draws, replace=False)
+        draws = draws[subset]
+        transition_draws = None if transition_draws is None else transition_draws[subset]
+    if transition_draws is None:
+        result = jax.vmap(lambda rewards: whittle(problem.transitions, rewards, problem.discount))(jnp.asarray(draws))
+    else:
+        result = jax.vmap(lambda p, rewards: whittle(p, rewards, problem.discount))(
+            jnp.asarray(transition_draws), jnp.asarray(draws)
+        )
+    indexable = np.asarray(result.indexable)
+    if not indexable.all():
+        draw, arm = np.argwhere(~indexable)[0]
+        raise ValueError(f"arm {arm} is not indexable under posterior draw {draw}; no Whittle plan exists for it")
+    scores = np.asarray(result.indices)[:, np.arange(n), states]  # (D, N)
+    chosen = np.asarray(top_k_mask(jnp.asarray(scores), budget))  # (D, N), ties to the lower arm number
+    probability = chosen.mean(axis=0)
+    index_mean = scores.mean(axis=0)
+    interval = np.quantile(scores, [0.05, 0.95], axis=0).T
+    order = np.lexsort((-index_mean, -probability))  # by probability, then mean index
+    called = np.zeros(n, bool)
+    called[order[:budget]] = True
+    table = pd.DataFrame(
+        {
+            "id": np.asarray(arm_ids) if arm_ids is not None else np.arange(n),
+            "risk_group": np.asarray(risk_groups) if risk_groups is not None else "",
+            "state": states,
+            "call": called,
+            "probability_in_top_k": probability,
+            "index_mean": index_mean,
+            "index_5%": interval[:, 0],
+            "index_95%": interval[:, 1],
+        }
+    ).iloc[order]
+    return CallPlan(table.reset_index(drop=True), called, probability, index_mean, interval)
+

@@ -1,0 +1,62 @@
+"""Call planning from posterior draws, against a NumPy loop over draws."""
+
+import jax
+import numpy as np
+import pytest
+
+import bayes_rmab as br
+from bayes_rmab.workflow.planning import plan_calls
+from reference import brute_force_whittle
+
+
+@pytest.fixture(scope="module")
+def setting():
+    problem = br.random_rmab(jax.random.key(3), 6, 2, budget=2, discount=0.9)
+    truth = br.random_rewards(jax.random.key(4), 6, 2)
+    rng = np.random.default_rng(0)
+    draws = truth[None] + 0.3 * rng.normal(size=(40, 6, 2))
+    states = np.array([0, 1, 0, 1, 1, 0])
+    return problem, draws, states
+
+
+def test_probabilities_match_a_loop_over_draws(setting):
+    problem, draws, states = setting
+    plan = plan_calls(problem, draws, states, arm_ids=[f"B{i}" for i in range(6)])
+    counts = np.zeros(6)
+    scores = []
+    for rewards in draws:
+        index = brute_force_whittle(problem.transitions, rewards, 0.9)[np.arange(6), states]
+        scores.append(index)
+        counts[np.argsort(-index, kind="stable")[:2]] += 1
+    scores = np.array(scores)
+    np.testing.assert_allclose(plan.probability, counts / len(draws), atol=0)
+    np.testing.assert_allclose(plan.index_mean, scores.mean(0), atol=1e-8)
+    np.testing.assert_allclose(plan.index_interval, np.quantile(scores, [0.05, 0.95], axis=0).T, atol=1e-8)
+    assert plan.called.sum() == 2
+    # the plan calls the beneficiaries most often in the top K
+    assert plan.probability[plan.called].min() >= plan.probability[~plan.called].max()
+    table = plan.table
+    assert list(table["call"])[:2] == [True, True] and table["call"].sum() == 2
+    assert set(table["id"]) == {f"B{i}" for i in range(6)}
+
+
+def test_csv_is_written_atomically_and_not_overwritten(setting, tmp_path):
+    import pandas as pd
+
+    problem, draws, states = setting
+    plan = plan_calls(problem, draws, states)
+    path = plan.to_csv(tmp_path / "plan.csv")
+    read = pd.read_csv(path)
+    np.testing.assert_allclose(read["probability_in_top_k"], plan.table["probability_in_top_k"])
+    with pytest.raises(FileExistsError, match="already exists"):
+        plan.to_csv(path)
+
+
+def test_bad_inputs_are_named(setting):
+    problem, draws, states = setting
+    with pytest.raises(ValueError, match=r"reward_draws must have shape \(D, N, M\)"):
+        plan_calls(problem, draws[0], states)
+    with pytest.raises(ValueError, match=r"current_states\[2\] = 5 is outside 0..1"):
+        plan_calls(problem, draws, np.array([0, 1, 5, 0, 0, 0]))
+    with pytest.raises(ValueError, match="budget must be between 1 and N=6"):
+        plan_calls(problem, draws, states, budget=7)
