@@ -26,6 +26,11 @@ _DEFINED_IN = {
     "bayes_rmab.inference.uncertain_transitions": ("CutTransitions",),
     "bayes_rmab.core.topk": ("k_subset_log_prob", "soft_topk"),
     "bayes_rmab.core.whittle": ("WhittleResult", "non_indexable_arms", "whittle", "whittle_indices"),
+    "bayes_rmab.workflow.ingest": ("read_logs",),
+    "bayes_rmab.workflow.pipeline": (
+        "DecisionsFile", "EditWeeks", "IdealPatterns", "ReportOutputs", "build_dataset", "current_rule_plan",
+        "default_model", "last_states", "plan_next_week", "write_outputs",
+    ),
 }
 _MODULE_OF = {name: module for module, names in _DEFINED_IN.items() for name in names}
 
@@ -104,4 +109,16 @@ __all__ = [
     "policy_value",
     "normalised_value",
     "PolicyValue",
+    # the public-health workflow: call logs to a dataset, the report and next week's calls
+    "read_logs",
+    "build_dataset",
+    "EditWeeks",
+    "IdealPatterns",
+    "DecisionsFile",
+    "default_model",
+    "last_states",
+    "plan_next_week",
+    "current_rule_plan",
+    "write_outputs",
+    "ReportOutputs",
 ]

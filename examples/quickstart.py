@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import jax
@@ -34,7 +35,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--no-nuts", action="store_true", help="MAP only")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="folder for the posterior file and a JSON summary")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars (there are none when stderr is not a terminal)")
     return parser.parse_args(argv)
 
 
@@ -63,7 +64,7 @@ def main(args: argparse.Namespace) -> dict:
     if not args.no_nuts:
         nuts = br.NUTS(num_warmup=args.warmup, num_samples=args.samples, num_chains=args.chains)
         fits["nuts"] = br.fit(dataset, method=nuts, temperature=args.temperature, seed=args.seed,
-                              progress_bar=not args.quiet)
+                              progress_bar=not args.quiet and sys.stderr.isatty())
         print(fits["nuts"])
         draws = fits["nuts"].reward_draws()[:, :, 1:] - fits["nuts"].reward_draws()[:, :, :1]
         low, high = np.quantile(draws, [0.05, 0.95], axis=0)

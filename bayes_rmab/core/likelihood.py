@@ -40,6 +40,7 @@ from bayes_rmab.core.topk import k_subset_log_prob, soft_topk, topk_threshold
 from bayes_rmab.core.whittle import two_state_indices, two_state_tables, whittle_indices
 
 __all__ = [
+    "KINDS",
     "ExpertData",
     "expert_data",
     "index_scores",

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import re
 import signal
@@ -535,61 +534,41 @@ def _prior_strength(text: str):
     return value
 
 
-def _build_dataset(args, logs, *, budget, expert, state_names, discount, progress, extra_attrs=None):
-    """Transitions, expert trajectories and the dataset from read logs."""
-    from bayes_rmab.workflow.experts import edit_weeks, ideal_patterns
-    from bayes_rmab.workflow.ingest import estimate_transitions, logs_to_dataset
-    from bayes_rmab.core.problem import RMAB
-    from bayes_rmab.workflow.report import call_rates
+def _experts(args):
+    """How ``ingest`` builds the expert trajectories, from its flags."""
+    from bayes_rmab.workflow.pipeline import DecisionsFile, EditWeeks, IdealPatterns
 
-    progress.step("estimating transitions (smoothed, pooled within risk groups)")
-    estimate = estimate_transitions(logs, prior_strength=getattr(args, "prior_strength", "estimate"))
-    progress.step(f"building expert trajectories ({expert['method']})")
+    if args.expert == "file":
+        if not args.experts_file:
+            raise ValueError("--expert file needs --experts-file EXPERTS.csv")
+        return DecisionsFile(args.experts_file)
+    if args.expert == "edit":
+        return EditWeeks(args.move_from, args.move_to, args.rate, None if args.prefer_state < 0 else args.prefer_state,
+                         args.segment_weeks)
+    patterns = _patterns(args.pattern)
+    if not patterns:
+        raise ValueError("--expert ideal needs --pattern GROUP=P0,P1,... for every risk group")
+    return IdealPatterns(patterns, args.weeks, args.trajectories)
+
+
+def _build_dataset(args, logs, experts, *, budget, state_names, discount, progress, attrs=None):
+    from bayes_rmab.workflow.pipeline import build_dataset
+
     with _in_flag_words():
-        if expert["method"] == "file":
-            from bayes_rmab.workflow.experts import ExpertTrajectories
-            from bayes_rmab.workflow.ingest import read_expert_decisions
-
-            if not expert.get("path"):
-                raise ValueError("--expert file needs --experts-file EXPERTS.csv")
-            trajectories = ExpertTrajectories(
-                read_expert_decisions(expert["path"], logs, budget=budget),
-                {"expert_method": "the experts' decisions file", "expert_source": str(expert["path"])},
-            )
-        elif expert["method"] == "edit":
-            trajectories = edit_weeks(
-                logs, budget=budget, move_from=expert["move_from"], move_to=expert["move_to"], rate=expert["rate"],
-                prefer_state=expert["prefer_state"], segment_weeks=expert.get("segment_weeks"), key=args.seed,
-            )
-        else:
-            if not expert["patterns"]:
-                raise ValueError("--expert ideal needs --pattern GROUP=P0,P1,... for every risk group")
-            problem = RMAB(estimate.transitions, budget, discount)
-            trajectories = ideal_patterns(
-                problem, logs.risk_groups, patterns=expert["patterns"], weeks=expert["weeks"] or len(logs.weeks),
-                n_trajectories=expert["trajectories"], key=args.seed,
-            )
-    rates = call_rates(logs.states, logs.calls, logs.risk_groups, logs.n_states)
-    attrs = {
-        # the programme's rule as logged, for the report's comparison, and where next week starts
-        "current_rule_call_rates": json.dumps(rates),
-        "current_rule": "as logged: share of beneficiary-weeks called per (risk group, state)",
-        "last_logged_week": int(logs.weeks[-1]),
-        "last_logged_states": json.dumps([int(s) for s in logs.states[-1]]),
-        **(extra_attrs or {}),
-    }
-    return logs_to_dataset(
-        logs, estimate, budget=budget, discount=discount, trajectories=trajectories, state_names=state_names,
-        attrs=attrs,
-    )
+        return build_dataset(
+            logs, experts, budget=budget, discount=discount, state_names=state_names,
+            prior_strength=getattr(args, "prior_strength", "estimate"), seed=args.seed, attrs=attrs,
+            progress=progress.step,
+        )
 
 
 def _fit(args, dataset, progress):
     from bayes_rmab.inference.fitting import fit
     from bayes_rmab.inference.methods import MAP, NUTS, VI
     from bayes_rmab.inference.uncertain_transitions import CutTransitions
+    from bayes_rmab.workflow.pipeline import default_model
 
-    model = args.model or ("hierarchical" if dataset.risk_groups is not None else "monotone")
+    model = args.model or default_model(dataset)
     if model == "hierarchical" and dataset.risk_groups is None:
         raise ValueError("the hierarchical model needs risk groups, and this dataset has none; use --model monotone")
     for name in ("epochs", "steps", "chains", "warmup", "samples"):
@@ -646,55 +625,12 @@ def _verdict(result, ppc=None):
     return verdict(result.problems, ppc)
 
 
-def _last_states(dataset):
-    """Each beneficiary's last observed state: the logged last week when recorded, else the trajectories' last step."""
-    import numpy as np
-
-    recorded = dataset.attrs.get("last_logged_states")
-    if recorded is not None:
-        states = np.asarray(json.loads(recorded), dtype=np.int64)
-        if states.shape == (dataset.problem.n_arms,):
-            return states
-    return np.asarray(dataset.trajectories.states[-1, -1], dtype=np.int64)
-
-
-def _plan(args, dataset, result, budget=None, seed=0):
-    from bayes_rmab.workflow.planning import plan_calls
-    from bayes_rmab.workflow.report import check_same_arms
-
-    check_same_arms(result, dataset)
-    return plan_calls(
-        dataset.problem, result.reward_draws(), _last_states(dataset), budget=budget,
-        arm_ids=dataset.arm_ids, risk_groups=dataset.risk_groups, seed=seed, transition_draws=result.transition_draws(),
-    )
-
-
-def _current_rule(dataset, budget=None):
-    from bayes_rmab.workflow.report import current_rule_allocation
-
-    rates = dataset.attrs.get("current_rule_call_rates")
-    if rates is None or dataset.risk_groups is None:
-        return None
-    return current_rule_allocation(
-        json.loads(rates), dataset.risk_groups, _last_states(dataset), budget or dataset.problem.budget
-    )
-
-
 def _write_report(args, dataset, result, out, progress, *, draws, force):
-    from bayes_rmab.inference.ppc import posterior_predictive_check
-    from bayes_rmab.workflow.report import write_report
+    from bayes_rmab.workflow.pipeline import write_outputs
 
-    html_path = Path(out)  # checked by _preflight
-    progress.step(f"posterior predictive check ({draws} simulations)")
-    ppc = posterior_predictive_check(result, dataset, num_draws=draws, seed=args.seed)
-    progress.step("planning next week's calls")
-    plan = _plan(args, dataset, result, seed=args.seed)
-    progress.step("writing the report")
-    paths = write_report(
-        html_path, result, dataset, ppc=ppc, plan=plan, current_rule_plan=_current_rule(dataset), overwrite=force
-    )
+    outputs = write_outputs(dataset, result, out, draws=draws, seed=args.seed, overwrite=force, progress=progress.step)
     progress.done()
-    return paths, ppc, plan
+    return outputs
 
 
 def _group_counts(plan) -> str:
@@ -711,6 +647,7 @@ def _command_demo(args) -> int:
     from bayes_rmab.workflow.cohort import demo_cohort, write_demo_csvs
     from bayes_rmab.core.data import save_dataset
     from bayes_rmab.workflow.ingest import read_logs
+    from bayes_rmab.workflow.pipeline import EditWeeks
 
     out = Path(args.out)  # checked by _preflight
     out.mkdir(parents=True, exist_ok=True)
@@ -722,19 +659,20 @@ def _command_demo(args) -> int:
     logs_path, beneficiaries_path = write_demo_csvs(out, cohort, args.seed + 1, overwrite=args.force)
     progress.step("reading and checking the CSV files")
     logs = read_logs(logs_path, beneficiaries_path, budget=cohort.problem.budget)
-    expert = dict(method="edit", move_from="low", move_to="high", rate=args.rate, prefer_state=0)
+    experts = EditWeeks(move_from="low", move_to="high", rate=args.rate, prefer_state=0)
     dataset = _build_dataset(
-        args, logs, budget=cohort.problem.budget, expert=expert, state_names=list(cohort.state_names),
-        discount=cohort.problem.discount, progress=progress, extra_attrs=dict(cohort.attrs),
+        args, logs, experts, budget=cohort.problem.budget, state_names=list(cohort.state_names),
+        discount=cohort.problem.discount, progress=progress, attrs=dict(cohort.attrs),
     )
     dataset_path = save_dataset(dataset, out / "dataset.nc", overwrite=args.force)
     if args.quick and args.method == "nuts":
         args.warmup, args.samples = min(args.warmup, 200), min(args.samples, 200)
     result = _fit(args, dataset, progress)
     posterior_path = result.save(out / "posterior.nc", overwrite=args.force)
-    (html_path, csv_path), ppc, plan = _write_report(
+    outputs = _write_report(
         args, dataset, result, out / "report.html", progress, draws=100 if args.quick else 200, force=args.force
     )
+    html_path, csv_path, ppc, plan = outputs
     plan_path = plan.to_csv(out / "plan.csv", overwrite=args.force)
     progress.done()
     moved = dataset.attrs.get("expert_calls_moved")
@@ -791,13 +729,8 @@ def _command_ingest(args) -> int:
     progress.step(f"reading and checking {args.logs} and {args.beneficiaries}")
     logs = read_logs(args.logs, args.beneficiaries, n_states=args.states, budget=args.budget)
     budget = args.budget or int(max(logs.calls.sum(1).max(), 1))
-    expert = dict(
-        method=args.expert, move_from=args.move_from, move_to=args.move_to, rate=args.rate,
-        prefer_state=None if args.prefer_state < 0 else args.prefer_state, segment_weeks=args.segment_weeks,
-        patterns=_patterns(args.pattern), weeks=args.weeks, trajectories=args.trajectories, path=args.experts_file,
-    )
     dataset = _build_dataset(
-        args, logs, budget=budget, expert=expert, state_names=state_names, discount=args.discount, progress=progress
+        args, logs, _experts(args), budget=budget, state_names=state_names, discount=args.discount, progress=progress
     )
     path = save_dataset(dataset, args.out, overwrite=args.force)
     progress.done()
@@ -863,15 +796,15 @@ def _command_report(args) -> int:
     dataset = load_dataset(args.dataset)
     result = _load_posterior(args.posterior)
     progress = _Progress(args.quiet, total=3)
-    (html_path, csv_path), ppc, plan = _write_report(
-        args, dataset, result, out, progress, draws=args.draws, force=args.force
-    )
-    _say(args, f"wrote {html_path} (open in a browser) and {csv_path}\n" + "\n".join(_diagnostics_lines(result, ppc)))
+    outputs = _write_report(args, dataset, result, out, progress, draws=args.draws, force=args.force)
+    _say(args, f"wrote {outputs.html} (open in a browser) and {outputs.csv}\n"
+         + "\n".join(_diagnostics_lines(result, outputs.ppc)))
     return EXIT_OK
 
 
 def _command_plan(args) -> int:
     from bayes_rmab.core.data import load_dataset
+    from bayes_rmab.workflow.pipeline import plan_next_week
 
     dataset = load_dataset(args.dataset)
     if args.budget is not None and args.budget > dataset.problem.n_arms:
@@ -880,7 +813,7 @@ def _command_plan(args) -> int:
     result = _load_posterior(args.posterior)
     progress = _Progress(args.quiet)
     progress.step("planning next week's calls")
-    plan = _plan(args, dataset, result, budget=args.budget, seed=args.seed)
+    plan = plan_next_week(dataset, result, budget=args.budget, seed=args.seed)
     path = plan.to_csv(args.out, overwrite=args.force)
     progress.done()
     _say(args, f"wrote {path}: {_count(int(plan.called.sum()), 'call')} ({_group_counts(plan)})")

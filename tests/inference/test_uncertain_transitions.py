@@ -19,7 +19,7 @@ import bayes_rmab as br
 from bayes_rmab.core.data import RMABDataset, load_dataset, save_dataset
 from bayes_rmab.workflow.ingest import estimate_prior_strength, estimate_transitions, logs_to_dataset
 from bayes_rmab.core.likelihood import expert_data, non_indexable_count, trajectory_log_likelihood, with_transitions
-from bayes_rmab.core.simulate import simulate_call_logs
+from bayes_rmab.core.simulate import random_transitions, simulate_call_logs
 from bayes_rmab.core.whittle import two_state_tables, whittle
 
 TEMPERATURE = 0.1
@@ -77,7 +77,7 @@ def test_two_state_closed_form_gradient_in_transitions():
 
 def logged_dataset(seed=0, n_arms=12, weeks=20, prior_strength="estimate"):
     key = jax.random.key(seed)
-    transitions = br.simulate.random_transitions(key, n_arms, 2)
+    transitions = random_transitions(key, n_arms, 2)
     groups = np.array(["high", "low", "high"] * (n_arms // 3))
     logs = simulate_call_logs(jax.random.fold_in(key, 1), transitions, weeks=weeks, call_rate=0.3, risk_groups=groups)
     estimate = estimate_transitions(logs, prior_strength=prior_strength)
@@ -236,7 +236,7 @@ def write_logs(directory, n_arms=4, weeks=(10, 11, 12, 13)):
                                        for w in weeks for i in range(n_arms)]
     (directory / "logs.csv").write_text("\n".join(logs) + "\n")
     (directory / "ben.csv").write_text("id,risk_group\n" + "".join(f"b{i},g{i % 2}\n" for i in range(n_arms)))
-    return br.ingest.read_logs(directory / "logs.csv", directory / "ben.csv")
+    return br.read_logs(directory / "logs.csv", directory / "ben.csv")
 
 
 def test_expert_decisions_file_becomes_trajectories_on_logged_states(tmp_path):

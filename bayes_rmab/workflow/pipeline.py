@@ -1,0 +1,211 @@
+"""The programme's path as library calls: what ``bayes-rmab ingest``, ``fit``, ``report`` and ``plan`` do.
+
+From read call logs (`bayes_rmab.workflow.ingest.read_logs`) to a dataset, a fit, the report and next week's
+call list, without the command line::
+
+    logs = read_logs("logs.csv", "beneficiaries.csv")
+    dataset = build_dataset(logs, EditWeeks(move_from="low", move_to="high", rate=0.5), budget=10, discount=0.95)
+    result = fit(dataset, model=default_model(dataset), method=NUTS())
+    outputs = write_outputs(dataset, result, "report.html")   # the check, the plan and the report
+    outputs.plan.to_csv("plan.csv")
+
+The dataset records the programme's rule as logged (the share of beneficiary-weeks called per risk group
+and state) and each beneficiary's last logged state, so that the plan and the comparison with the current
+rule need nothing but the dataset and the posterior.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Callable, Mapping, NamedTuple
+
+import numpy as np
+
+from bayes_rmab.core.data import RMABDataset
+from bayes_rmab.core.problem import RMAB
+from bayes_rmab.workflow.experts import ExpertTrajectories, edit_weeks, ideal_patterns
+from bayes_rmab.workflow.ingest import CallLogs, estimate_transitions, logs_to_dataset, read_expert_decisions
+
+__all__ = [
+    "DecisionsFile", "EditWeeks", "IdealPatterns", "ReportOutputs", "build_dataset", "current_rule_plan",
+    "default_model", "last_states", "plan_next_week", "write_outputs",
+]
+
+
+class EditWeeks(NamedTuple):
+    """Experts edit the logged weeks: a share ``rate`` of the calls to ``move_from`` go to ``move_to``
+    (`bayes_rmab.workflow.experts.edit_weeks`)."""
+
+    move_from: str = "low"
+    move_to: str = "high"
+    rate: float = 0.5
+    prefer_state: int | None = 0
+    segment_weeks: int | None = None
+
+
+class IdealPatterns(NamedTuple):
+    """Experts state a call priority per (risk group, state); trajectories are simulated on the estimated
+    transitions (`bayes_rmab.workflow.experts.ideal_patterns`).  ``weeks=None``: as many as the logs."""
+
+    patterns: Mapping[str, Any]
+    weeks: int | None = None
+    n_trajectories: int = 1
+
+
+class DecisionsFile(NamedTuple):
+    """The experts' own decisions, a CSV of id, week, called (`bayes_rmab.workflow.ingest.read_expert_decisions`)."""
+
+    path: str | os.PathLike
+
+
+def build_dataset(
+    logs: CallLogs,
+    experts: EditWeeks | IdealPatterns | DecisionsFile | ExpertTrajectories,
+    *,
+    budget: int,
+    discount: float,
+    state_names=None,
+    prior_strength: float | str = "estimate",
+    seed: int = 0,
+    attrs: Mapping[str, Any] | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> RMABDataset:
+    """The dataset ``bayes-rmab ingest`` writes: estimated transitions, expert trajectories, the current rule.
+
+    Parameters
+    ----------
+    logs : CallLogs, states and calls ``(T, N)``
+    experts : how the expert trajectories are made, or trajectories already made
+    budget : calls a week, ``K``
+    discount : ``gamma`` of the programme's objective
+    state_names : ``(M,)`` names of the states, least engaged first
+    prior_strength : pseudo-observations of the group rows, or ``"estimate"`` (`estimate_transitions`)
+    seed : for the edit's and the patterns' random draws
+    attrs : more provenance for ``dataset.attrs``
+    progress : called with a sentence before each stage
+    """
+    from bayes_rmab.workflow.report import call_rates
+
+    say = progress or (lambda message: None)
+    say("estimating transitions (smoothed, pooled within risk groups)")
+    estimate = estimate_transitions(logs, prior_strength=prior_strength)
+    if isinstance(experts, ExpertTrajectories):
+        trajectories = experts
+    else:
+        say(f"building expert trajectories ({_EXPERT_WORDS.get(type(experts), 'given')})")
+        trajectories = _expert_trajectories(logs, experts, estimate.transitions, budget, discount, seed)
+    rule = {
+        # the programme's rule as logged, for the report's comparison, and where next week starts
+        "current_rule_call_rates": json.dumps(call_rates(logs.states, logs.calls, logs.risk_groups, logs.n_states)),
+        "current_rule": "as logged: share of beneficiary-weeks called per (risk group, state)",
+        "last_logged_week": int(logs.weeks[-1]),
+        "last_logged_states": json.dumps([int(s) for s in logs.states[-1]]),
+    }
+    return logs_to_dataset(
+        logs, estimate, budget=budget, discount=discount, trajectories=trajectories, state_names=state_names,
+        attrs={**rule, **(attrs or {})},
+    )
+
+
+_EXPERT_WORDS = {EditWeeks: "edit", IdealPatterns: "ideal", DecisionsFile: "file"}
+
+
+def _expert_trajectories(logs, experts, transitions, budget, discount, seed) -> ExpertTrajectories:
+    if isinstance(experts, DecisionsFile):
+        return ExpertTrajectories(
+            read_expert_decisions(experts.path, logs, budget=budget),
+            {"expert_method": "the experts' decisions file", "expert_source": str(experts.path)},
+        )
+    if isinstance(experts, EditWeeks):
+        return edit_weeks(logs, budget=budget, key=seed, **experts._asdict())
+    if isinstance(experts, IdealPatterns):
+        if not experts.patterns:
+            raise ValueError("patterns must give the priorities of every risk group")
+        return ideal_patterns(
+            RMAB(transitions, budget, discount), logs.risk_groups, patterns=experts.patterns,
+            weeks=experts.weeks or len(logs.weeks), n_trajectories=experts.n_trajectories, key=seed,
+        )
+    raise TypeError(
+        f"experts must be EditWeeks, IdealPatterns, DecisionsFile or ExpertTrajectories; got {type(experts).__name__}"
+    )
+
+
+def default_model(dataset: RMABDataset) -> str:
+    """The built-in model the command line fits: ``hierarchical`` when the dataset has risk groups, else
+    ``monotone``."""
+    return "hierarchical" if dataset.risk_groups is not None else "monotone"
+
+
+def last_states(dataset: RMABDataset) -> np.ndarray:
+    """``(N,)`` each beneficiary's last observed state: the last logged week when the dataset records it,
+    else the last step of the last expert trajectory."""
+    recorded = dataset.attrs.get("last_logged_states")
+    if recorded is not None:
+        states = np.asarray(json.loads(recorded), dtype=np.int64)
+        if states.shape == (dataset.problem.n_arms,):
+            return states
+    return np.asarray(dataset.trajectories.states[-1, -1], dtype=np.int64)
+
+
+def plan_next_week(dataset: RMABDataset, result, *, budget: int | None = None, seed: int = 0):
+    """Next week's calls from the posterior (`bayes_rmab.workflow.planning.plan_calls`), starting from
+    `last_states`, with each draw's transitions when the fit inferred them."""
+    from bayes_rmab.workflow.planning import plan_calls
+    from bayes_rmab.workflow.report import check_same_arms
+
+    check_same_arms(result, dataset)
+    return plan_calls(
+        dataset.problem, result.reward_draws(), last_states(dataset), budget=budget, arm_ids=dataset.arm_ids,
+        risk_groups=dataset.risk_groups, seed=seed, transition_draws=result.transition_draws(),
+    )
+
+
+def current_rule_plan(dataset: RMABDataset, *, budget: int | None = None) -> dict[str, float] | None:
+    """Calls per risk group the logged rule would make next week (expected, from `last_states`), or
+    ``None`` when the dataset does not record the rule or has no risk groups."""
+    from bayes_rmab.workflow.report import current_rule_allocation
+
+    rates = dataset.attrs.get("current_rule_call_rates")
+    if rates is None or dataset.risk_groups is None:
+        return None
+    return current_rule_allocation(
+        json.loads(rates), dataset.risk_groups, last_states(dataset), budget or dataset.problem.budget
+    )
+
+
+class ReportOutputs(NamedTuple):
+    """What `write_outputs` wrote and computed."""
+
+    html: Path
+    csv: Path
+    ppc: Any  # PPCResult
+    plan: Any  # CallPlan
+
+
+def write_outputs(
+    dataset: RMABDataset,
+    result,
+    path: str | os.PathLike,
+    *,
+    draws: int = 200,
+    seed: int = 0,
+    overwrite: bool = False,
+    progress: Callable[[str], None] | None = None,
+) -> ReportOutputs:
+    """The posterior predictive check (``draws`` simulations), next week's plan and the report at ``path``
+    (HTML, and its numbers beside it as CSV): what ``bayes-rmab report`` does."""
+    from bayes_rmab.inference.ppc import posterior_predictive_check
+    from bayes_rmab.workflow.report import write_report
+
+    say = progress or (lambda message: None)
+    say(f"posterior predictive check ({draws} simulations)")
+    ppc = posterior_predictive_check(result, dataset, num_draws=draws, seed=seed)
+    say("planning next week's calls")
+    plan = plan_next_week(dataset, result, seed=seed)
+    say("writing the report")
+    html, csv = write_report(
+        path, result, dataset, ppc=ppc, plan=plan, current_rule_plan=current_rule_plan(dataset), overwrite=overwrite
+    )
+    return ReportOutputs(html, csv, ppc, plan)
