@@ -22,11 +22,11 @@ _DEFINED_IN = {
     "bayes_rmab.inference.modelling": ("ModelContext", "load_model", "rewards_from_increments"),
     "bayes_rmab.inference.ppc": ("PPCResult", "posterior_predictive_check"),
     "bayes_rmab.core.problem": ("RMAB", "Trajectories"),
-    "bayes_rmab.core.simulate": ("random_rewards", "random_rmab", "rollout", "simulate_call_logs"),
+    "bayes_rmab.core.simulate": ("random_rewards", "random_rmab", "rollout"),
     "bayes_rmab.inference.uncertain_transitions": ("CutTransitions",),
     "bayes_rmab.core.topk": ("k_subset_log_prob", "soft_topk"),
     "bayes_rmab.core.whittle": ("WhittleResult", "non_indexable_arms", "whittle", "whittle_indices"),
-    "bayes_rmab.workflow.ingest": ("read_logs",),
+    "bayes_rmab.workflow.ingest": ("read_logs", "simulate_call_logs"),
     "bayes_rmab.workflow.pipeline": (
         "DecisionsFile", "EditWeeks", "IdealPatterns", "ReportOutputs", "build_dataset", "current_rule_plan",
         "default_model", "last_states", "plan_next_week", "write_outputs",

@@ -37,7 +37,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def logged_dataset(seed: int, n_arms: int, budget: int):
     import bayes_rmab as br
     from bayes_rmab.workflow.ingest import estimate_transitions, logs_to_dataset
-    from bayes_rmab.core.simulate import simulate_call_logs
+    from bayes_rmab.workflow.ingest import simulate_call_logs
 
     keys = jax.random.split(jax.random.key(seed), 4)
     problem = br.random_rmab(keys[0], n_arms, 2, budget=budget, discount=0.99)

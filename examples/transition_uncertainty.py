@@ -63,8 +63,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 def simulate_replication(key, args, weeks):
     """(dataset from the logs, dataset with the true transitions, true rewards (N, 2))."""
     import bayes_rmab as br
-    from bayes_rmab.workflow.ingest import estimate_transitions, logs_to_dataset
-    from bayes_rmab.core.simulate import random_transitions, simulate_call_logs
+    from bayes_rmab.core.simulate import random_transitions
+    from bayes_rmab.workflow.ingest import estimate_transitions, logs_to_dataset, simulate_call_logs
 
     keys = jax.random.split(key, 4)
     n = args.arms

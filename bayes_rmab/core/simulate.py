@@ -20,7 +20,6 @@ __all__ = [
     "rollout",
     "start_states",
     "sample_k_subset",
-    "simulate_call_logs",
     "SAMPLINGS",
 ]
 
@@ -183,37 +182,3 @@ def sample_k_subset(key, logits, k) -> Array:
 
     _, chosen = jax.lax.scan(pick, jnp.int32(k), (logits, before, uniforms), reverse=True)
     return chosen
-
-
-def simulate_call_logs(key: Array, transitions, *, weeks: int, call_rate: float, risk_groups=None):
-    """Call logs under a random calling rule.  transitions: (N, M, 2, M) -> `~bayes_rmab.workflow.ingest.CallLogs`.
-
-    Each week each beneficiary is called independently with probability ``call_rate`` (the rule a
-    programme without a planner might follow); first states are uniform.  Beneficiaries are ``b0``,
-    ``b1``, ..., weeks ``0..T-1``, all in one risk group ``"all"`` unless ``risk_groups`` (N,) says
-    otherwise.  For studies of how well transitions estimated from such logs
-    (`bayes_rmab.workflow.ingest.estimate_transitions`) serve a fit.
-    """
-    from bayes_rmab.workflow.ingest import CallLogs
-
-    transitions = np.asarray(transitions, dtype=np.float64)
-    if not (isinstance(weeks, (int, np.integer)) and weeks >= 2):
-        raise ValueError(f"weeks must be an integer >= 2 (a transition needs two weeks); got {weeks!r}")
-    if not 0 < call_rate <= 1:
-        raise ValueError(f"call_rate must be in (0, 1]; got {call_rate!r}")
-    n_arms, n_states = transitions.shape[:2]
-    state_key, call_key, move_key = jax.random.split(key, 3)
-    start = jax.random.randint(state_key, (n_arms,), 0, n_states)
-    calls = jax.random.bernoulli(call_key, call_rate, (weeks, n_arms)).astype(jnp.int32)
-    arms = jnp.arange(n_arms)
-    table = jnp.log(jnp.asarray(transitions))
-
-    def week(states, inputs):
-        called, week_key = inputs
-        following = jax.random.categorical(week_key, table[arms, states, called], axis=-1)
-        return following, states
-
-    _, states = jax.lax.scan(week, start, (calls, jax.random.split(move_key, weeks)))
-    groups = np.full(n_arms, "all") if risk_groups is None else np.asarray(risk_groups)
-    return CallLogs(np.array([f"b{i}" for i in range(n_arms)]), np.arange(weeks), np.asarray(states, dtype=np.int64),
-                    np.asarray(calls, dtype=np.int64), groups, n_states=n_states)

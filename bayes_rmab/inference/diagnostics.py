@@ -158,7 +158,7 @@ def _row_words(row) -> str:
     if "time" in row and _present(row["time"]):
         where += f", week {int(row['time']) + 1}"
     return (f"{row['check']} ({where}): observed {float(row['observed']):.3g}, predicted "
-            f"{float(row['q05']):.3g} to {float(row['q95']):.3g}")
+            f"{float(row['low']):.3g} to {float(row['high']):.3g}")
 
 
 def _present(value) -> bool:

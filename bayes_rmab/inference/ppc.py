@@ -6,8 +6,8 @@ observation model (``"bernoulli"``: independent pulls with the soft top-k probab
 Eq. 7; ``"exact_k"``: exactly ``K`` arms per step), and summary statistics of the simulated actions
 are set beside the same statistics of the observed ones:
 
-* the pull rate by state, and by (risk group, state) when groups are given;
-* the number of pulls per step, by time step and pooled, and the share of steps that pull more
+* the share called (of the decisions, how many were calls) by state, and by (risk group, state) when groups are given;
+* the number of calls per step, by time step and pooled, and the share of steps that pull more
   than the budget ``K`` (the budget behaviour: real experts rarely break it, Bernoulli experts do).
 
 The states are held at their observed values, so the check is of the *policy* (which arms get
@@ -27,6 +27,7 @@ observation are 0 has p = 1); read them with the interval beside them.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from functools import partial
 from pathlib import Path
@@ -47,7 +48,7 @@ from bayes_rmab.core.topk import soft_topk
 
 __all__ = ["PPCResult", "posterior_predictive_check", "CHECKS", "COLUMNS"]
 
-CHECKS = ("pull rate", "pulls per step", "steps over budget")
+CHECKS = ("share called", "calls per step", "steps over the budget")
 COLUMNS = ("check", "group", "state", "time", "decisions", "observed", "predictive_mean", "q05", "q95", "p_value")
 ALL = "all"  # the group label of rows pooled over every arm
 # simulated (draw, J, H, N) values held in memory at once, at most
@@ -65,8 +66,8 @@ class PPCResult:
         One row per checked statistic, columns `COLUMNS`:
 
         ``check``
-            ``"pull rate"`` (share of decisions that were pulls), ``"pulls per step"`` (mean number
-            of arms pulled per step) or ``"steps over budget"`` (share of steps pulling more than K)
+            ``"share called"`` (share of decisions that were pulls), ``"calls per step"`` (mean number
+            of arms pulled per step) or ``"steps over the budget"`` (share of steps pulling more than K)
         ``group``
             risk group, or ``"all"`` for rows pooled over every arm
         ``state``
@@ -74,7 +75,7 @@ class PPCResult:
         ``time``
             decision step of a per-step row; missing where pooled over steps
         ``decisions``
-            how many arm-decisions (pull rate) or steps (the other checks) the statistic averages
+            how many arm-decisions (share called) or steps (the other checks) the statistic averages
         ``observed``, ``predictive_mean``, ``q05``, ``q95``
             the observed statistic, and the mean and 5% / 95% quantiles of its simulated values
         ``p_value``
@@ -107,13 +108,13 @@ class PPCResult:
 
     @property
     def rates(self) -> pd.DataFrame:
-        """The ``"pull rate"`` rows of ``table``."""
-        return self.table[self.table["check"] == "pull rate"]
+        """The ``"share called"`` rows of ``table``."""
+        return self.table[self.table["check"] == "share called"]
 
     @property
     def pulls(self) -> pd.DataFrame:
-        """The ``"pulls per step"`` rows of ``table`` (per step, then pooled)."""
-        return self.table[self.table["check"] == "pulls per step"]
+        """The ``"calls per step"`` rows of ``table`` (per step, then pooled)."""
+        return self.table[self.table["check"] == "calls per step"]
 
     def flagged(self, level: float = 0.05) -> pd.DataFrame:
         """Rows whose observed statistic lies in either far tail of its predictive distribution.
@@ -129,7 +130,20 @@ class PPCResult:
         with np.errstate(invalid="ignore"):
             high = (self.simulated >= observed).mean(axis=0) < level / 2
             low = (self.simulated <= observed).mean(axis=0) < level / 2
-        return self.table[present & (high | low)]
+        bottom, top = self.predicted_range(level)
+        return self.table.assign(low=bottom, high=top)[present & (high | low)]
+
+    def predicted_range(self, level: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+        """(rows,) each number's range at ``level``: an observation outside it, and only such, is `flagged`.
+
+        The ``ceil(level/2 D)``-th smallest and largest of the ``D`` simulations: the smallest value with
+        at least ``level/2`` of them at or below it, and the largest with at least ``level/2`` at or above.
+        """
+        simulated = np.asarray(self.simulated, dtype=np.float64)
+        d = simulated.shape[0]
+        k = max(1, math.ceil(level / 2 * d - 1e-9))
+        ordered = np.sort(simulated, axis=0)
+        return ordered[k - 1], ordered[d - k]
 
     def to_csv(self, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
         """Write ``table`` as CSV, atomically; refuses to overwrite unless asked."""
@@ -138,7 +152,7 @@ class PPCResult:
         return Path(path)
 
     def plot(self, ax=None):
-        """Observed pull rates (points) over their 90% predictive intervals, by state and group.
+        """Observed shares called (points) over their 90% predictive intervals, by state and group.
 
         Draws on ``ax`` when given, else on a new figure (no pyplot state, so any backend works);
         returns the figure.  Observed points outside the interval are drawn in red.
@@ -150,21 +164,21 @@ class PPCResult:
         _intervals(ax, np.arange(len(rows)), rows)
         ax.set_xticks(np.arange(len(rows)), labels)
         ax.set_xlabel("state" if pooled_only else "risk group / state")
-        ax.set_ylabel("pull rate")
+        ax.set_ylabel("share called")
         ax.set_ylim(-0.02, 1.02)
         ax.set_title(f"Posterior predictive check: pull rate ({len(self.draws)} draws, kind={self.kind!r})")
         return figure
 
     def plot_pulls(self, ax=None):
-        """Observed mean pulls per step against the predictive interval, by time step, with the budget."""
+        """Observed mean calls per step against the predictive interval, by time step, with the budget."""
         rows = self.pulls
         rows = rows[rows["time"].notna()]
         figure, ax = _axes(ax, width=6.0)
         _intervals(ax, rows["time"].to_numpy(dtype=float), rows)
         ax.axhline(self.budget, color="black", linestyle=":", linewidth=1, label=f"budget K={self.budget}")
         ax.set_xlabel("decision step")
-        ax.set_ylabel("arms pulled per step (mean over trajectories)")
-        ax.set_title("Posterior predictive check: pulls per step")
+        ax.set_ylabel("calls per step (mean over trajectories)")
+        ax.set_title("Posterior predictive check: calls per step")
         ax.legend(loc="best", fontsize="small")
         return figure
 
@@ -187,11 +201,11 @@ class PPCResult:
         n_draws = self.simulated.shape[0]
         coords: dict[str, Any] = {"chain": [0], "draw": np.arange(n_draws)}
         variables = {}
-        pooled = ((table["check"] == "pull rate") & (table["group"] == ALL)).to_numpy()
+        pooled = ((table["check"] == "share called") & (table["group"] == ALL)).to_numpy()
         states = table.loc[pooled, "state"].tolist()
         coords["state"] = states
         variables["pull_rate"] = (("chain", "draw", "state"), self.simulated[None, :, pooled])
-        grouped = ((table["check"] == "pull rate") & (table["group"] != ALL)).to_numpy()
+        grouped = ((table["check"] == "share called") & (table["group"] != ALL)).to_numpy()
         if grouped.any():
             groups = list(dict.fromkeys(table.loc[grouped, "group"]))
             coords["group"] = groups
@@ -325,18 +339,18 @@ def posterior_predictive_check(
         rates = counts / decisions  # NaN where a cell has no decisions
         observed_rates = observed_counts / decisions
     for s in range(m):
-        add("pull rate", ALL, state_labels[s], None, decisions[s], observed_rates[s], rates[:, s])
+        add("share called", ALL, state_labels[s], None, decisions[s], observed_rates[s], rates[:, s])
     if group_codes is not None:
         for g, name in enumerate(group_names):
             for s in range(m):
                 cell = m + g * m + s
-                add("pull rate", name, state_labels[s], None, decisions[cell], observed_rates[cell], rates[:, cell])
+                add("share called", name, state_labels[s], None, decisions[cell], observed_rates[cell], rates[:, cell])
     for t in range(h):
-        add("pulls per step", ALL, None, t, j, observed_pulls[:, t].mean(), simulated_pulls[:, :, t].mean(axis=1))
-    add("pulls per step", ALL, None, None, j * h, observed_pulls.mean(), simulated_pulls.mean(axis=(1, 2)))
+        add("calls per step", ALL, None, t, j, observed_pulls[:, t].mean(), simulated_pulls[:, :, t].mean(axis=1))
+    add("calls per step", ALL, None, None, j * h, observed_pulls.mean(), simulated_pulls.mean(axis=(1, 2)))
     budget = problem.budget
     add(
-        "steps over budget", ALL, None, None, j * h,
+        "steps over the budget", ALL, None, None, j * h,
         (observed_pulls > budget).mean(), (simulated_pulls > budget).mean(axis=(1, 2)),
     )
 

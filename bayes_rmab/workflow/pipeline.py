@@ -23,13 +23,14 @@ from typing import Any, Callable, Mapping, NamedTuple
 
 import numpy as np
 
-from bayes_rmab.core.data import RMABDataset
+from bayes_rmab.core.data import RMABDataset, group_order
 from bayes_rmab.core.problem import RMAB
 from bayes_rmab.workflow.experts import ExpertTrajectories, edit_weeks, ideal_patterns
 from bayes_rmab.workflow.ingest import CallLogs, estimate_transitions, logs_to_dataset, read_expert_decisions
 
 __all__ = [
-    "DecisionsFile", "EditWeeks", "IdealPatterns", "ReportOutputs", "build_dataset", "current_rule_plan",
+    "DecisionsFile", "EditWeeks", "IdealPatterns", "ReportOutputs", "build_dataset", "call_rates",
+    "current_rule_allocation", "current_rule_plan",
     "default_model", "last_states", "plan_next_week", "write_outputs",
 ]
 
@@ -86,8 +87,6 @@ def build_dataset(
     attrs : more provenance for ``dataset.attrs``
     progress : called with a sentence before each stage
     """
-    from bayes_rmab.workflow.report import call_rates
-
     say = progress or (lambda message: None)
     say("estimating transitions (smoothed, pooled within risk groups)")
     estimate = estimate_transitions(logs, prior_strength=prior_strength)
@@ -165,14 +164,50 @@ def plan_next_week(dataset: RMABDataset, result, *, budget: int | None = None, s
 def current_rule_plan(dataset: RMABDataset, *, budget: int | None = None) -> dict[str, float] | None:
     """Calls per risk group the logged rule would make next week (expected, from `last_states`), or
     ``None`` when the dataset does not record the rule or has no risk groups."""
-    from bayes_rmab.workflow.report import current_rule_allocation
-
     rates = dataset.attrs.get("current_rule_call_rates")
     if rates is None or dataset.risk_groups is None:
         return None
     return current_rule_allocation(
         json.loads(rates), dataset.risk_groups, last_states(dataset), budget or dataset.problem.budget
     )
+
+
+def call_rates(states, calls, groups, n_states: int) -> dict[str, list[float]]:
+    """Share of beneficiary-weeks called, per (risk group, state): the programme's rule as observed.
+
+    states, calls : (T, N) (or (J, H, N)); groups : (N,).  -> {group: [rate of state 0, ...]}; a state
+    never seen in a group gets the group's overall rate (or 0).
+    """
+    states = np.asarray(states).reshape(-1, np.shape(states)[-1])
+    calls = np.asarray(calls).reshape(states.shape)
+    groups = np.asarray(groups).astype(str)
+    rates = {}
+    for group in group_order(groups):
+        mine = groups == group
+        s, a = states[:, mine], calls[:, mine]
+        overall = float(a.mean()) if a.size else 0.0
+        rates[group] = [float(a[s == m].mean()) if (s == m).any() else overall for m in range(n_states)]
+    return rates
+
+
+def current_rule_allocation(rates: Mapping[str, Any], groups, current_states, budget: int) -> dict[str, float]:
+    """Expected calls per risk group next week if the programme keeps calling as it did.
+
+    Each beneficiary is weighted by the observed call rate of their (risk group, current state)
+    (`call_rates`), and the ``budget`` calls are shared in proportion to the weights: the expected
+    allocation of a weighted draw of ``K`` beneficiaries, to first order.  -> {group: expected calls}.
+    """
+    groups = np.asarray(groups).astype(str)
+    states = np.asarray(current_states)
+    missing = sorted(set(groups.tolist()) - set(rates))
+    if missing:
+        raise ValueError(f"the current rule has no call rates for risk groups {missing}")
+    weights = np.array([float(rates[g][s]) for g, s in zip(groups, states)])
+    if not np.isfinite(weights).all() or (weights < 0).any():
+        raise ValueError("current-rule call rates must be finite and non-negative")
+    weights = np.ones_like(weights) if weights.sum() <= 0 else weights
+    shares = budget * weights / weights.sum()
+    return {group: float(shares[groups == group].sum()) for group in group_order(groups)}
 
 
 class ReportOutputs(NamedTuple):

@@ -6,6 +6,12 @@ probability of being called* is the fraction of draws whose list includes them; 
 K beneficiaries with the highest such probability (ties broken by the posterior-mean index).
 When the fit had uncertain transitions, each draw's indices use that draw's transitions, so the
 probabilities include what the call logs leave unknown.
+
+The CSV (`CallPlan.to_csv`) has one row per beneficiary, most likely to be called first: ``id``,
+``risk_group``, ``state``, ``call`` (True for the K to call), ``probability_in_top_k`` (3 decimals),
+and ``index_mean``, ``index_5%``, ``index_95%`` (the index in the current state: its posterior
+mean and 90% interval, in subsidy units, all three with the same fixed decimals, enough for 4
+significant digits on the largest of them).
 """
 
 from __future__ import annotations
@@ -35,10 +41,44 @@ class CallPlan(NamedTuple):
     index_interval: np.ndarray  # (N, 2) 5% and 95% posterior quantiles of that index
 
     def to_csv(self, path: str | Path, *, overwrite: bool = False) -> Path:
-        """Write the table atomically; an existing file is kept unless ``overwrite``."""
+        """Write the table atomically, numbers in fixed decimals per column (see the module's
+        docstring); an existing file is kept unless ``overwrite``."""
         with atomic_path(path, overwrite=overwrite) as temporary:
-            self.table.to_csv(temporary, index=False)
+            _formatted(self.table).to_csv(temporary, index=False)
         return Path(path)
+
+
+PROBABILITY_DECIMALS = 3  # a share of at most 1000 draws (max_draws) needs no more
+INDEX_SIGNIFICANT = 4  # digits of the largest index value; the others get the same decimals
+_INDEX_COLUMNS = ("index_mean", "index_5%", "index_95%")
+
+
+def _formatted(table):
+    """The plan's table with its numbers as fixed-decimal strings (empty for NaN)."""
+    out = table.copy()
+    if "probability_in_top_k" in out:
+        out["probability_in_top_k"] = _fixed(table["probability_in_top_k"], PROBABILITY_DECIMALS)
+    columns = [name for name in _INDEX_COLUMNS if name in out]
+    if columns:
+        decimals = decimals_for(table[columns].to_numpy(dtype=float), INDEX_SIGNIFICANT)
+        for name in columns:
+            out[name] = _fixed(table[name], decimals)
+    return out
+
+
+def decimals_for(values, significant: int) -> int:
+    """Decimals that give the largest finite ``|value|`` ``significant`` significant digits (0 to 12)."""
+    values = np.abs(np.asarray(values, dtype=float))
+    values = values[np.isfinite(values) & (values > 0)]
+    if not values.size:
+        return significant - 1
+    return int(np.clip(significant - 1 - np.floor(np.log10(values.max())), 0, 12))
+
+
+def _fixed(column, decimals: int) -> list[str]:
+    texts = [f"{value:.{decimals}f}" if np.isfinite(value) else "" for value in np.asarray(column, dtype=float)]
+    # "-0.000" reads as a negative number; it is a zero
+    return [text[1:] if text.startswith("-") and not text.strip("-0.") else text for text in texts]
 
 
 def plan_calls(

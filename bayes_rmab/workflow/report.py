@@ -7,9 +7,16 @@ beneficiary with 90% credible intervals; a forest plot; whether the fit can be t
 words; a posterior predictive check; and how the learned priorities would change who gets called
 next week compared with the programme's current rule.
 
+Numbers and page are apart: `report_numbers` computes everything the report shows as plain data (a
+`ReportNumbers` of NamedTuples and DataFrames), `render_html` and `report_table` turn that into the
+page and the CSV, and `write_report` does both and writes the files.  The verdict comes from the
+problems' codes (`bayes_rmab.inference.diagnostics.verdict`), never from their wording.
+
 The HTML has no external assets (plots are base64 PNG ``data:`` URIs, styles are inline, no
-scripts), so it can be mailed or opened offline.  Every user-supplied string (ids, group and state
-names, provenance, messages) is HTML-escaped.  Both files are written atomically.
+scripts), so it can be mailed or opened offline; it reads on a phone (a viewport tag, tables that
+scroll sideways inside their own box, figures that shrink to the screen).  Every user-supplied
+string (ids, group and state names, provenance, messages) is HTML-escaped.  Provenance shows file
+names, not local paths.  Both files are written atomically.
 
 CSV columns (`CSV_COLUMNS`): ``level`` (``"all"``, ``"group"`` or ``"beneficiary"``), ``id`` (the
 group name, or the beneficiary id), ``risk_group``, ``state`` and ``compared_with`` (the reward of
@@ -19,7 +26,8 @@ group name, or the beneficiary id), ``risk_group``, ``state`` and ``compared_wit
 diagnostics and the posterior predictive check, `bayes_rmab.inference.diagnostics.verdict`) and ``reasons``
 (the codes behind a "not yet", ``;``-separated, e.g. ``"rhat;ppc_failed"``; empty when trusted).  A
 group's (or the cohort's) value in each draw is the mean over its beneficiaries of their
-differences in that draw; its quantiles are taken over draws.
+differences in that draw; its quantiles are taken over draws.  Numbers are written with 7
+significant digits (the posterior is single precision).
 """
 
 from __future__ import annotations
@@ -29,25 +37,38 @@ import html
 import io
 import json
 import math
+import ntpath
 import os
+import re
 from collections import Counter
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Mapping, NamedTuple
 
 import numpy as np
 import pandas as pd
 
-from bayes_rmab.inference.diagnostics import plain_words, verdict
 from bayes_rmab.core.data import group_order
 from bayes_rmab.core.files import atomic_path
+from bayes_rmab.inference.diagnostics import Verdict, plain_words, verdict
 
 __all__ = [
     "CSV_COLUMNS",
-    "call_rates",
-    "current_rule_allocation",
+    "ModelCheck",
+    "Overview",
+    "PlanComparison",
+    "ReportNumbers",
+    "check_same_arms",
+    "forest_plot",
+    "group_contrasts",
+    "model_check",
+    "model_check_plot",
+    "plan_comparison",
+    "provenance",
+    "render_html",
+    "report_numbers",
+    "report_table",
     "reward_differences",
     "uncertainty_sources",
-    "forest_plot",
     "write_report",
 ]
 
@@ -55,16 +76,128 @@ _DIFFERENCE_COLUMNS = ("level", "id", "risk_group", "state", "compared_with", "m
 CSV_COLUMNS = _DIFFERENCE_COLUMNS + ("verdict", "reasons")
 ALL = "all"
 # beneficiaries shown by name in the forest plot: all of them up to this many, else the top and bottom half of it
-_FOREST_ARMS = 30
+# (few enough rows that the figure stays readable at phone width)
+_FOREST_ARMS = 20
+# the predictive check flags a number outside the middle 1 - level of its simulations (PPCResult.flagged)
+_PPC_LEVEL = 0.05
 
 
 # ---------------------------------------------------------------------------------------------------
-# numbers
+# numbers: plain data, no HTML
+
+
+class Overview(NamedTuple):
+    """What was fitted, to what: the report's header line and its wording choices."""
+
+    n_arms: int
+    n_trajectories: int
+    horizon: int
+    budget: int
+    method: str
+    model: str
+    transitions: str  # "fixed", "joint" or "cut" (`FitResult.transitions`)
+    n_draws: int
+    temperature: float | None  # the fit's temperature (None when the posterior does not record it)
+    point_estimate: bool  # MAP, or a single draw: no credible intervals
+    state_names: tuple  # (M,) least engaged first
+
+
+class ModelCheck(NamedTuple):
+    """The posterior predictive check (`bayes_rmab.inference.ppc.PPCResult`) as the report shows it.
+
+    ``rates``: one row per (risk group, state) share of decisions that were calls, columns
+    ``risk_group`` (``"all"`` for the pooled rows), ``state``, ``decisions``, ``observed``,
+    ``predicted`` (mean of the simulations), ``low`` and ``high`` (the predicted range: an observation
+    outside it is flagged, `PPCResult.flagged` at ``level``) and ``position`` (``"inside"``,
+    ``"above"``, ``"below"``, or ``"no decisions"``).  ``flagged``: every flagged number of every
+    check, columns ``check`` (in words: "share called", "calls per week", "weeks over the budget"),
+    ``risk_group``, ``state``, ``week`` (1-based step of the trajectories, or missing), ``observed``,
+    ``low``, ``high``, ``position``.  ``checked``: how many numbers were checked.  ``level``: the
+    range is the middle ``1 - level`` of the simulations.  ``over_budget``: (observed, predicted)
+    share of weeks with more calls than the budget, or None.
+    """
+
+    rates: pd.DataFrame
+    flagged: pd.DataFrame
+    checked: int
+    level: float
+    simulations: int
+    over_budget: tuple[float, float] | None
+
+
+class PlanComparison(NamedTuple):
+    """Next week's calls under the learned priorities, set beside the programme's current rule.
+
+    ``groups``: one row per risk group, columns ``risk_group``, ``learned`` (calls in the plan),
+    ``current`` (expected calls under the current rule; NaN without one) and ``change``
+    (``learned - current``).  ``moved``: calls that change group (the sum of the gains), None
+    without a current rule.  ``moves``: the groups whose count changes by at least half a call,
+    columns ``risk_group``, ``change``: losses (largest first), then gains.  ``called``: the
+    beneficiaries to call, columns ``id``, ``risk_group``, ``state`` (its name), ``probability`` (of
+    being among the calls, over posterior draws) and ``index_mean``.
+    """
+
+    budget: int
+    groups: pd.DataFrame
+    moved: float | None
+    moves: pd.DataFrame
+    called: pd.DataFrame
+
+
+class ReportNumbers(NamedTuple):
+    """Everything the report shows, as data (`report_numbers`)."""
+
+    overview: Overview
+    verdict: Verdict
+    differences: pd.DataFrame  # `reward_differences`
+    contrasts: pd.DataFrame  # `group_contrasts`
+    uncertainty: pd.DataFrame | None  # `uncertainty_sources`
+    check: ModelCheck | None  # `model_check`, None when no check was run
+    plan: PlanComparison | None  # `plan_comparison`, None when no plan was made
+    provenance: pd.DataFrame  # `provenance`
+
+
+def report_numbers(result, dataset, *, ppc=None, plan=None, current_rule_plan=None) -> ReportNumbers:
+    """Everything the report shows, computed from the fit and its dataset (see `write_report` for the
+    arguments)."""
+    differences = reward_differences(result, dataset)
+    draws = int(differences["draws"].iloc[0])
+    point = _is_point_estimate(result, draws)
+    temperature = result.idata.posterior.attrs.get("temperature")
+    overview = Overview(
+        n_arms=dataset.problem.n_arms,
+        n_trajectories=dataset.trajectories.n_trajectories,
+        horizon=dataset.trajectories.horizon,
+        budget=dataset.problem.budget,
+        method=str(result.method),
+        model=str(result.model),
+        transitions=str(getattr(result, "transitions", "fixed")),
+        n_draws=draws,
+        temperature=None if temperature is None else float(temperature),
+        point_estimate=point,
+        state_names=tuple(_state_names(dataset)),
+    )
+    return ReportNumbers(
+        overview=overview,
+        verdict=verdict(result.problems, ppc),
+        differences=differences,
+        contrasts=group_contrasts(differences, point_estimate=point),
+        uncertainty=uncertainty_sources(result, dataset),
+        check=None if ppc is None else model_check(ppc, _state_names(dataset)),
+        plan=None if plan is None else plan_comparison(plan, current_rule_plan, dataset),
+        provenance=provenance(dataset, result),
+    )
+
+
+def report_table(numbers: ReportNumbers) -> pd.DataFrame:
+    """The report's CSV (`CSV_COLUMNS`): the reward differences with the verdict on every row."""
+    decided = numbers.verdict
+    return numbers.differences.assign(verdict=decided.label, reasons=";".join(decided.codes))[list(CSV_COLUMNS)]
 
 
 def reward_differences(result, dataset) -> pd.DataFrame:
     """Posterior summaries of reward differences, per cohort, risk group and beneficiary (`CSV_COLUMNS`
-    up to ``draws``; `write_report` adds the verdict).
+    up to ``draws``; `report_table` adds the verdict).
 
     ``result`` is a `~bayes_rmab.inference.fitting.FitResult` (``reward_draws()`` (D, N, M), ``method``);
     ``dataset`` an `~bayes_rmab.core.data.RMABDataset` (ids, risk groups, state names).
@@ -77,37 +210,65 @@ def reward_differences(result, dataset) -> pd.DataFrame:
             f"(N, M) = {(n_arms, n_states)}; was this posterior fitted on this dataset?"
         )
     check_same_arms(result, dataset)
-    point = _is_point_estimate(result, draws)
+    point = _is_point_estimate(result, draws.shape[0])
     ids = _arm_ids(dataset)
     groups = _groups(dataset)
     states = _state_names(dataset)
     differences = draws[:, :, 1:] - draws[:, :, :1]  # (D, N, M-1)
-    rows = []
+    names = group_order(groups)
+    members = (groups[None, :] == np.asarray(names, dtype=str)[:, None]).astype(np.float64)  # (G, N)
+    # every summarised series as one (D, S, M-1) array: the cohort, each group, each beneficiary
+    series = np.concatenate(
+        [
+            differences.mean(axis=1, keepdims=True),
+            np.einsum("gn,dns->dgs", members, differences) / members.sum(axis=1)[None, :, None],
+            differences,
+        ],
+        axis=1,
+    )
+    levels = [ALL] + ["group"] * len(names) + ["beneficiary"] * n_arms
+    labels = [ALL] + names + ids
+    row_groups = [ALL] + names + groups.tolist()
+    n_series, n_differences = series.shape[1], n_states - 1
+    if point:
+        low = high = np.full((n_series, n_differences), math.nan)
+    else:
+        low, high = np.quantile(series, [0.05, 0.95], axis=0)
+    return pd.DataFrame(
+        {
+            "level": np.repeat(levels, n_differences),
+            "id": np.repeat(labels, n_differences),
+            "risk_group": np.repeat(row_groups, n_differences),
+            "state": np.tile(states[1:], n_series),
+            "compared_with": states[0],
+            "mean": series.mean(axis=0).ravel(),
+            "median": np.median(series, axis=0).ravel(),
+            "q05": low.ravel(),
+            "q95": high.ravel(),
+            "draws": draws.shape[0],
+        },
+        columns=list(_DIFFERENCE_COLUMNS),
+    )
 
-    def add(level, name, group, values):  # values: (D, M-1)
-        for s in range(n_states - 1):
-            column = values[:, s]
-            rows.append(
-                dict(
-                    level=level,
-                    id=name,
-                    risk_group=group,
-                    state=states[s + 1],
-                    compared_with=states[0],
-                    mean=float(column.mean()),
-                    median=float(np.median(column)),
-                    q05=math.nan if point else float(np.quantile(column, 0.05)),
-                    q95=math.nan if point else float(np.quantile(column, 0.95)),
-                    draws=int(column.size),
-                )
-            )
 
-    add(ALL, ALL, ALL, differences.mean(axis=1))
-    for group in group_order(groups):
-        add("group", group, group, differences[:, groups == group].mean(axis=1))
-    for i in range(n_arms):
-        add("beneficiary", ids[i], groups[i], differences[:, i])
-    return pd.DataFrame(rows, columns=list(_DIFFERENCE_COLUMNS))
+def group_contrasts(differences: pd.DataFrame, *, point_estimate: bool) -> pd.DataFrame:
+    """The groups valued most and least, per state (only with two or more groups).
+
+    Columns ``state``, ``highest``, ``highest_mean``, ``lowest``, ``lowest_mean`` and ``separated``
+    (the highest group's 5% quantile above the lowest's 95% one: their 90% intervals do not overlap;
+    None for a point estimate).
+    """
+    rows = differences[differences["level"] == "group"]
+    out = []
+    for state in rows["state"].unique():
+        ranked = rows[rows["state"] == state].sort_values("mean", ascending=False, kind="stable")
+        if len(ranked) < 2:
+            continue
+        first, last = ranked.iloc[0], ranked.iloc[-1]
+        out.append(dict(state=state, highest=first["id"], highest_mean=float(first["mean"]), lowest=last["id"],
+                        lowest_mean=float(last["mean"]),
+                        separated=None if point_estimate else bool(first["q05"] > last["q95"])))
+    return pd.DataFrame(out, columns=["state", "highest", "highest_mean", "lowest", "lowest_mean", "separated"])
 
 
 def uncertainty_sources(result, dataset) -> pd.DataFrame | None:
@@ -121,12 +282,11 @@ def uncertainty_sources(result, dataset) -> pd.DataFrame | None:
     """
     from bayes_rmab.inference.uncertain_transitions import transition_share
 
-    posterior = result.idata.posterior
-    if "transitions" not in posterior or _is_point_estimate(result, result.reward_draws()):
-        return None
+    transitions = result.transition_draws()
     draws = np.asarray(result.reward_draws(), dtype=np.float64)
-    transitions = np.asarray(posterior["transitions"].stack(sample=("chain", "draw")).transpose("sample", ...))
-    share = transition_share(draws[:, :, 1:] - draws[:, :, :1], transitions)  # (N, M-1)
+    if transitions is None or _is_point_estimate(result, draws.shape[0]):
+        return None
+    share = transition_share(draws[:, :, 1:] - draws[:, :, :1], np.asarray(transitions))  # (N, M-1)
     groups, states = _groups(dataset), _state_names(dataset)
     rows = [
         dict(risk_group=group, state=states[s + 1], share_from_call_logs=float(share[groups == group, s].mean()),
@@ -136,42 +296,141 @@ def uncertainty_sources(result, dataset) -> pd.DataFrame | None:
     return pd.DataFrame(rows)
 
 
-def call_rates(states, calls, groups, n_states: int) -> dict[str, list[float]]:
-    """Share of beneficiary-weeks called, per (risk group, state): the programme's rule as observed.
+def model_check(ppc, state_names=None, *, level: float = _PPC_LEVEL) -> ModelCheck:
+    """The report's view of a `~bayes_rmab.inference.ppc.PPCResult`.
 
-    states, calls : (T, N) (or (J, H, N)); groups : (N,).  -> {group: [rate of state 0, ...]}; a state
-    never seen in a group gets the group's overall rate (or 0).
+    The predicted range of each number is the narrowest interval of simulated values outside which
+    ``ppc.flagged(level)`` flags an observation (the ``ceil(level/2 D)``-th smallest and largest of
+    the ``D`` simulations), so "inside" in the table and an unflagged row are the same thing.
+    ``state_names`` relabels integer states.
     """
-    states = np.asarray(states).reshape(-1, np.shape(states)[-1])
-    calls = np.asarray(calls).reshape(states.shape)
-    groups = np.asarray(groups).astype(str)
-    rates = {}
-    for group in group_order(groups):
-        mine = groups == group
-        s, a = states[:, mine], calls[:, mine]
-        overall = float(a.mean()) if a.size else 0.0
-        rates[group] = [float(a[s == m].mean()) if (s == m).any() else overall for m in range(n_states)]
-    return rates
+    from bayes_rmab.inference.ppc import CHECKS
+
+    words = dict(zip(CHECKS, ("share called", "calls per week", "weeks over the budget")))
+    is_flagged = ppc.table.index.isin(ppc.flagged(level).index)  # (rows,), by position
+    table = ppc.table.reset_index(drop=True)
+    simulated = np.asarray(ppc.simulated, dtype=np.float64)  # (D, rows)
+    observed = table["observed"].to_numpy(float)
+    present = np.isfinite(observed)
+    low, high = ppc.predicted_range(level)
+    low, high = np.where(present, low, math.nan), np.where(present, high, math.nan)
+    with np.errstate(invalid="ignore"):
+        above = observed > np.where(np.isfinite(high), high, simulated.mean(axis=0))
+    position = np.where(~present, "no decisions", np.where(~is_flagged, "inside", np.where(above, "above", "below")))
+    frame = pd.DataFrame({
+        "check": [words.get(c, str(c)) for c in table["check"]],
+        "risk_group": table["group"].astype(str),
+        "state": [_state_label(s, state_names) for s in table["state"]],
+        "week": pd.array([None if pd.isna(t) else int(t) + 1 for t in table["time"]], dtype="Int64"),
+        "decisions": table["decisions"].to_numpy(int),
+        "observed": observed,
+        "predicted": np.where(present, simulated.mean(axis=0), math.nan),
+        "low": low,
+        "high": high,
+        "position": position,
+    })
+    is_rate = (table["check"] == CHECKS[0]).to_numpy()
+    rates = frame[is_rate][["risk_group", "state", "decisions", "observed", "predicted", "low", "high", "position"]]
+    flagged = frame[is_flagged][["check", "risk_group", "state", "week", "observed", "low", "high", "position"]]
+    over = frame[(table["check"] == CHECKS[2]).to_numpy()]
+    over_budget = None if over.empty else (float(over["observed"].iloc[0]), float(over["predicted"].iloc[0]))
+    return ModelCheck(
+        rates=rates.reset_index(drop=True), flagged=flagged.reset_index(drop=True), checked=int(present.sum()),
+        level=float(level), simulations=int(simulated.shape[0]), over_budget=over_budget,
+    )
 
 
-def current_rule_allocation(rates: Mapping[str, Any], groups, current_states, budget: int) -> dict[str, float]:
-    """Expected calls per risk group next week if the programme keeps calling as it did.
+def plan_comparison(plan, current_rule_plan, dataset) -> PlanComparison:
+    """The plan's calls per risk group against the current rule's (see `PlanComparison`).
 
-    Each beneficiary is weighted by the observed call rate of their (risk group, current state)
-    (`call_rates`), and the ``budget`` calls are shared in proportion to the weights: the expected
-    allocation of a weighted draw of ``K`` beneficiaries, to first order.  -> {group: expected calls}.
+    ``plan`` is a `~bayes_rmab.workflow.planning.CallPlan`; ``current_rule_plan`` a ``{risk group:
+    calls}`` mapping (e.g. `bayes_rmab.workflow.pipeline.current_rule_plan`), a CallPlan or DataFrame with ``risk_group`` and
+    ``call`` columns, or None.
     """
-    groups = np.asarray(groups).astype(str)
-    states = np.asarray(current_states)
-    missing = sorted(set(groups.tolist()) - set(rates))
-    if missing:
-        raise ValueError(f"the current rule has no call rates for risk groups {missing}")
-    weights = np.array([float(rates[g][s]) for g, s in zip(groups, states)])
-    if not np.isfinite(weights).all() or (weights < 0).any():
-        raise ValueError("current-rule call rates must be finite and non-negative")
-    weights = np.ones_like(weights) if weights.sum() <= 0 else weights
-    shares = budget * weights / weights.sum()
-    return {group: float(shares[groups == group].sum()) for group in group_order(groups)}
+    table = plan.table
+    called = table[table["call"].astype(bool)]
+    learned = Counter(str(g) for g in called["risk_group"])
+    names = group_order(_groups(dataset))
+    current = _current_counts(current_rule_plan)
+    before = np.array([math.nan if current is None else current.get(g, 0.0) for g in names], dtype=float)
+    after = np.array([learned.get(g, 0) for g in names], dtype=int)
+    groups = pd.DataFrame({"risk_group": names, "learned": after, "current": before, "change": after - before})
+    if current is None:
+        moved, moves = None, pd.DataFrame({"risk_group": [], "change": []})
+    else:
+        change = groups.set_index("risk_group")["change"]
+        moved = float(change[change > 0].sum())
+        losses = change[change <= -0.5].sort_values(kind="stable")
+        gains = change[change >= 0.5].sort_values(ascending=False, kind="stable")
+        moves = pd.concat([losses, gains]).rename_axis("risk_group").reset_index(name="change")
+    states = _state_names(dataset)
+    called_rows = pd.DataFrame({
+        "id": called["id"].astype(str).to_numpy(),
+        "risk_group": called["risk_group"].astype(str).to_numpy(),
+        "state": [states[int(s)] if 0 <= int(s) < len(states) else str(s) for s in called["state"]],
+        "probability": called["probability_in_top_k"].to_numpy(float),
+        "index_mean": called["index_mean"].to_numpy(float),
+    })
+    return PlanComparison(budget=int(len(called)), groups=groups, moved=moved, moves=moves, called=called_rows)
+
+
+# posterior attrs the report shows elsewhere (the verdict) or that are machine records
+_HIDDEN_FIT_ATTRS = ("bayes_rmab_problems", "bayes_rmab_problem_codes")
+# a value longer than this many list items is summarised rather than listed
+_LONG_LIST = 12
+
+
+def provenance(dataset, result) -> pd.DataFrame:
+    """Where the data and the fit came from, readable: columns ``source`` (``"dataset"`` or ``"fit"``),
+    ``setting`` and ``value`` (a string: floats to 4 significant digits, local paths as file names,
+    JSON as ``key: value`` lists, long lists as a count)."""
+    rows = [("dataset", str(k), _readable(v)) for k, v in dataset.attrs.items()]
+    rows += [
+        ("fit", _fit_setting(str(k)), _readable(v))
+        for k, v in result.idata.posterior.attrs.items()
+        if k not in _HIDDEN_FIT_ATTRS
+    ]
+    return pd.DataFrame(rows, columns=["source", "setting", "value"])
+
+
+def _fit_setting(key: str) -> str:
+    return key.removeprefix("bayes_rmab_")
+
+
+def _readable(value) -> str:
+    """One provenance value as a short string."""
+    if isinstance(value, str):
+        text = value.strip()
+        if text[:1] in ("[", "{"):
+            try:
+                return _readable(json.loads(text))
+            except ValueError:
+                pass
+        return _file_name(text)
+    if isinstance(value, Mapping):
+        return "; ".join(f"{k}: {_readable(v)}" for k, v in value.items() if v is not None)
+    if isinstance(value, (list, tuple, np.ndarray)):
+        items = list(np.asarray(value, dtype=object).ravel()) if isinstance(value, np.ndarray) else list(value)
+        if len(items) > _LONG_LIST:
+            return f"{len(items)} values (kept in the file)"
+        return ", ".join(_readable(v) for v in items)
+    if isinstance(value, (bool, np.bool_)):
+        return str(bool(value))
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        return "n/a" if not math.isfinite(float(value)) else f"{float(value):.4g}"
+    return _file_name(str(value))
+
+
+_ABSOLUTE = re.compile(r"^(/|~[/\\]|[A-Za-z]:[\\/]|\\\\)")
+
+
+def _file_name(text: str) -> str:
+    """An absolute local path (POSIX, home, Windows drive or share) as its file name; other text as is."""
+    if _ABSOLUTE.match(text) and "\n" not in text:
+        return ntpath.basename(text.replace("/", "\\")) or text
+    return text
 
 
 def check_same_arms(result, dataset) -> None:
@@ -191,7 +450,10 @@ def check_same_arms(result, dataset) -> None:
 
 
 # ---------------------------------------------------------------------------------------------------
-# plots
+# plots: sized to stay readable when the page shrinks them to a phone's width (about 390 px)
+
+_FIGURE_WIDTH = 5.0  # inches; shown at most 36em (576 px) wide, so text is never enlarged past its size
+_FONT = 11
 
 
 def forest_plot(table: pd.DataFrame, *, state=None, title: str | None = None):
@@ -206,14 +468,14 @@ def forest_plot(table: pd.DataFrame, *, state=None, title: str | None = None):
         state = table["state"].iloc[-1]
     rows = table[table["state"] == state]
     groups = rows[rows["level"].isin(["group", ALL])]
-    arms = rows[rows["level"] == "beneficiary"].sort_values("mean", ascending=False)
+    arms = rows[rows["level"] == "beneficiary"].sort_values("mean", ascending=False, kind="stable")
     note = ""
     if len(arms) > _FOREST_ARMS:
         half = _FOREST_ARMS // 2
-        note = f" (top and bottom {half} of {len(arms)})"
+        note = f": top and bottom {half} of {len(arms)}"
         arms = pd.concat([arms.head(half), arms.tail(half)])
-    height = 1.2 + 0.22 * (len(groups) + len(arms)) + 0.6
-    figure = Figure(figsize=(7.5, height), layout="constrained")
+    height = 1.6 + 0.26 * (len(groups) + len(arms)) + 0.9
+    figure = Figure(figsize=(_FIGURE_WIDTH, height), layout="constrained")
     axes = figure.subplots(2, 1, height_ratios=[max(len(groups), 1) + 1, max(len(arms), 1) + 1], sharex=True)
     compared = str(table["compared_with"].iloc[0])
     for ax, part, label in ((axes[0], groups, "risk groups"), (axes[1], arms, "beneficiaries" + note)):
@@ -223,25 +485,74 @@ def forest_plot(table: pd.DataFrame, *, state=None, title: str | None = None):
         has_interval = np.isfinite(low) & np.isfinite(high)
         mean = part["mean"].to_numpy(float)
         if has_interval.any():
-            ax.hlines(y[has_interval], low[has_interval], high[has_interval], color=colour, linewidth=2.5, alpha=0.6)
-        ax.scatter(mean, y, color="black" if label == "risk groups" else colour, s=18, zorder=3)
+            ax.hlines(y[has_interval], low[has_interval], high[has_interval], color=colour, linewidth=3, alpha=0.6)
+        ax.scatter(mean, y, color="black" if label == "risk groups" else colour, s=22, zorder=3)
         names = [
             str(name) if level != "beneficiary" else f"{name} ({group})"
             for name, group, level in zip(part["id"], part["risk_group"], part["level"])
         ]
-        ax.set_yticks(y, names, fontsize=8)
+        ax.set_yticks(y, names, fontsize=_FONT - 1)
+        ax.tick_params(axis="x", labelsize=_FONT - 1)
         ax.set_ylim(-0.8, max(len(part), 1) - 0.2)
         ax.axvline(0.0, color="black", linewidth=0.6, linestyle=":")
-        ax.set_title(label, fontsize=9, loc="left")
-    axes[1].set_xlabel(
-        f"value of {state!s} rather than {compared} (reward difference)\nbars: 90% credible interval", fontsize=9
-    )
-    figure.suptitle(title or "What the experts seem to value", fontsize=11)
+        ax.set_title(label, fontsize=_FONT, loc="left")
+    axes[1].set_xlabel(f"value of {state!s} rather than {compared}\nbars: 90% credible interval", fontsize=_FONT)
+    figure.suptitle(title or "What the experts seem to value", fontsize=_FONT + 1)
     return figure
 
 
-def _png(figure, dpi: int = 90) -> str:
-    """A figure as a base64 ``data:`` URI."""
+def model_check_plot(check: ModelCheck):
+    """The share called in each (risk group, state): observed (dots; red outside the range) over the
+    predicted range (bars) and the predicted mean (ticks).  One row per number, so labels never
+    overlap; the axis spans the data, not 0 to 1 (a range that runs past it is labelled with its end).
+    Returns a matplotlib ``Figure``."""
+    from matplotlib.figure import Figure
+
+    rows = check.rates
+    pooled_only = bool((rows["risk_group"] == ALL).all())
+    labels = [str(s) if pooled_only else f"{g}, {s}" for g, s in zip(rows["risk_group"], rows["state"])]
+    y = np.arange(len(rows))[::-1]
+    figure = Figure(figsize=(_FIGURE_WIDTH, 1.9 + 0.3 * len(rows)), layout="constrained")
+    ax = figure.add_subplot()
+    low, high = rows["low"].to_numpy(float), rows["high"].to_numpy(float)
+    observed = rows["observed"].to_numpy(float)
+    shown = np.isfinite(low) & np.isfinite(high)
+    ax.hlines(y[shown], low[shown], high[shown], color="tab:blue", linewidth=7, alpha=0.35,
+              label=f"predicted range ({100 * (1 - check.level):.0f}%)")
+    ax.scatter(rows["predicted"].to_numpy(float), y, marker="|", s=120, color="tab:blue", label="predicted")
+    outside = (rows["position"].isin(["above", "below"])).to_numpy()
+    ax.scatter(observed[~outside], y[~outside], color="black", s=24, zorder=3, label="observed")
+    if outside.any():
+        ax.scatter(observed[outside], y[outside], color="tab:red", s=30, zorder=3, label="observed, outside")
+    right = _check_axis_end(observed, rows["predicted"].to_numpy(float), high)
+    ax.set_xlim(0.0, right)
+    for row in np.flatnonzero(shown & (high > right)):  # a range from few decisions runs off the axis: say where to
+        ax.annotate(f"to {high[row]:.2g}", (right, y[row]), xytext=(-2, 4), textcoords="offset points", ha="right",
+                    va="bottom", fontsize=_FONT - 3, color="tab:blue")
+    ax.set_yticks(y, labels, fontsize=_FONT - 1)
+    ax.tick_params(axis="x", labelsize=_FONT - 1)
+    ax.set_ylim(-0.8, len(rows) - 0.2)
+    ax.set_xlabel("share of beneficiary-weeks called", fontsize=_FONT)
+    figure.suptitle("Share called: the experts and the model", fontsize=_FONT + 1)
+    figure.legend(loc="outside lower center", ncols=2, fontsize=_FONT - 2, frameon=False)
+    return figure
+
+
+def _check_axis_end(observed, predicted, high) -> float:
+    """Where the share-called axis ends: past the observed and predicted values and every range that
+    stays within twice them, so that a range from a handful of decisions (up to 1) does not squash
+    the rest; at most 1."""
+    values = np.concatenate([observed, predicted])
+    values = values[np.isfinite(values)]
+    centre = float(values.max()) if values.size else 0.0
+    if centre <= 0:
+        return 1.0
+    within = high[np.isfinite(high) & (high <= 2 * centre)]
+    return min(1.0, 1.15 * max(centre, float(within.max()) if within.size else centre))
+
+
+def _png(figure, dpi: int = 150) -> str:
+    """A figure as a base64 ``data:`` URI (150 dpi: sharp on a phone's dense screen)."""
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=dpi)
     return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode("ascii")
@@ -272,7 +583,7 @@ def write_report(
     ppc : PPCResult, optional; adds the posterior predictive check section
     plan : CallPlan, optional (`bayes_rmab.workflow.planning.plan_calls`); adds next week's call list
     current_rule_plan : what the programme would do instead: a ``{risk group: calls}`` mapping (e.g.
-        `current_rule_allocation`), or a CallPlan / DataFrame with ``risk_group`` and ``call`` columns
+        `bayes_rmab.workflow.pipeline.current_rule_plan`), or a CallPlan / DataFrame with ``risk_group`` and ``call`` columns
     overwrite : replace existing files; without it an existing HTML or CSV is a ``FileExistsError``
     title : the page title
 
@@ -287,33 +598,36 @@ def write_report(
     for target in (html_path, csv_path):
         if target.exists() and not overwrite:
             raise FileExistsError(f"{str(target)!r} already exists; pass overwrite=True (--force) to replace it")
-    table = reward_differences(result, dataset)
-    page = render_html(result, dataset, table, ppc=ppc, plan=plan, current_rule_plan=current_rule_plan, title=title)
-    decided = verdict(result.problems, ppc)
-    table = table.assign(verdict=decided.label, reasons=";".join(decided.codes))
+    numbers = report_numbers(result, dataset, ppc=ppc, plan=plan, current_rule_plan=current_rule_plan)
+    page = render_html(numbers, title=title)
     with atomic_path(csv_path, overwrite=overwrite) as temporary:
-        table.to_csv(temporary, index=False)
+        report_table(numbers).to_csv(temporary, index=False, float_format="%.7g")
     with atomic_path(html_path, overwrite=overwrite) as temporary:
         temporary.write_text(page, encoding="utf-8")
     return html_path, csv_path
 
 
-def render_html(result, dataset, table, *, ppc=None, plan=None, current_rule_plan=None, title=None) -> str:
+# ---------------------------------------------------------------------------------------------------
+# rendering: ReportNumbers -> HTML, no computation beyond formatting
+
+
+def render_html(numbers: ReportNumbers, *, title: str | None = None) -> str:
     """The report page as a string (see `write_report`)."""
-    states = _state_names(dataset)
-    point = bool(np.isnan(table["q05"].to_numpy(float)).all())
-    posterior = result.idata.posterior
-    temperature = posterior.attrs.get("temperature", "?")
-    n_draws = int(posterior.sizes.get("chain", 1) * posterior.sizes.get("draw", 1))
+    overview = numbers.overview
+    point = overview.point_estimate
+    states = overview.state_names
     title = title or "What the programme's experts seem to value"
     top, lowest = states[-1], states[0]
+    temperature = "unknown" if overview.temperature is None else f"{overview.temperature:g}"
     parts = [f"<h1>{_e(title)}</h1>"]
     parts.append(
         "<p class='meta'>"
         + _e(
-            f"{dataset.problem.n_arms} beneficiaries, {dataset.trajectories.n_trajectories} expert trajectory(ies) of "
-            f"{dataset.trajectories.horizon} weeks, {dataset.problem.budget} calls a week; fit: method "
-            f"{result.method!r}, model {result.model!r}, {n_draws} posterior draw(s)"
+            f"{_plural(overview.n_arms, 'beneficiary', 'beneficiaries')}, "
+            f"{_plural(overview.n_trajectories, 'expert trajectory', 'expert trajectories')} of "
+            f"{_plural(overview.horizon, 'week')}, {_plural(overview.budget, 'call')} a week; fit: "
+            f"{_METHOD_WORDS.get(overview.method, overview.method)}, model {overview.model!r}, "
+            f"{_plural(overview.n_draws, 'posterior draw')}"
         )
         + "</p>"
     )
@@ -340,106 +654,79 @@ def render_html(result, dataset, table, *, ppc=None, plan=None, current_rule_pla
 
     # 2. diagnostics, early: whether to read on with confidence
     parts.append("<h2>Can this fit be trusted?</h2>")
-    parts.append(_diagnostics_html(verdict(result.problems, ppc), result, point))
+    parts.append(_verdict_html(numbers.verdict, overview))
 
     # 3. reward differences per group and beneficiary
     parts.append("<h2>What the experts seem to value, by risk group</h2>")
-    groups = table[table["level"].isin([ALL, "group"])]
-    parts.append(_differences_table(groups, point, first_column="risk group"))
-    group_rows = table[table["level"] == "group"]
-    for state in group_rows["state"].unique():
-        ranked = group_rows[group_rows["state"] == state].sort_values("mean", ascending=False)
-        if len(ranked) >= 2:
-            first, last = ranked.iloc[0], ranked.iloc[-1]
-            parts.append(
-                "<p>"
-                + _e(
-                    f"Being {state} rather than {lowest} is valued most for the {first['id']!s} group "
-                    f"({_number(first['mean'])}) and least for the {last['id']!s} group ({_number(last['mean'])})."
-                )
-                + (" " + _e(_overlap_sentence(first, last)) if not point else "")
-                + "</p>"
-            )
-    figure = forest_plot(table, title="What the experts seem to value")
-    parts.append(f"<img alt='forest plot of reward differences' src='{_png(figure)}'>")
+    differences = numbers.differences
+    parts.append(_differences_table(differences[differences["level"].isin([ALL, "group"])], point,
+                                    first_column="risk group"))
+    for row in numbers.contrasts.itertuples():
+        sentence = (f"Being {row.state} rather than {lowest} is valued most for the {row.highest} group "
+                    f"({_number(row.highest_mean)}) and least for the {row.lowest} group ({_number(row.lowest_mean)}).")
+        if row.separated is not None:
+            sentence += (" Their 90% credible intervals do not overlap: the data clearly separate the two groups."
+                         if row.separated else
+                         " Their 90% credible intervals overlap: the data do not clearly separate the two groups.")
+        parts.append(f"<p>{_e(sentence)}</p>")
+    figure = forest_plot(differences, title="What the experts seem to value")
+    parts.append(_figure(figure, "forest plot of reward differences"))
     parts.append(
         "<p class='note'>Forest plot: dots are best estimates, bars 90% credible intervals; the top panel shows "
         "risk groups (and the whole cohort), the bottom panel individual beneficiaries.</p>"
     )
     parts.append("<h2>Per beneficiary</h2>")
-    arms = table[table["level"] == "beneficiary"].sort_values("mean", ascending=False)
+    arms = differences[differences["level"] == "beneficiary"].sort_values("mean", ascending=False, kind="stable")
     parts.append(
         "<details><summary>"
-        + _e(f"All {dataset.problem.n_arms} beneficiaries, highest first (also in the CSV file)")
+        + _e(f"All {_plural(overview.n_arms, 'beneficiary', 'beneficiaries')}, highest first (also in the CSV file)")
         + "</summary>"
-        + _differences_table(arms, point, first_column="beneficiary", with_group=True)
+        + _differences_table(arms, point, first_column="beneficiary", with_group=True, compact=True)
         + "</details>"
     )
 
-    sources = uncertainty_sources(result, dataset)
-    if sources is not None:
+    if numbers.uncertainty is not None:
         parts.append("<h2>Where the uncertainty comes from</h2>")
-        parts.append(_sources_html(sources, lowest))
+        parts.append(_sources_html(numbers.uncertainty, lowest))
 
     # 4. posterior predictive check
     parts.append("<h2>Does the learned picture reproduce the experts' choices?</h2>")
-    if ppc is None:
+    if numbers.check is None:
         parts.append("<p>No posterior predictive check was run for this report.</p>")
     else:
-        parts.append(_ppc_html(ppc, states))
+        parts.append(_check_html(numbers.check))
 
     # 5. planning
     parts.append("<h2>Who would be called next week</h2>")
-    parts.append(_plan_html(plan, current_rule_plan, dataset))
+    parts.append(_plan_html(numbers.plan))
 
     # 6. provenance
     parts.append("<h2>Where the data came from</h2>")
-    provenance = {**{str(k): v for k, v in dataset.attrs.items()}}
-    provenance.update({f"fit {k}": v for k, v in posterior.attrs.items()
-                       if k not in ("bayes_rmab_problems", "bayes_rmab_problem_codes")})
-    parts.append(
-        "<details><summary>Provenance (dataset and fit settings)</summary><table>"
-        + "".join(f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in provenance.items())
-        + "</table></details>"
-    )
+    sections = []
+    for source, heading in (("dataset", "The dataset"), ("fit", "The fit")):
+        rows = numbers.provenance[numbers.provenance["source"] == source]
+        if len(rows):
+            # two narrow columns, and setting names that can wrap: it reads on a phone without scrolling
+            sections.append(f"<h3>{heading}</h3>" + _table(
+                ["setting", "value"], [[name.replace("_", " "), value] for name, value in zip(rows["setting"],
+                                                                                               rows["value"])]))
+    parts.append("<details><summary>Provenance (dataset and fit settings)</summary>" + "".join(sections)
+                 + "</details>")
     return _PAGE.replace("@TITLE@", _e(title)).replace("@STYLE@", _STYLE).replace("@BODY@", "\n".join(parts))
 
 
-def _sources_html(sources: pd.DataFrame, lowest: str) -> str:
-    """Plain words and a small table for `uncertainty_sources`."""
-    overall = float(sources["share_from_call_logs"].mean())
-    lines = [
-        "<p>The intervals above include two kinds of not-knowing: how beneficiaries respond to a call, which the "
-        "programme's call logs estimate from few calls each, and what the experts value, which their choices "
-        "show only imperfectly. "
-        + _e(f"About {100 * overall:.0f}% of the uncertainty comes from the call logs and "
-             f"{100 * (1 - overall):.0f}% from the experts' choices. ")
-        + ("More call logs would narrow the intervals most." if overall >= 0.5
-           else "More expert trajectories would narrow the intervals most.")
-        + "</p><table><tr><th>risk group</th><th>value of</th><th>from the call logs</th>"
-        "<th>from the experts' choices</th></tr>"
-    ]
-    for row in sources.itertuples():
-        lines.append(
-            f"<tr><td>{_e(row.risk_group)}</td><td>{_e(f'{row.state} rather than {lowest}')}</td>"
-            f"<td>{100 * row.share_from_call_logs:.0f}%</td><td>{100 * row.share_from_experts:.0f}%</td></tr>"
-        )
-    lines.append(
-        "</table><p class='note'>Share of each beneficiary's posterior variance explained by their own transition "
-        "probabilities (a linear regression across posterior draws), averaged over the group.</p>"
-    )
-    return "".join(lines)
+_METHOD_WORDS = {"map": "MAP (a single best estimate)", "vi": "VI (an approximation)", "nuts": "NUTS (a sampler)"}
 
 
-def _diagnostics_html(decided, result, point: bool) -> str:
-    """The verdict (`bayes_rmab.inference.diagnostics.verdict`: the fit's diagnostics and the model check), worded
-    from the problems' codes; each problem's own sentence follows as the technical note."""
+def _verdict_html(decided: Verdict, overview: Overview) -> str:
+    """The verdict, worded from the problems' codes (`plain_words`); each problem's own sentence follows as
+    the technical note."""
     problems = list(decided.problems)
     lines = []
     if problems:
         lines.append(
             "<p class='bad'><b>Not yet.</b> The checks found "
-            + _e(f"{len(problems)} reason(s)")
+            + _e(_plural(len(problems), "reason"))
             + " not to rely on these numbers as they stand:</p><ul>"
         )
         for problem in problems:
@@ -447,13 +734,13 @@ def _diagnostics_html(decided, result, point: bool) -> str:
         lines.append("</ul>")
     else:
         lines.append("<p class='good'><b>No warning signs.</b> The automatic checks found no problem with this fit.</p>")
-    if point:
+    if overview.point_estimate:
         lines.append(
             "<p>This is a point estimate (MAP): the single most likely set of values. It says nothing about "
             "how uncertain they are, and the checks for a sampler (do independent runs agree, are there enough "
             "draws) do not apply. Treat small differences between groups or beneficiaries with caution.</p>"
         )
-    elif result.method == "vi":
+    elif overview.method == "vi":
         lines.append(
             "<p>This fit uses a fast approximation (variational inference), which tends to make intervals "
             "too narrow; for decisions, confirm with <code>--method nuts</code>.</p>"
@@ -465,119 +752,120 @@ def _diagnostics_html(decided, result, point: bool) -> str:
     return "".join(lines)
 
 
-def _overlap_sentence(first, last) -> str:
-    if first["q05"] > last["q95"]:
-        return "Their 90% credible intervals do not overlap: the data clearly separate the two groups."
-    return "Their 90% credible intervals overlap: the data do not clearly separate the two groups."
-
-
-def _differences_table(rows: pd.DataFrame, point: bool, *, first_column: str, with_group: bool = False) -> str:
-    head = [first_column] + (["risk group"] if with_group else []) + ["state", "compared with", "estimate"]
-    head += [] if point else ["90% credible interval"]
-    body = []
-    for _, row in rows.iterrows():
-        cells = [row["id"]] + ([row["risk_group"]] if with_group else []) + [row["state"], row["compared_with"]]
-        cells.append(_number(row["mean"]))
-        if not point:
-            cells.append(f"{_number(row['q05'])} to {_number(row['q95'])}")
-        body.append("<tr>" + "".join(f"<td>{_e(c)}</td>" for c in cells) + "</tr>")
+def _sources_html(sources: pd.DataFrame, lowest: str) -> str:
+    """Plain words and a small table for `uncertainty_sources`."""
+    overall = float(sources["share_from_call_logs"].mean())
+    intro = (
+        "<p>The intervals above include two kinds of not-knowing: how beneficiaries respond to a call, which the "
+        "programme's call logs estimate from few calls each, and what the experts value, which their choices "
+        "show only imperfectly. "
+        + _e(f"About {100 * overall:.0f}% of the uncertainty comes from the call logs and "
+             f"{100 * (1 - overall):.0f}% from the experts' choices. ")
+        + ("More call logs would narrow the intervals most." if overall >= 0.5
+           else "More expert trajectories would narrow the intervals most.")
+        + "</p>"
+    )
+    rows = [[row.risk_group, f"{row.state} rather than {lowest}", f"{100 * row.share_from_call_logs:.0f}%",
+             f"{100 * row.share_from_experts:.0f}%"] for row in sources.itertuples()]
     return (
-        "<table><tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>" + "".join(body) + "</table>"
+        intro
+        + _table(["risk group", "value of", "from the call logs", "from the experts' choices"], rows)
+        + "<p class='note'>Share of each beneficiary's posterior variance explained by their own transition "
+        "probabilities (a linear regression across posterior draws), averaged over the group.</p>"
     )
 
 
-def _ppc_html(ppc, states) -> str:
-    rates = ppc.rates
-    flagged = ppc.flagged()
+_POSITION_WORDS = {"inside": "inside the range", "above": "above the range", "below": "below the range",
+                   "no decisions": "no decisions to check"}
+
+
+def _check_html(check: ModelCheck) -> str:
+    share = f"{100 * (1 - check.level):.0f}%"
     parts = [
-        "<p>A check of the model against the data it learned from: with the learned values, how often would an "
-        "expert call a beneficiary in each situation? If the learned picture is right, the experts' actual "
-        "call rates (black dots) fall inside the ranges the model predicts (blue bars, 90%).</p>"
+        "<p>A check of the model against the data it learned from (a posterior predictive check): with the "
+        "learned values, how often would an "
+        "expert call a beneficiary in each situation? If the learned picture is right, the share of beneficiaries "
+        "the experts actually called (black dots) falls inside the range the model predicts (blue bars: where "
+        f"the middle {share} of {check.simulations} simulated experts fall).</p>"
     ]
-    if flagged.empty:
-        parts.append("<p class='good'>Every checked call rate lies within what the model predicts.</p>")
+    if check.flagged.empty:
+        parts.append("<p class='good'>Every checked number lies within what the model predicts.</p>")
     else:
+        chance = check.level * check.checked
         parts.append(
             "<p class='bad'>"
             + _e(
-                f"{len(flagged)} of {len(ppc.table)} checked numbers lie outside what the model predicts "
-                "(about 1 in 20 would by chance): "
+                f"{len(check.flagged)} of {check.checked} checked numbers {'lies' if len(check.flagged) == 1 else 'lie'} "
+                "outside what the model predicts "
+                f"(about {chance:.1f} would by chance): "
             )
-            + _e("; ".join(_ppc_row_words(row) for _, row in flagged.iterrows()))
+            + _e("; ".join(_flagged_words(row) for row in check.flagged.itertuples()))
             + ".</p>"
         )
-    head = ["risk group", "state", "decisions", "observed call rate", "predicted", "90% range", "p-value"]
-    body = []
-    for _, row in rates.iterrows():
-        cells = [row["group"], row["state"], int(row["decisions"]), _number(row["observed"]),
-                 _number(row["predictive_mean"]), f"{_number(row['q05'])} to {_number(row['q95'])}",
-                 _number(row["p_value"])]
-        body.append("<tr>" + "".join(f"<td>{_e(c)}</td>" for c in cells) + "</tr>")
-    parts.append("<table><tr>" + "".join(f"<th>{h}</th>" for h in head) + "</tr>" + "".join(body) + "</table>")
-    over = ppc.table[ppc.table["check"] == "steps over budget"]
-    if len(over):
-        row = over.iloc[0]
+    # five columns, group and state in one: the table fits a phone without scrolling
+    rows = [
+        [f"{row.risk_group}, {row.state}", row.decisions, _number(row.observed),
+         f"{_number(row.predicted)} ({_range(row.low, row.high)})", _POSITION_WORDS[row.position]]
+        for row in check.rates.itertuples()
+    ]
+    parts.append(_table(["risk group, state", "decisions", "share called", f"predicted (range, {share})",
+                         "the experts' share is"], rows))
+    if check.over_budget is not None:
+        observed, predicted = check.over_budget
         parts.append(
             "<p class='note'>"
             + _e(
-                f"Weeks with more calls than the budget: observed {_number(row['observed'])}, the model predicts "
-                f"{_number(row['predictive_mean'])} (the model treats each call as a separate yes/no choice, so it "
+                f"Weeks with more calls than the budget: observed {_number(observed)}, the model predicts "
+                f"{_number(predicted)} (the model treats each call as a separate yes/no choice, so it "
                 "sometimes exceeds the budget; the plan below never does)."
             )
             + "</p>"
         )
-    parts.append(f"<img alt='posterior predictive check' src='{_png(ppc.plot())}'>")
+    parts.append(_figure(model_check_plot(check), "predictive check: share called, observed and predicted"))
     return "".join(parts)
 
 
-def _ppc_row_words(row) -> str:
-    where = ", ".join(str(row[k]) for k in ("group", "state") if not pd.isna(row[k]))
-    if not pd.isna(row["time"]):
-        where += f", week {int(row['time']) + 1}"
-    return f"{row['check']} ({where}): observed {_number(row['observed'])}, predicted {_number(row['q05'])} to {_number(row['q95'])}"
+def _flagged_words(row) -> str:
+    where = ", ".join(str(v) for v in (row.risk_group, row.state) if not pd.isna(v) and str(v) not in ("", ALL))
+    if not pd.isna(row.week):
+        where = ", ".join(filter(None, (where, f"week {int(row.week)}")))
+    where = f" ({where})" if where else ""
+    return f"{row.check}{where}: observed {_number(row.observed)}, predicted {_range(row.low, row.high)}"
 
 
-def _plan_html(plan, current_rule_plan, dataset) -> str:
+def _plan_html(plan: PlanComparison | None) -> str:
     if plan is None:
         return "<p>No call plan was made for this report.</p>"
-    table = plan.table
-    called = table[table["call"].astype(bool)]
-    budget = int(len(called))
-    learned = Counter(str(g) for g in called["risk_group"])
-    group_names = group_order(_groups(dataset))
     parts = [
         "<p>"
         + _e(
-            f"Using the learned values, the {budget} beneficiaries to call next week are those whose call is worth "
-            "most given their current state. Each one's 'chance of being among the calls' is the share of the "
-            "plausible value sets (posterior draws) in which they would be called."
+            f"Using the learned values, the {plan.budget} beneficiaries to call next week are those whose call is "
+            "worth most given their current state. Each one's 'chance of being among the calls' is the share of "
+            "the plausible value sets (posterior draws) in which they would be called."
         )
         + "</p>"
     ]
-    current = _current_counts(current_rule_plan)
-    head = ["risk group", "calls with learned priorities"]
-    if current is not None:
-        head += ["calls under the current rule", "change"]
-    body = []
-    for group in group_names:
-        cells = [group, learned.get(group, 0)]
-        if current is not None:
-            before = current.get(group, 0.0)
-            cells += [_count(before), _signed(learned.get(group, 0) - before)]
-        body.append("<tr>" + "".join(f"<td>{_e(c)}</td>" for c in cells) + "</tr>")
-    parts.append("<table><tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>" + "".join(body) + "</table>")
-    if current is None:
+    with_current = plan.moved is not None
+    head = ["risk group", "calls with learned priorities"] + (["calls under the current rule", "change"]
+                                                              if with_current else [])
+    rows = [
+        [row.risk_group, int(row.learned)] + ([_count(row.current), _signed(row.change)] if with_current else [])
+        for row in plan.groups.itertuples()
+    ]
+    parts.append(_table(head, rows))
+    if not with_current:
         parts.append("<p>No current rule was given, so no comparison is made.</p>")
     else:
-        moves = _moves(current, learned, group_names)
-        if moves["moved"] < 0.5:
+        if plan.moved < 0.5:
             parts.append("<p><b>The learned priorities call about the same groups as the current rule.</b></p>")
         else:
+            sentences = [f"{_count(abs(row.change))} {'fewer' if row.change < 0 else 'more'} to the {row.risk_group} "
+                         "group" for row in plan.moves.itertuples()]
             parts.append(
                 "<p><b>"
                 + _e(
-                    f"Compared with the programme's current rule, about {_count(moves['moved'])} of next week's "
-                    f"{budget} calls would move: " + "; ".join(moves["sentences"]) + "."
+                    f"Compared with the programme's current rule, about {_count(plan.moved)} of next week's "
+                    f"{plan.budget} calls would move: " + "; ".join(sentences) + "."
                 )
                 + "</b></p>"
             )
@@ -585,19 +873,51 @@ def _plan_html(plan, current_rule_plan, dataset) -> str:
             "<p class='note'>The current rule's numbers are the expected calls per group if the programme kept "
             "calling as in its logs, given each beneficiary's current state; they need not be whole numbers.</p>"
         )
-    head = ["beneficiary", "risk group", "current state", "chance of being among the calls", "priority (index) estimate"]
-    body = []
-    states = _state_names(dataset)
-    for _, row in called.iterrows():
-        state = int(row["state"])
-        cells = [row["id"], row["risk_group"], states[state] if 0 <= state < len(states) else state,
-                 f"{100 * float(row['probability_in_top_k']):.0f}%", _number(row["index_mean"])]
-        body.append("<tr>" + "".join(f"<td>{_e(c)}</td>" for c in cells) + "</tr>")
+    rows = [[row.id, row.risk_group, row.state, f"{100 * row.probability:.0f}%", _number(row.index_mean)]
+            for row in plan.called.itertuples()]
     parts.append(
-        "<details><summary>" + _e(f"The {budget} beneficiaries to call") + "</summary><table><tr>"
-        + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>" + "".join(body) + "</table></details>"
+        "<details><summary>" + _e(f"The {plan.budget} beneficiaries to call") + "</summary>"
+        + _table(["beneficiary", "risk group", "current state", "chance of being among the calls",
+                  "priority (index) estimate"], rows)
+        + "</details>"
     )
     return "".join(parts)
+
+
+def _differences_table(rows: pd.DataFrame, point: bool, *, first_column: str, with_group: bool = False,
+                       compact: bool = False) -> str:
+    """``compact``: one state compared (two states), named above the table instead of on every row, so
+    the long per-beneficiary table fits a phone."""
+    compact = compact and rows["state"].nunique() == 1 and len(rows) > 0
+    states = [] if compact else ["state", "compared with"]
+    head = [first_column] + (["risk group"] if with_group else []) + states + ["estimate"]
+    head += [] if point else ["90% credible interval"]
+    body = []
+    for row in rows.itertuples():
+        cells = [row.id] + ([row.risk_group] if with_group else [])
+        cells += [] if compact else [row.state, row.compared_with]
+        cells.append(_number(row.mean))
+        if not point:
+            cells.append(_range(row.q05, row.q95))
+        body.append(cells)
+    caption = ""
+    if compact:
+        first = rows.iloc[0]
+        caption = f"<p class='note'>{_e(f'Value of {first.state} rather than {first.compared_with}.')}</p>"
+    return caption + _table(head, body)
+
+
+def _table(head, rows) -> str:
+    """An escaped table inside a box that scrolls sideways when the screen is narrower than the table."""
+    return (
+        "<div class='scroll'><table><tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>"
+        + "".join("<tr>" + "".join(f"<td>{_e(c)}</td>" for c in cells) + "</tr>" for cells in rows)
+        + "</table></div>"
+    )
+
+
+def _figure(figure, alt: str) -> str:
+    return f"<img class='figure' alt='{_e(alt)}' src='{_png(figure)}'>"
 
 
 def _current_counts(current_rule_plan) -> dict[str, float] | None:
@@ -612,22 +932,12 @@ def _current_counts(current_rule_plan) -> dict[str, float] | None:
     return {str(k): float(v) for k, v in Counter(str(g) for g in called["risk_group"]).items()}
 
 
-def _moves(current: Mapping[str, float], learned: Mapping[str, int], groups) -> dict[str, Any]:
-    """How many calls move, and from which groups to which, in words."""
-    change = {g: learned.get(g, 0) - current.get(g, 0.0) for g in groups}
-    gain = {g: c for g, c in change.items() if c >= 0.5}
-    loss = {g: -c for g, c in change.items() if c <= -0.5}
-    sentences = [f"{_count(v)} fewer to the {g} group" for g, v in sorted(loss.items(), key=lambda x: -x[1])]
-    sentences += [f"{_count(v)} more to the {g} group" for g, v in sorted(gain.items(), key=lambda x: -x[1])]
-    return {"moved": sum(c for c in change.values() if c > 0), "sentences": sentences, "change": change}
-
-
 # ---------------------------------------------------------------------------------------------------
 # small helpers
 
 
-def _is_point_estimate(result, draws) -> bool:
-    return result.method == "map" or draws.shape[0] < 2
+def _is_point_estimate(result, n_draws: int) -> bool:
+    return result.method == "map" or n_draws < 2
 
 
 def _arm_ids(dataset) -> list[str]:
@@ -645,9 +955,26 @@ def _state_names(dataset) -> list[str]:
     return [str(s) for s in dataset.state_names] if dataset.state_names is not None else [f"state {s}" for s in range(m)]
 
 
+def _state_label(state, names) -> str | None:
+    """A check's state label; integer labels become the dataset's state names."""
+    if state is None or (not isinstance(state, str) and pd.isna(state)):
+        return None
+    if names is not None and isinstance(state, (int, np.integer)) and 0 <= int(state) < len(names):
+        return str(names[int(state)])
+    return str(state)
+
+
+def _plural(count: int, one: str, many: str | None = None) -> str:
+    return f"{count} {one if count == 1 else (many or one + 's')}"
+
+
 def _number(value) -> str:
     value = float(value)
     return "n/a" if not math.isfinite(value) else f"{value:.3g}"
+
+
+def _range(low, high) -> str:
+    return f"{_number(low)} to {_number(high)}"
 
 
 def _count(value) -> str:
@@ -661,28 +988,45 @@ def _signed(value) -> str:
 
 
 def _e(value) -> str:
-    if isinstance(value, (dict, list)):
-        value = json.dumps(value)
     return html.escape(str(value), quote=True)
 
 
+# No width in the page is fixed: the body is at most 60em and shrinks with the screen, tables scroll
+# inside their own box, figures shrink to the box (and are never enlarged past 36em).
 _STYLE = """
-body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; max-width: 60em; margin: 2em auto;
-       padding: 0 1em; color: #222; line-height: 1.45; }
+body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; max-width: 60em; margin: 1.5em auto;
+       padding: 0 0.8em; color: #222; line-height: 1.45; overflow-wrap: break-word; }
 h1 { font-size: 1.6em; } h2 { font-size: 1.25em; margin-top: 1.8em; border-bottom: 1px solid #ddd; }
-table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.92em; }
+.scroll { max-width: 100%; overflow-x: auto; margin: 0.8em 0;
+          /* a shadow at an edge while more of the table lies beyond it */
+          background: linear-gradient(to right, #fff 30%, rgba(255,255,255,0)),
+                      linear-gradient(to left, #fff 30%, rgba(255,255,255,0)) 100% 0,
+                      radial-gradient(farthest-side at 0 50%, rgba(0,0,0,.18), transparent),
+                      radial-gradient(farthest-side at 100% 50%, rgba(0,0,0,.18), transparent) 100% 0;
+          background-repeat: no-repeat; background-size: 2.5em 100%, 2.5em 100%, 0.9em 100%, 0.9em 100%;
+          background-attachment: local, local, scroll, scroll; }
+table { border-collapse: collapse; font-size: 0.92em; }
 th, td { border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: left; vertical-align: top; }
 th { background: #f3f3f3; }
-img { max-width: 100%; display: block; margin: 0.8em 0; }
+h3 { font-size: 1.05em; margin: 1em 0 0.3em; }
+img { max-width: 100%; height: auto; display: block; margin: 0.8em 0; }
+img.figure { width: 100%; max-width: 36em; }
 .meta, .note { color: #555; font-size: 0.9em; }
+.note { overflow-wrap: anywhere; }
 .good { color: #1a6b1a; } .bad { color: #a31515; }
 details summary { cursor: pointer; margin: 0.5em 0; }
+@media (max-width: 30em) {
+  body { margin: 0.8em auto; padding: 0 0.6em; }
+  h1 { font-size: 1.35em; } h2 { font-size: 1.12em; }
+  table { font-size: 0.85em; } th, td { padding: 0.2em 0.4em; }
+}
 """
 
 _PAGE = """<!DOCTYPE html>
 <html lang="en">
 <head>
 <meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
 <title>@TITLE@</title>
 <style>@STYLE@</style>
 </head>

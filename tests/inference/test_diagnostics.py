@@ -23,8 +23,8 @@ from bayes_rmab.workflow.report import write_report
 
 @pytest.fixture(scope="module")
 def dataset():
-    """6 beneficiaries, 8 weeks of the current rule (which favours calling non-adherent ones)."""
-    cohort = demo_cohort(0, n_per_group=(2, 2, 2), budget=2, weeks=8)
+    """6 beneficiaries, 8 weeks of the weighted current rule (which favours calling non-adherent ones)."""
+    cohort = demo_cohort(0, n_per_group=(2, 2, 2), budget=2, weeks=8, current_rule="weighted")
     states, calls = simulate_current_rule(cohort, 1)
     return RMABDataset(cohort.problem, Trajectories(states[None], calls[None], 2, 2), arm_ids=cohort.arm_ids,
                        state_names=["non-adherent", "adherent"], risk_groups=cohort.risk_groups)
@@ -148,8 +148,8 @@ class _Check:
     """The two things `ppc_problems` reads from a PPCResult: ``table`` and ``flagged()``."""
 
     def __init__(self, n_rows, n_flagged):
-        self.table = pd.DataFrame(dict(check="pull rate", group="g", state="s", time=np.nan, observed=0.2,
-                                       q05=0.05, q95=0.15), index=range(n_rows))
+        self.table = pd.DataFrame(dict(check="share called", group="g", state="s", time=np.nan, observed=0.2,
+                                       low=0.05, high=0.15), index=range(n_rows))
         self.flagged = lambda level=0.05: self.table.iloc[:n_flagged]
 
 
@@ -174,7 +174,7 @@ def test_failed_predictive_check_is_not_yet_in_report_and_cli(tmp_path, dataset)
         warnings.simplefilter("ignore")
         ppc = posterior_predictive_check(result, dataset, num_draws=50, seed=0)
     (problem,) = ppc_problems(ppc)
-    assert problem.code == "ppc_failed" and "pull rate" in problem
+    assert problem.code == "ppc_failed" and "share called" in problem
     html_path, csv_path = write_report(tmp_path / "r.html", result, dataset, ppc=ppc)
     page = html_path.read_text(encoding="utf-8")
     assert "Not yet." in page and "posterior predictive check failed" in page and "No warning signs" not in page

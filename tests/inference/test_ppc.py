@@ -100,7 +100,7 @@ def test_observed_rates_and_counts_match_brute_force(tiny):
     totals = trajectories.actions.sum(-1)
     np.testing.assert_array_equal(pulls["time"].iloc[:-1], np.arange(4))
     np.testing.assert_allclose(pulls["observed"], [*totals.mean(0), totals.mean()], rtol=0, atol=1e-15)
-    over = ppc.table[ppc.table["check"] == "steps over budget"]
+    over = ppc.table[ppc.table["check"] == "steps over the budget"]
     np.testing.assert_allclose(over["observed"], [(totals > 1).mean()], rtol=0, atol=1e-15)
     np.testing.assert_array_equal(ppc.observed_pulls, totals)
 
@@ -119,7 +119,7 @@ def test_summaries_are_the_stated_functions_of_the_simulations(tiny):
         assert table["q95"].iloc[r] == pytest.approx(np.quantile(column, 0.95), abs=1e-12)
         assert table["p_value"].iloc[r] == pytest.approx(np.mean(column >= observed[r]), abs=1e-12)
     # simulated pulls per step are consistent with the simulated per-state pull counts
-    pooled = ((table["check"] == "pull rate") & (table["group"] == "all")).to_numpy()
+    pooled = ((table["check"] == "share called") & (table["group"] == "all")).to_numpy()
     pulls_from_rates = (simulated[:, pooled] * table.loc[pooled, "decisions"].to_numpy()).sum(1)
     np.testing.assert_allclose(pulls_from_rates, ppc.simulated_pulls.sum((1, 2)), rtol=0, atol=1e-9)
 
@@ -158,7 +158,7 @@ def test_exact_k_simulates_exactly_k_pulls_with_softmax_marginals(tiny):
     rewards = reward_draws[0]
     ppc = posterior_predictive_check(fake_fit(rewards, kind="exact_k"), problem, trajectories, num_draws=3000)
     assert (ppc.simulated_pulls == 1).all()
-    over = ppc.table[ppc.table["check"] == "steps over budget"].iloc[0]
+    over = ppc.table[ppc.table["check"] == "steps over the budget"].iloc[0]
     assert over["predictive_mean"] == 0
     # experts who also pull exactly one arm per step match the budget checks exactly: p = 1 by ties,
     # and nothing flagged
@@ -166,9 +166,9 @@ def test_exact_k_simulates_exactly_k_pulls_with_softmax_marginals(tiny):
     exact = posterior_predictive_check(
         fake_fit(rewards, kind="exact_k"), problem, Trajectories(trajectories.states, one_arm), num_draws=100
     )
-    budget_rows = exact.table["check"] != "pull rate"
+    budget_rows = exact.table["check"] != "share called"
     assert (exact.table.loc[budget_rows, "p_value"] == 1).all()
-    assert not (exact.flagged()["check"] != "pull rate").any()
+    assert not (exact.flagged()["check"] != "share called").any()
     indices = np.asarray(whittle_indices(problem.transitions, rewards, problem.discount))
     scores = indices[np.arange(3), trajectories.states] / TEMPERATURE  # (J, H, N)
     softmax = np.exp(scores - scores.max(-1, keepdims=True))
@@ -235,7 +235,7 @@ def test_reversed_rewards_are_flagged(synthetic):
     pooled = wrong.rates[wrong.rates["group"] == "all"]["p_value"].to_numpy()
     assert sorted(pooled) == [0.0, 1.0], pooled
     assert len(wrong.flagged()) > len(right.flagged())
-    assert "flagged: pull rate" in str(wrong)
+    assert "flagged: share called" in str(wrong)
 
 
 def test_budget_check_flags_experts_who_always_pull_exactly_k(synthetic):
@@ -246,9 +246,9 @@ def test_budget_check_flags_experts_who_always_pull_exactly_k(synthetic):
     chosen = np.argsort(rng.random(trajectories.states.shape), axis=-1) < problem.budget
     exact = Trajectories(trajectories.states, chosen.astype(int), 2, problem.budget)
     ppc = posterior_predictive_check(fake_fit(rewards), problem, exact, groups=groups, num_draws=200)
-    over = ppc.table[ppc.table["check"] == "steps over budget"].iloc[0]
+    over = ppc.table[ppc.table["check"] == "steps over the budget"].iloc[0]
     assert over["observed"] == 0 and over["q05"] > 0.1 and over["p_value"] == 1.0
-    assert ppc.flagged()["check"].eq("steps over budget").any()
+    assert ppc.flagged()["check"].eq("steps over the budget").any()
 
 
 # --- draws, seeds, inputs --------------------------------------------------------------------------

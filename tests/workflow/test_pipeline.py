@@ -12,6 +12,7 @@ from bayes_rmab import (
 from bayes_rmab.core.data import load_dataset
 from bayes_rmab.workflow.cli import EXIT_OK, main
 from bayes_rmab.workflow.cohort import demo_cohort, write_demo_csvs
+from bayes_rmab.workflow.pipeline import call_rates, current_rule_allocation
 
 BUDGET = 2
 
@@ -81,3 +82,11 @@ def test_bad_experts(logs):
         build_dataset(logs, {"method": "edit"}, budget=BUDGET, discount=0.9)
     with pytest.raises(ValueError, match="patterns must give the priorities"):
         build_dataset(logs, IdealPatterns({}), budget=BUDGET, discount=0.9)
+
+
+def test_current_rule_allocation():
+    groups = np.array(["a", "a", "b", "b"])
+    rates = call_rates(np.array([[0, 1, 0, 1]] * 3), np.array([[1, 0, 0, 0]] * 3), groups, 2)
+    assert rates == {"a": [1.0, 0.0], "b": [0.0, 0.0]}
+    allocation = current_rule_allocation({"a": [0.3, 0.1], "b": [0.1, 0.1]}, groups, np.array([0, 1, 0, 1]), 3)
+    np.testing.assert_allclose([allocation["a"], allocation["b"]], [3 * 0.4 / 0.6, 3 * 0.2 / 0.6])

@@ -41,13 +41,30 @@ def test_probabilities_match_a_loop_over_draws(setting):
 
 
 def test_csv_is_written_atomically_and_not_overwritten(setting, tmp_path):
+    """Read back: fixed decimals per column (3 for probabilities, the same for the three index columns,
+    4 significant digits on the largest), each number within half a unit of its last decimal."""
+    import csv
+
     import pandas as pd
 
     problem, draws, states = setting
     plan = plan_calls(problem, draws, states)
     path = plan.to_csv(tmp_path / "plan.csv")
     read = pd.read_csv(path)
-    np.testing.assert_allclose(read["probability_in_top_k"], plan.table["probability_in_top_k"])
+    assert read.columns.tolist() == plan.table.columns.tolist() and read["id"].tolist() == plan.table["id"].tolist()
+    with open(path, newline="") as file:
+        text = list(csv.DictReader(file))
+    decimals = {name: {len(row[name].partition(".")[2]) for row in text}
+                for name in ("probability_in_top_k", "index_mean", "index_5%", "index_95%")}
+    assert decimals["probability_in_top_k"] == {3}
+    (index_decimals,) = decimals["index_mean"] | decimals["index_5%"] | decimals["index_95%"]  # one for all three
+    largest = np.abs(plan.table[["index_mean", "index_5%", "index_95%"]].to_numpy()).max()
+    assert len(f"{largest:.{index_decimals}f}".lstrip("0.").replace(".", "")) == 4  # significant digits
+    # 40 draws: every probability is a multiple of 1/40, exact in 3 decimals
+    np.testing.assert_array_equal(read["probability_in_top_k"], plan.table["probability_in_top_k"])
+    for name in ("index_mean", "index_5%", "index_95%"):
+        np.testing.assert_allclose(read[name], plan.table[name], rtol=0, atol=0.5 * 10.0**-index_decimals + 1e-12)
+    assert not any(row[name].startswith("-0.") and not row[name].strip("-0.") for row in text for name in row)
     with pytest.raises(FileExistsError, match="already exists"):
         plan.to_csv(path)
 
