@@ -3,9 +3,10 @@
 Problems, at the demo's and the seed's settings (temperature 0.1, Bernoulli likelihood):
 
 * ``demo``: the cohort of ``bayes-rmab demo`` (100 beneficiaries in three risk groups, 26 weeks of
-  logs, transitions estimated with prior strength 10, the experts' edit moving calls low -> high at
-  rate 0.5), built from the library pieces exactly as ``bayes_rmab.workflow.cli`` does, for each ``--demo-seeds``
-  (the demo's ``--seed``); its default fit is the ``hierarchical`` model.
+  logs under the current rule ``--demo-rule``, by default the demo's, transitions estimated with the estimated prior strength and inferred
+  jointly, the experts' edit moving calls low -> high at rate 0.5), built with
+  `bayes_rmab.workflow.pipeline.build_dataset` exactly as ``bayes-rmab demo`` does, for each
+  ``--demo-seeds`` (the demo's ``--seed``); its default fit is the ``hierarchical`` model.
 * ``seed``: the seed paper's N = 100, M = 2, K = 20, J = 3, H = 10, discount 0.99 problem
   (`random_rmab`, `random_rewards`, `rollout`), with three risk groups (arm i in group i mod 3) and
   two standard-normal features, so that every model can be fitted.
@@ -45,6 +46,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--demo-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4],
                         help="demo cohort seeds; seeds after the first are fitted with --demo-model only")
     parser.add_argument("--demo-model", default="hierarchical", help="the model fitted on every demo seed")
+    parser.add_argument("--demo-rule", default=None, choices=("planner", "weighted"),
+                        help="the demo cohort's current rule (`demo_cohort(current_rule=...)`); default: the demo's")
     parser.add_argument("--seed", type=int, default=0, help="the seed problem's seed, and every fit's")
     parser.add_argument("--chains", type=int, default=4)
     parser.add_argument("--warmup", type=int, default=500)
@@ -60,22 +63,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def demo_dataset(seed: int, quick: bool = False):
-    """The dataset ``bayes-rmab demo --seed SEED`` fits (its defaults: rate 0.5, prior strength 10)."""
+def demo_dataset(seed: int, quick: bool = False, rule: str | None = None):
+    """The dataset ``bayes-rmab demo --seed SEED`` fits (its defaults: rate 0.5, estimated prior strength)."""
     from bayes_rmab.workflow.cohort import demo_cohort, write_demo_csvs
-    from bayes_rmab.workflow.experts import edit_weeks
-    from bayes_rmab.workflow.ingest import estimate_transitions, logs_to_dataset, read_logs
+    from bayes_rmab.workflow.ingest import read_logs
+    from bayes_rmab.workflow.pipeline import EditWeeks, build_dataset
 
     sizes, weeks = ((4, 4, 4), 8) if quick else ((30, 40, 30), 26)
-    cohort = demo_cohort(seed, n_per_group=sizes, weeks=weeks)
+    cohort = demo_cohort(seed, n_per_group=sizes, weeks=weeks, **({"current_rule": rule} if rule else {}))
     with tempfile.TemporaryDirectory() as folder:
         logs_path, beneficiaries_path = write_demo_csvs(folder, cohort, seed + 1)
         logs = read_logs(logs_path, beneficiaries_path, budget=cohort.problem.budget)
-    estimate = estimate_transitions(logs, prior_strength=10.0)
-    trajectories = edit_weeks(logs, budget=cohort.problem.budget, move_from="low", move_to="high", rate=0.5,
-                              prefer_state=0, key=seed)
-    return logs_to_dataset(logs, estimate, budget=cohort.problem.budget, discount=cohort.problem.discount,
-                           trajectories=trajectories, state_names=list(cohort.state_names))
+    return build_dataset(logs, EditWeeks(move_from="low", move_to="high", rate=0.5, prefer_state=0),
+                         budget=cohort.problem.budget, discount=cohort.problem.discount,
+                         state_names=list(cohort.state_names), seed=seed, attrs=dict(cohort.attrs))
 
 
 def seed_dataset(seed: int, temperature: float, quick: bool = False):
@@ -122,7 +123,9 @@ def diagnostics(result, model) -> dict:
     posterior = result.idata.posterior
     skip = load_model(model).unidentified
     identified = xr.Dataset({
-        name: posterior[name].isel(state=slice(1, None)) if name == "rewards" else posterior[name]
+        # the anchored state of the rewards is constant (R-hat undefined); newer posteriors leave it out
+        name: posterior[name].isel(state=slice(1, None)) if "state" in posterior[name].dims and name == "rewards"
+        else posterior[name]
         for name in posterior.data_vars if name not in skip
     })
 
@@ -177,7 +180,7 @@ def main(args: argparse.Namespace) -> dict:
     print("-" * len(header))
     for model, label, (kind, seed) in runs:
         if (kind, seed) not in datasets:
-            datasets[kind, seed] = (demo_dataset(seed, args.quick) if kind == "demo"
+            datasets[kind, seed] = (demo_dataset(seed, args.quick, args.demo_rule) if kind == "demo"
                                     else seed_dataset(seed, args.temperature, args.quick))
         model_arg = str(args.model_dir / f"{model}.py") if args.model_dir else model
         start = time.perf_counter()

@@ -6,11 +6,11 @@ draws the rewards of new beneficiaries from their features: the regression part 
 the arm-level noise from its prior.
 
 Priors: ``intercept ~ Normal(log(scale / 2), 1)``, ``weights ~ Normal(0, 0.5)`` and
-``spread ~ Uniform(0, max_spread)``, ``max_spread = 0.5`` by default (``model_options={"max_spread": ...}``).
-The spread is bounded for the reason given in ``hierarchical.py``: it scales every arm's deviation
-at once, and large values meet the likelihood's exponential wall in the log increments (NUTS
-diverged on the demo cohort under the earlier ``HalfNormal(0.5)``; see
-``benchmarks/bench_nuts_geometry.py``).
+``spread = max_spread * Beta(2, 2)``, ``max_spread = 0.5`` by default (``model_options={"max_spread": ...}``).
+The spread is bounded, with a density that vanishes at both bounds, for the reasons given in
+``hierarchical.py``: large values meet the likelihood's exponential wall in the log increments (NUTS
+diverged on the demo cohort under the earlier ``HalfNormal(0.5)``), and under a flat prior MAP's
+mode sits on the upper bound (see ``benchmarks/bench_nuts_geometry.py``).
 """
 
 import jax
@@ -33,6 +33,12 @@ DIMS = {
 }
 
 
+def spread_prior(max_spread):
+    """``max_spread * Beta(2, 2)``: mean ``max_spread / 2``, density ``6 x (1 - x) / max_spread``, ``x = spread / max_spread``."""
+    scale = dist.transforms.AffineTransform(0.0, float(max_spread), domain=dist.constraints.unit_interval)
+    return dist.TransformedDistribution(dist.Beta(2.0, 2.0), scale)
+
+
 def model(data, context):
     if context.features is None:
         raise ValueError("the features model needs a feature table, shape (N, F) (features=...)")
@@ -41,7 +47,7 @@ def model(data, context):
     max_spread = context.positive_option("max_spread", MAX_SPREAD)
     with numpyro.plate("increment", n_states - 1, dim=-1):
         intercept = numpyro.sample("intercept", dist.Normal(jnp.log(context.reward_scale / 2), 1.0))
-        spread = numpyro.sample("spread", dist.Uniform(0.0, float(max_spread)))
+        spread = numpyro.sample("spread", spread_prior(max_spread))
         with numpyro.plate("feature", features.shape[1], dim=-2):
             weights = numpyro.sample("weights", dist.Normal(0.0, 0.5))
         with numpyro.plate("arm", n_arms, dim=-2):

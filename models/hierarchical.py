@@ -6,7 +6,7 @@ increments are log-normal around its group's, written non-centred for NUTS:
 a group share their rewards and trajectories are few, the group borrows strength across its arms.
 Needs ``groups`` (one risk-group label per arm).
 
-Priors: ``mu ~ Normal(log(scale / 2), 1)`` and ``sigma ~ Uniform(0, max_spread)``, ``max_spread = 0.5``
+Priors: ``mu ~ Normal(log(scale / 2), 1)`` and ``sigma = max_spread * Beta(2, 2)``, ``max_spread = 0.5``
 by default (``model_options={"max_spread": ...}``): within a group, arms' increments differ by up to
 a factor of about ``exp(2 max_spread)`` (two prior standard deviations of ``z``).
 
@@ -17,8 +17,16 @@ deviation at once, and the likelihood falls exponentially in an arm's log increm
 passes the top-k threshold, so the posterior meets a wall that steepens as ``sigma`` grows (a fit
 that learned ``sigma`` with ``mu`` fixed still diverged; one that learned ``mu`` with ``sigma``
 fixed did not).  The data hardly identify ``sigma`` (one expert trajectory per arm: its posterior
-was its prior), so a prior that excludes the wall costs little; ``benchmarks/bench_nuts_geometry.py``
-measures it (no divergences, and twice the effective sample size).
+was its prior), so a prior that excludes the wall costs little.
+
+Why a density that vanishes at both bounds (``Beta(2, 2)``, not ``Uniform``).  MAP maximises the joint
+density of ``(mu, sigma, z)``; holding the arms' deviations ``u = sigma z`` fixed, the ``z`` term
+``-|u|^2 / (2 sigma^2)`` grows with ``sigma`` without end, so under a flat prior the mode sits on
+the upper bound and the optimiser's unconstrained coordinate runs to infinity (MAP never converged on
+the demo).  ``log x + log(1 - x)`` (``x = sigma / max_spread``) falls to minus infinity at both ends,
+so the mode is interior; for NUTS the unconstrained coordinate ``logit(x)`` has tails ``exp(-2|y|)``
+instead of the flat prior's ``exp(-|y|)``.  ``benchmarks/bench_nuts_geometry.py`` and
+``benchmarks/bench_map_convergence.py`` measure both.
 """
 
 import jax.numpy as jnp
@@ -39,6 +47,12 @@ DIMS = {
 }
 
 
+def spread_prior(max_spread):
+    """``max_spread * Beta(2, 2)``: mean ``max_spread / 2``, density ``6 x (1 - x) / max_spread``, ``x = sigma / max_spread``."""
+    scale = dist.transforms.AffineTransform(0.0, float(max_spread), domain=dist.constraints.unit_interval)
+    return dist.TransformedDistribution(dist.Beta(2.0, 2.0), scale)
+
+
 def model(data, context):
     if context.groups is None:
         raise ValueError("the hierarchical model needs a risk group for every arm (groups=...)")
@@ -47,7 +61,7 @@ def model(data, context):
     with numpyro.plate("increment", n_states - 1, dim=-1):
         with numpyro.plate("group", context.n_groups, dim=-2):
             mu = numpyro.sample("group_log_increment", dist.Normal(jnp.log(context.reward_scale / 2), 1.0))
-            sigma = numpyro.sample("group_spread", dist.Uniform(0.0, float(max_spread)))
+            sigma = numpyro.sample("group_spread", spread_prior(max_spread))
         with numpyro.plate("arm", n_arms, dim=-2):
             z = numpyro.sample("z", dist.Normal(0.0, 1.0))
     groups = jnp.asarray(context.groups)

@@ -17,6 +17,7 @@ import warnings
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpyro
 import pytest
 from numpyro.infer import Predictive
 from scipy import stats
@@ -144,7 +145,7 @@ def test_hierarchical_without_groups_fails_in_fit_before_fitting():
 
 
 def test_hierarchical_prior_pools_arms_within_groups(data):
-    """increments[i] = exp(mu[g(i)] + sigma[g(i)] z[i]), mu ~ N(log(scale/2), 1), sigma ~ Uniform(0, 0.5)."""
+    """increments[i] = exp(mu[g(i)] + sigma[g(i)] z[i]), mu ~ N(log(scale/2), 1), sigma ~ 0.5 Beta(2, 2)."""
     groups = np.array([0, 1, 0])
     context = ModelContext(temperature=0.1, reward_scale=SCALE, groups=groups, n_groups=2)
     draws = prior_draws("hierarchical", data, context)
@@ -155,25 +156,37 @@ def test_hierarchical_prior_pools_arms_within_groups(data):
     np.testing.assert_array_equal(draws["rewards"][..., 0], 0.0)
     assert (np.diff(draws["rewards"], axis=-1) >= 0).all()
     assert_mean(mu, math.log(SCALE / 2), 1.0, "group log increments")
-    assert stats.kstest(sigma.ravel() / 0.5, stats.uniform.cdf).pvalue > ALPHA
+    assert stats.kstest(sigma.ravel() / 0.5, stats.beta(2, 2).cdf).pvalue > ALPHA
     # arms 0 and 2 share a group: their log increments are correlated through mu (prior correlation
-    # Var(mu) / Var(log increment) = 1 / (1 + E[sigma^2]) = 1 / (1 + 0.5^2 / 3)); arms 0 and 1 are independent
+    # Var(mu) / Var(log increment) = 1 / (1 + E[sigma^2]), E[sigma^2] = 0.5^2 E[x^2] = 0.25 (1/20 + 1/4)
+    # for x ~ Beta(2, 2)); arms 0 and 1 are independent
     log_increments = np.log(draws["increments"][..., 0])
     same = np.corrcoef(log_increments[:, 0], log_increments[:, 2])[0, 1]
     different = np.corrcoef(log_increments[:, 0], log_increments[:, 1])[0, 1]
-    assert abs(same - 1 / (1 + 0.25 / 3)) < 0.02  # s.e. of a correlation near 0.92 with 4000 draws: about 0.003
+    assert abs(same - 1 / (1 + 0.25 * 0.3)) < 0.02  # s.e. of a correlation near 0.92 with 4000 draws: about 0.003
     assert abs(different) < Z / math.sqrt(N_DRAWS)
 
 
 @pytest.mark.parametrize("name", ["hierarchical", "features"])
-def test_spread_is_bounded_by_the_max_spread_option(data, name):
-    """The spread is uniform on (0, max_spread): the prior excludes the large spreads where NUTS diverged."""
+def test_spread_is_max_spread_times_beta_2_2(data, name):
+    """The spread is ``max_spread * Beta(2, 2)``: inside (0, max_spread), where NUTS did not diverge, with a
+    density that vanishes at both bounds (so MAP's mode is interior).  Reference: the closed form
+    ``6 x (1 - x) / max_spread``, ``x = spread / max_spread``, and a KS test of the draws."""
     sites = {"hierarchical": "group_spread", "features": "spread"}
     context = ModelContext(temperature=0.1, reward_scale=SCALE, groups=np.array([0, 1, 0]), n_groups=2,
                            features=np.array([[0.5], [0.0], [-1.2]]), options={"max_spread": 0.2})
     spread = prior_draws(name, data, context)[sites[name]]
-    assert spread.max() < 0.2
-    assert stats.kstest(spread.ravel() / 0.2, stats.uniform.cdf).pvalue > ALPHA
+    assert spread.min() > 0 and spread.max() < 0.2
+    assert stats.kstest(spread.ravel() / 0.2, stats.beta(2, 2).cdf).pvalue > ALPHA
+    with numpyro.handlers.seed(rng_seed=0), numpyro.handlers.trace() as trace:
+        load_model(name).model(data, context)
+    prior = trace[sites[name]]["fn"]
+    values = jnp.array([1e-4, 0.05, 0.1, 0.17, 0.2 - 1e-4])
+    x = values / 0.2
+    grid = jnp.broadcast_to(values.reshape((5,) + (1,) * len(prior.batch_shape)), (5,) + prior.batch_shape)
+    got = np.asarray(prior.log_prob(grid)).reshape(5, -1)  # every group and increment has the same prior
+    np.testing.assert_allclose(got, np.broadcast_to(np.log(6 * x * (1 - x) / 0.2)[:, None], got.shape), rtol=1e-4)
+    assert prior.support.lower_bound == 0.0 and prior.support.upper_bound == 0.2  # NUTS's transform keeps it inside
     with pytest.raises(ValueError, match="max_spread must be a positive number"):
         prior_draws(name, data, context._replace(options={"max_spread": 0.0}), n=2)
 
@@ -187,13 +200,13 @@ def test_features_needs_features(data):
 
 
 def test_features_prior_moments(data):
-    """intercept ~ N(log(scale/2), 1), weights ~ N(0, 0.5), spread ~ Uniform(0, 0.5)."""
+    """intercept ~ N(log(scale/2), 1), weights ~ N(0, 0.5), spread ~ 0.5 Beta(2, 2)."""
     features = np.array([[0.5, -1.0], [0.0, 0.3], [-1.2, 2.0]])
     context = ModelContext(temperature=0.1, reward_scale=SCALE, features=features)
     draws = prior_draws("features", data, context)
     assert_mean(draws["intercept"], math.log(SCALE / 2), 1.0, "intercept")
     assert_variance(draws["weights"], 0.25, 3 * 0.5**4, "weights")
-    assert stats.kstest(draws["spread"].ravel() / 0.5, stats.uniform.cdf).pvalue > ALPHA
+    assert stats.kstest(draws["spread"].ravel() / 0.5, stats.beta(2, 2).cdf).pvalue > ALPHA
     log_increments = draws["intercept"][:, None, :] + np.einsum("nf,dfm->dnm", features, draws["weights"])
     log_increments = log_increments + draws["spread"][:, None, :] * draws["z"]
     np.testing.assert_allclose(np.log(draws["increments"]), log_increments, atol=1e-10)

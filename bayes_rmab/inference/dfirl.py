@@ -46,8 +46,8 @@ from numpyro.infer.autoguide import AutoDelta
 
 from bayes_rmab.inference.methods import MAP
 
-__all__ = ["DFIRLState", "DFIRLInfo", "STOP_REASONS", "dfirl_init", "dfirl_step", "dfirl_run", "dfirl_latents",
-           "dfirl_rewards"]
+__all__ = ["DFIRLState", "DFIRLInfo", "RUNNING", "STOP_REASONS", "dfirl_init", "dfirl_step", "dfirl_run",
+           "dfirl_latents", "dfirl_rewards"]
 
 # "gradient" and "loss" are convergence (the loss rule catches optima on a kink of the parameterisation,
 # e.g. the monotone model's ``|z|`` at zero, where the gradient never vanishes)

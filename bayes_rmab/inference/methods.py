@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-__all__ = ["MAP", "VI", "NUTS", "Method", "as_method"]
+__all__ = ["MAP", "VI", "NUTS", "Method", "as_method", "settings"]
 
 _OPTIMIZERS = ("lbfgs", "adam")
 _GUIDES = ("arm_blocks", "normal", "lowrank")

@@ -124,9 +124,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the whole path on the built-in demo cohort",
         description="Run the whole path on the built-in demo cohort (Kang et al. adherence dynamics, 100 "
         "beneficiaries in three risk groups, 26 weeks): write its call logs as CSV, ingest them, build expert "
-        "trajectories by editing the weeks (experts move calls from low-risk to high-risk beneficiaries), fit, "
-        "check the fit, write the report and next week's call list, and say where each file is.",
+        "trajectories by editing the weeks (experts move calls from low-risk to high-risk beneficiaries), fit "
+        "(NUTS by default: credible intervals, about a minute on 2 cores; --method map for a point estimate in "
+        "seconds), check the fit, write the report and next week's call list, and say where each file is.",
     )
+    demo.set_defaults(method="nuts")
     demo.add_argument("--out", default="bayes-rmab-demo", help="folder for every output")
     demo.add_argument("--quick", action="store_true", help="a smaller cohort and fewer weeks: about a minute")
     demo.add_argument("--rate", type=float, default=0.5,

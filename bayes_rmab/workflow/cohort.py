@@ -32,9 +32,25 @@ What is ours, not the sources'
 * Features: age in years (group means 27, 25, 22 for low, medium, high; sd 4; clipped to 16..45) and
   gestational week at enrolment (uniform 8..36), both standardised over the cohort.  Invented for the
   demo, so that a feature-driven prior has something to find; they do not drive the dynamics.
-* The programme's current rule, which generates the demo call logs: each week ``K`` beneficiaries are
-  called, drawn at random without replacement, a non-adherent one (state 0) three times as likely as
-  an adherent one.  First states come from each arm's passive stationary distribution.
+* The programme's current rule, which generates the demo call logs (``current_rule``):
+
+  - ``"planner"``: the programme already plans with a restless bandit: each week it calls exactly ``K`` beneficiaries, drawn with ``P(A) ∝ exp(sum_{i in A}
+    W_i / 0.1)`` from the Whittle indices ``W_i`` of their current states under one reward for
+    everyone (adherent 1, non-adherent 0) and the true transitions: a soft Whittle policy, the
+    behaviour the fitted model assumes.
+  - ``"weighted"`` (default, the demo's): random calls, a non-adherent beneficiary ``non_adherent_weight`` (3) times as
+    likely as an adherent one.  No soft Whittle policy does this here: a call raises ``P(s→1)`` by
+    0.010 / 0.027 / 0.023 (low / medium / high) from the non-adherent state and by 0.025 / 0.083 /
+    0.067 from the adherent one, so each group's Whittle index is 2.5-2.7 times larger when adherent,
+    under every increasing reward.  Experts whose edited weeks keep this rule's calls are outside the
+    model: fitted with the *true* transitions, the demo's posterior predictive check flags 9 of its
+    36 numbers (the planner rule: 4, within chance).  It stays the default because, with the
+    transitions *estimated* from the demo's 26 weeks, the planner rule does not pass either (6 of 36:
+    its logs call low-risk non-adherent beneficiaries even less, so the estimated call rows from
+    that state are worse; see the README's limits) and it turns the MAP fit of the edit toward
+    high-risk beneficiaries into nonsense (low-risk reward differences of 45).
+
+  First states come from each arm's passive stationary distribution.
 
 The cohort is a stand-in for a maternal-health voice-call programme (tens of thousands of enrolled
 women, about a thousand health-worker calls a week, the setting of the seed paper): "adherent" plays
@@ -59,6 +75,7 @@ __all__ = [
     "DemoCohort",
     "GROUPS",
     "KANG_PASSIVE",
+    "RULES",
     "STATE_NAMES",
     "demo_cohort",
     "simulate_current_rule",
@@ -74,6 +91,8 @@ KANG_PASSIVE = {
     "high": ((0.766, 0.234), (0.334, 0.666)),
 }
 CALL_EFFECT = 1.1
+RULES = ("planner", "weighted")
+PLANNER_TEMPERATURE = 0.1  # the planner rule's soft top-k temperature, reward units (adherence = 1)
 _CLIP = (0.001, 0.999)
 _AGE_MEAN = {"low": 27.0, "medium": 25.0, "high": 22.0}
 
@@ -89,7 +108,8 @@ class DemoCohort(NamedTuple):
     state_names: tuple[str, ...]  # (M,)
     group_transitions: np.ndarray  # (G, M, 2, M): the table and its call effect, GROUPS order
     weeks: int  # default length of the demo logs
-    non_adherent_weight: float  # the current rule's weight of a state-0 beneficiary
+    current_rule: str  # "planner" | "weighted" (`simulate_current_rule`)
+    non_adherent_weight: float  # the weighted rule's weight of a state-0 beneficiary
     attrs: dict[str, Any]  # provenance
 
 
@@ -114,6 +134,7 @@ def demo_cohort(
     discount: float = 0.95,
     weeks: int = 26,
     concentration: float = 50.0,
+    current_rule: str = "weighted",
     non_adherent_weight: float = 3.0,
 ) -> DemoCohort:
     """The demo cohort of the module docstring.
@@ -126,7 +147,8 @@ def demo_cohort(
     discount : ``gamma``
     weeks : default number of weeks of the demo logs (`write_demo_csvs`)
     concentration : ``c`` of the per-arm Beta variation; larger is closer to the group values
-    non_adherent_weight : how much likelier the current rule calls a non-adherent beneficiary
+    current_rule : ``"planner"`` or ``"weighted"`` (module docstring; `simulate_current_rule`)
+    non_adherent_weight : how much likelier the weighted rule calls a non-adherent beneficiary
     """
     generator, seed = numpy_generator(key)
     counts = tuple(int(n) for n in n_per_group)
@@ -134,6 +156,8 @@ def demo_cohort(
         raise ValueError(f"n_per_group must be three non-negative counts (low, medium, high), not all 0; got {n_per_group!r}")
     if not (np.isfinite(concentration) and concentration > 0):
         raise ValueError(f"concentration must be a positive number; got {concentration!r}")
+    if current_rule not in RULES:
+        raise ValueError(f"current_rule must be one of {RULES}; got {current_rule!r}")
     if not (np.isfinite(non_adherent_weight) and non_adherent_weight > 0):
         raise ValueError(f"non_adherent_weight must be a positive number; got {non_adherent_weight!r}")
     n_arms = sum(counts)
@@ -157,7 +181,11 @@ def demo_cohort(
         "cohort_source": "passive transitions: Kang et al. (2013, 2016), Markov models of treatment adherence; "
         "call effect x1.1 as in Herlihy et al. (2023), capped at (1 + p) / 2",
         "cohort_concentration": float(concentration),
-        "cohort_current_rule": f"K random calls a week, non-adherent beneficiaries {non_adherent_weight:g} times as likely",
+        "cohort_current_rule": (
+            f"K calls a week by the soft Whittle policy (temperature {PLANNER_TEMPERATURE:g}) under one reward for "
+            "everyone (adherent 1)" if current_rule == "planner"
+            else f"K random calls a week, non-adherent beneficiaries {non_adherent_weight:g} times as likely"
+        ),
         "cohort_seed": seed,
     }
     return DemoCohort(
@@ -169,6 +197,7 @@ def demo_cohort(
         state_names=STATE_NAMES,
         group_transitions=_with_calls(group_passive),
         weeks=int(weeks),
+        current_rule=current_rule,
         non_adherent_weight=float(non_adherent_weight),
         attrs=attrs,
     )
@@ -177,9 +206,11 @@ def demo_cohort(
 def simulate_current_rule(cohort: DemoCohort, key, weeks: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Weekly states and calls under the programme's current rule.  -> states (T, N), calls (T, N) int.
 
-    Each week exactly ``K`` beneficiaries are called, drawn without replacement with weight
-    ``non_adherent_weight`` for state 0 and 1 for state 1; the first week's states come from each
-    arm's passive stationary distribution.
+    Each week exactly ``K`` beneficiaries are called.  ``"planner"``: with ``P(A) ∝ exp(sum_{i in A} W_i / T)``,
+    ``W`` the Whittle indices (discount ``gamma``) of the current states under rewards ``(0, 1)`` for every
+    arm, ``T = 0.1`` (`bayes_rmab.core.simulate.sample_k_subset`, the fit's ``kind="exact_k"`` law).
+    ``"weighted"``: drawn without replacement with weight ``non_adherent_weight`` for state 0 and 1 for
+    state 1.  The first week's states come from each arm's passive stationary distribution.
     """
     generator, _ = numpy_generator(key)
     weeks = cohort.weeks if weeks is None else weeks
@@ -193,10 +224,24 @@ def simulate_current_rule(cohort: DemoCohort, key, weeks: int | None = None) -> 
     current = np.minimum((generator.random((n_arms, 1)) > np.cumsum(start, -1)).sum(-1), n_states - 1)
     states = np.zeros((weeks, n_arms), np.int64)
     calls = np.zeros((weeks, n_arms), np.int64)
+    if cohort.current_rule == "planner":
+        import jax
+
+        from bayes_rmab.core.simulate import sample_k_subset
+        from bayes_rmab.core.whittle import whittle_indices
+
+        rewards = np.stack([np.zeros(n_arms), np.ones(n_arms)], axis=1)  # every beneficiary alike: adherence is 1
+        indices = np.asarray(whittle_indices(transitions, rewards, cohort.problem.discount))  # (N, M)
+        sample = jax.jit(sample_k_subset, static_argnums=2)
+        week_keys = jax.random.split(jax.random.key(int(generator.integers(2**31))), weeks)
     for week in range(weeks):
         states[week] = current
-        weight = np.where(current == 0, cohort.non_adherent_weight, 1.0)
-        chosen = generator.choice(n_arms, size=budget, replace=False, p=weight / weight.sum())
+        if cohort.current_rule == "planner":
+            logits = indices[arms, current] / PLANNER_TEMPERATURE
+            chosen = np.flatnonzero(np.asarray(sample(week_keys[week], logits, budget)))
+        else:
+            weight = np.where(current == 0, cohort.non_adherent_weight, 1.0)
+            chosen = generator.choice(n_arms, size=budget, replace=False, p=weight / weight.sum())
         calls[week, chosen] = 1
         rows = transitions[arms, current, calls[week]]  # (N, M)
         current = np.minimum((generator.random((n_arms, 1)) > np.cumsum(rows, -1)).sum(-1), n_states - 1)

@@ -125,6 +125,26 @@ def test_default_map_converges_on_every_builtin_model(model, n_arms):
     assert np.isfinite(result.rewards()).all()
 
 
+@pytest.mark.slow  # compiling MAP with joint transitions: 97 s at load 10 on 2 cores
+def test_hierarchical_map_spread_is_interior_with_uncertain_transitions(tmp_path):
+    """The demo's path (logs, estimated Dirichlet rows, joint transitions).  With ``u = sigma z`` held, MAP's
+    ``z`` term ``-|u|^2 / (2 sigma^2)`` grows with the spread without end: under the earlier
+    ``Uniform(0, 0.5)`` every group's spread ran onto 0.5 (0.49999 here; on the full demo MAP never
+    converged).  ``0.5 Beta(2, 2)``'s log density falls to -inf at both bounds, so the mode is interior."""
+    from bayes_rmab.workflow.cohort import demo_cohort, write_demo_csvs
+    from bayes_rmab.workflow.ingest import read_logs
+    from bayes_rmab.workflow.pipeline import EditWeeks, build_dataset
+
+    cohort = demo_cohort(0, n_per_group=(6, 8, 6), weeks=12)
+    logs = read_logs(*write_demo_csvs(tmp_path, cohort, 1), budget=cohort.problem.budget)
+    dataset = build_dataset(logs, EditWeeks(), budget=cohort.problem.budget, discount=cohort.problem.discount)
+    result = quiet_fit(dataset, model="hierarchical")
+    assert "transitions" in result.idata.posterior  # inferred jointly
+    assert result.idata.fit_history.attrs["stop"] in ("gradient", "loss") and result.problems == []
+    spread = result.idata.posterior["group_spread"].values
+    assert np.all((spread > 0.05) & (spread < 0.45)), spread
+
+
 def test_map_that_runs_out_of_epochs_is_a_problem():
     """Adam with a far too large step on the hierarchical model: it never meets the gradient rule."""
     result = quiet_fit(small_dataset(12, seed=1), model="hierarchical",

@@ -68,7 +68,8 @@ def test_reproducible_by_key(cohort):
     assert not np.array_equal(other.problem.transitions, cohort.problem.transitions)
 
 
-def test_current_rule_calls_k_a_week_favouring_non_adherent(cohort):
+def test_weighted_rule_calls_k_a_week_favouring_non_adherent(cohort):
+    assert cohort.current_rule == "weighted"  # the default
     states, calls = simulate_current_rule(cohort, 3, 60)
     assert states.shape == calls.shape == (60, 100)
     assert np.all(calls.sum(1) == 10)
@@ -78,11 +79,33 @@ def test_current_rule_calls_k_a_week_favouring_non_adherent(cohort):
     assert rate_non_adherent > 1.8 * rate_adherent
     a, b = simulate_current_rule(cohort, 3, 60), simulate_current_rule(cohort, 4, 60)
     np.testing.assert_array_equal(a[1], calls)
-    assert not np.array_equal(b[1], calls)
+    assert not np.array_equal(a[1], b[1])
 
 
-def test_bad_arguments():
-    with pytest.raises(ValueError, match="n_per_group"):
-        demo_cohort(0, n_per_group=(1, 2))
-    with pytest.raises(ValueError, match="concentration"):
-        demo_cohort(0, concentration=0.0)
+def test_planner_rule_is_the_soft_whittle_policy_under_equal_rewards():
+    """Two beneficiaries, one call a week: P(call arm 0) = sigmoid((W_0 - W_1) / 0.1) in the current
+    states, W from the brute-force reference (bisection on the subsidy, tests/reference.py) under
+    rewards (0, 1).  Each of the four state pairs seen at least 200 times is within 4.5 binomial
+    standard errors: fails with probability < 1e-4 when the code is right."""
+    from reference import brute_force_whittle
+
+    cohort = demo_cohort(2, n_per_group=(0, 1, 1), budget=1, current_rule="planner")
+    assert "soft Whittle" in cohort.attrs["cohort_current_rule"]
+    states, calls = simulate_current_rule(cohort, 5, 2500)
+    assert np.all(calls.sum(1) == 1)
+    indices = brute_force_whittle(cohort.problem.transitions, np.tile([0.0, 1.0], (2, 1)), 0.95)  # (2, M)
+    checked = 0
+    for pair in ((0, 0), (0, 1), (1, 0), (1, 1)):
+        weeks = np.all(states == pair, axis=1)
+        if weeks.sum() < 200:
+            continue
+        want = 1 / (1 + np.exp(-(indices[0, pair[0]] - indices[1, pair[1]]) / 0.1))
+        got = calls[weeks, 0].mean()
+        assert abs(got - want) < 4.5 * np.sqrt(want * (1 - want) / weeks.sum()), (pair, got, want)
+        checked += 1
+    assert checked >= 2
+
+
+def test_unknown_rule_is_an_error():
+    with pytest.raises(ValueError, match="current_rule must be one of"):
+        demo_cohort(0, current_rule="random")
