@@ -1,25 +1,40 @@
-"""The seed's Fig. 2: DF-IRL against ME-IRL on a two-arm problem as the number of trajectories J grows.
+"""The seed's Fig. 2, made fair: DF-IRL (as the seed ran it, and as we run it) against ME-IRL on a two-arm
+problem as the number of trajectories J grows, under two experts, with metrics that do not favour
+either method's reward scale.
 
-N = 2, M = 2, K = 1, H = 10, gamma = 0.99, expert temperature 0.1.  For each random instance (the
-seed's generator, instance i seeded with ``seed + i``) and each J, J expert trajectories are drawn and
+N = 2, M = 2, K = 1, H = 10, gamma = 0.99, expert temperature 0.1.  Instance i (the seed's generator)
+is seeded with ``seed + i``.  For each instance, expert and J, J expert trajectories are drawn and
 fitted by
 
-* DF-IRL: our MAP (``br.fit(method=br.MAP.seed())``, 30 epochs of Adam), the seed's decision-focused IRL;
-* ME-IRL: maximum causal entropy IRL on the joint MDP (``bayes_rmab.baseline.maxent.maxent_irl``); its
-  ``converged`` flag is a CSV column (its maximum-likelihood reward often does not exist from few
-  trajectories; ``--maxent-l2`` adds its L2 penalty).
+* ``seed-dfirl``: the seed's DF-IRL: the ``unconstrained`` model with a flat prior (reward scale 1e6),
+  30 epochs of Adam from zero rewards (``MAP.seed()``), the Bernoulli likelihood (the seed's Eq. 7);
+* ``map``: our MAP: the ``monotone`` model (half-normal increments, scale 1) to convergence (``MAP()``),
+  with the likelihood of the expert that drew the data (``kind``);
+* ``nuts`` (with ``--nuts``): the posterior mean of the same model by NUTS, plus the width and coverage
+  of the central 90% interval of each arm's ``R[i, 1] - R[i, 0]``;
+* ``me-irl``: maximum causal entropy IRL on the joint MDP of exactly K pulls (the seed's baseline,
+  no penalty); ``me-irl-l2``: the same with its L2 penalty ``--maxent-l2`` (1 by default), whose
+  optimum always exists;
+* ``zero``: all-zero rewards (the uniform soft policy, a random plan): the floor every method must beat.
 
-The metric is the soft-k L2 distance between the expert's soft Whittle policy (true rewards) and the
-soft Whittle policy of the learned rewards, over ALL 4 joint states (``all_joint_states(2, 2)``), at
-the expert's temperature for both methods.  ME-IRL's reward scale is its own (its rewards make a
-Boltzmann policy over joint soft values, not a soft top-k of Whittle indices at temperature 0.1), so
-its rewards are planned with on a scale they were not fitted for; the metric is not scale invariant.
+Two experts: ``bernoulli`` pulls each arm independently with its soft top-k probability (the seed's
+expert, and DF-IRL's likelihood; a step may pull 0 or 2 arms, outside ME-IRL's joint MDP) and
+``exact_k`` draws exactly K arms from the same scores conditioned on K pulls (the model that matches
+ME-IRL's joint MDP, and our ``kind="exact_k"`` likelihood).
 
-With ``--nuts`` (on with ``--paper``) the Bayesian view is added: a small NUTS posterior
-(2 chains x (300 + 300) by default), its posterior mean's soft-k L2, and the width and coverage of
-the central 90% posterior interval of each arm's reward difference ``R[i, 1] - R[i, 0]``.
+Metrics (CSV columns):
 
-The figure shows the mean over instances and, shaded, the min-max range.
+* ``soft_k_l2``: the seed's metric over all 4 joint states, at the expert's temperature for every
+  method.  DF-IRL is handed that temperature, which fixes its reward scale; ME-IRL's scale is its own.
+* ``soft_k_l2_best`` (``best_scale``): the same with the learned rewards at their best single scale
+  ``c >= 0`` (`_shared.best_scale_soft_k_l2`).  An ORACLE: it uses the true rewards to choose ``c``.
+  It measures the shape of the learned rewards, fairly across methods whose scales differ.
+* ``normalised``: decision quality, ``(V_learned - V_random) / (V_true - V_random)`` of the strict
+  Whittle top-K plan under the true rewards (`policy_value`, common random numbers per instance; 1 is
+  the true-reward plan, 0 a random plan).  Scale-free: top-K ignores the scale.
+* ``inverted``: the fraction of arms whose learned rewards fall from state 0 to state 1.
+
+FitWarnings are silenced while fitting; each fit's diagnostics are in the CSV's ``diagnostics``.
 
     python examples/fig2_small_problem.py             # 3 instances, J = 1, 2, 5, 10, a few minutes
     python examples/fig2_small_problem.py --paper     # 10 instances, J = 1, 2, 3, 4, 5, 10, 20, 50, NUTS
@@ -30,15 +45,22 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _shared import save_figure, write_csv  # noqa: E402
+from _shared import best_scale_soft_k_l2, machine_load, save_figure, seed_dfirl, write_csv  # noqa: E402
 
 PAPER_TRAJECTORIES = (1, 2, 3, 4, 5, 10, 20, 50)
+EXPERTS = ("bernoulli", "exact_k")
+METHODS = ("seed-dfirl", "map", "nuts", "me-irl", "me-irl-l2", "zero")
+LABELS = {"seed-dfirl": "seed's DF-IRL (30 Adam epochs, no prior)", "map": "MAP (monotone, converged)",
+          "nuts": "NUTS posterior mean", "me-irl": "ME-IRL", "me-irl-l2": "ME-IRL + L2", "zero": "zero rewards"}
+COLOURS = {"seed-dfirl": "tab:purple", "map": "tab:blue", "nuts": "tab:green", "me-irl": "tab:orange",
+           "me-irl-l2": "tab:red", "zero": "grey"}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -47,17 +69,23 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--paper", action="store_true",
                         help="the seed's settings: 10 instances, J = 1, 2, 3, 4, 5, 10, 20, 50, with NUTS")
     parser.add_argument("--trajectories", type=int, nargs="+", default=[1, 2, 5, 10], help="the values of J")
+    parser.add_argument("--experts", nargs="+", choices=EXPERTS, default=list(EXPERTS))
     parser.add_argument("--horizon", type=int, default=10)
-    parser.add_argument("--epochs", type=int, default=30, help="DF-IRL (MAP) epochs")
+    parser.add_argument("--epochs", type=int, default=30, help="the seed's DF-IRL: Adam epochs")
     parser.add_argument("--maxent-steps", type=int, default=500, help="ME-IRL optimiser steps")
     parser.add_argument("--maxent-learning-rate", type=float, default=0.05)
-    parser.add_argument("--maxent-l2", type=float, default=0.0, help="ME-IRL's L2 penalty (0: the seed's ME-IRL)")
+    parser.add_argument("--maxent-l2", type=float, default=1.0, help="the penalty of the me-irl-l2 row")
     parser.add_argument("--temperature", type=float, default=0.1)
-    parser.add_argument("--nuts", action="store_true", help="also fit NUTS: posterior interval width and coverage")
+    parser.add_argument("--nuts", action="store_true", help="also fit NUTS: posterior mean, interval width, coverage")
     parser.add_argument("--chains", type=int, default=2)
-    parser.add_argument("--warmup", type=int, default=300)
-    parser.add_argument("--samples", type=int, default=300)
+    parser.add_argument("--warmup", type=int, default=500)
+    parser.add_argument("--samples", type=int, default=500)
+    parser.add_argument("--value-trajectories", type=int, default=2000, help="Monte Carlo rollouts per value")
     parser.add_argument("--seed", type=int, default=0, help="instance i uses seed + i")
+    parser.add_argument("--first-instance", type=int, default=0,
+                        help="run instances first, first + 1, ... (to split a run over processes)")
+    parser.add_argument("--merge", type=Path, nargs="+", default=None, metavar="CSV",
+                        help="fit nothing: summarise and plot these fig2_metrics.csv files together")
     parser.add_argument("--out", type=Path, default=Path("out/fig2"))
     args = parser.parse_args(argv)
     if args.paper:
@@ -75,107 +103,184 @@ def _interval(draws: np.ndarray, true_rewards: np.ndarray, level: float = 0.9) -
     return float(np.mean(high - low)), float(np.mean((low <= truth) & (truth <= high)))
 
 
+def _fits(args, problem, true_rewards, train, expert, seed):
+    """{method: (rewards (N, M), extra columns)} for one data set."""
+    import bayes_rmab as br
+
+    kind = "exact_k" if expert == "exact_k" else "bernoulli"
+    common = dict(temperature=args.temperature, seed=seed, progress_bar=False)
+    out = {}
+
+    def timed(method, run):
+        start = time.perf_counter()
+        rewards, extra = run()
+        out[method] = (np.asarray(rewards, dtype=np.float64), extra | {"seconds": time.perf_counter() - start})
+
+    def fitted(**settings):
+        result = br.fit(problem, train, **settings, **common)
+        return result.rewards(), {"diagnostics": "; ".join(result.problems)}
+
+    def nuts():
+        result = br.fit(problem, train, model="monotone", kind=kind, **common,
+                        method=br.NUTS(num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples))
+        width, covered = _interval(np.asarray(result.reward_draws()), np.asarray(true_rewards))
+        return result.rewards(), {"interval_width": width, "covered": covered,
+                                  "diagnostics": "; ".join(result.problems)}
+
+    def maxent(l2):
+        result = br.maxent_irl(problem, train, n_steps=args.maxent_steps, learning_rate=args.maxent_learning_rate,
+                               l2=l2, warn=False)
+        return result.rewards, {"converged": float(result.converged), "diagnostics": "; ".join(result.problems)}
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", br.FitWarning)
+        timed("seed-dfirl", lambda: fitted(**seed_dfirl(args.epochs)))
+        timed("map", lambda: fitted(model="monotone", method=br.MAP(), kind=kind))
+        if args.nuts:
+            timed("nuts", nuts)
+        timed("me-irl", lambda: maxent(0.0))
+        timed("me-irl-l2", lambda: maxent(args.maxent_l2))
+    timed("zero", lambda: (np.zeros_like(true_rewards), {}))
+    return out
+
+
 def main(args: argparse.Namespace) -> dict:
     import bayes_rmab as br
-    from bayes_rmab.baseline.maxent import maxent_irl
     from bayes_rmab.core.metrics import all_joint_states
 
     n_arms, n_states, budget, discount = 2, 2, 1, 0.99
     states = all_joint_states(n_arms, n_states)
     args.out.mkdir(parents=True, exist_ok=True)
+    load_before = machine_load()
+    if args.merge:
+        return finish([row for path in args.merge for row in read_rows(path)], args, load_before)
     rows = []
-    for instance in range(args.instances):
+    for instance in range(args.first_instance, args.first_instance + args.instances):
         seed = args.seed + instance
-        keys = jax.random.split(jax.random.key(seed), 2 + len(args.trajectories))
+        keys = jax.random.split(jax.random.key(seed), 3 + len(args.trajectories))
         problem = br.random_rmab(keys[0], n_arms, n_states, budget=budget, discount=discount)
         true_rewards = br.random_rewards(keys[1], n_arms, n_states)
+        value_key = keys[2]  # one key per instance: common random numbers across methods, experts and J
+        for key, n_trajectories in zip(keys[3:], args.trajectories):
+            for expert in args.experts:
+                train = br.rollout(key, problem, true_rewards, n_trajectories=n_trajectories, horizon=args.horizon,
+                                   temperature=args.temperature, sampling=expert)
+                off_budget = float(np.mean(train.actions.sum(-1) != budget))
+                for method, (rewards, extra) in _fits(args, problem, true_rewards, train, expert, seed).items():
+                    best, scale = best_scale_soft_k_l2(problem, true_rewards, rewards, states,
+                                                       temperature=args.temperature)
+                    value = br.policy_value(value_key, problem, rewards, true_rewards, horizon=args.horizon,
+                                            n_trajectories=args.value_trajectories)
+                    rows.append(dict(
+                        instance=instance, seed=seed, expert=expert, J=n_trajectories, method=method,
+                        soft_k_l2=br.soft_k_l2(problem.transitions, true_rewards, rewards, states, budget=budget,
+                                               discount=discount, temperature=args.temperature),
+                        soft_k_l2_best=best, best_scale=scale, normalised=value.normalised,
+                        normalised_se=value.normalised_se, value_learned=value.learned, value_true=value.true,
+                        value_random=value.random, inverted=float(br.inverted_fraction(rewards)),
+                        reward_difference_1=float(rewards[0, 1] - rewards[0, 0]),
+                        reward_difference_2=float(rewards[1, 1] - rewards[1, 0]),
+                        interval_width=extra.get("interval_width", np.nan), covered=extra.get("covered", np.nan),
+                        converged=extra.get("converged", np.nan), off_budget_steps=off_budget,
+                        seconds=extra["seconds"], diagnostics=extra.get("diagnostics", "")))
+                done = [r for r in rows if (r["instance"], r["J"], r["expert"]) == (instance, n_trajectories, expert)]
+                print(f"instance {instance} (seed {seed}) {expert} J={n_trajectories}: "
+                      + ", ".join(f"{r['method']} {r['soft_k_l2']:.3f}/{r['soft_k_l2_best']:.3f}" for r in done),
+                      flush=True)
+        write_csv(args.out / "fig2_metrics.csv", rows)  # after every instance: a stopped run keeps its rows
+    return finish(rows, args, load_before)
 
-        def metric(learned):
-            return br.soft_k_l2(problem.transitions, true_rewards, learned, states, budget=budget,
-                                discount=discount, temperature=args.temperature)
 
-        for key, n_trajectories in zip(keys[2:], args.trajectories):
-            train = br.rollout(key, problem, true_rewards, n_trajectories=n_trajectories, horizon=args.horizon,
-                               temperature=args.temperature)
-            base = dict(instance=instance, seed=seed, J=n_trajectories)
-            start = time.perf_counter()
-            fit_map = br.fit(problem, train, method=br.MAP.seed(args.epochs), temperature=args.temperature,
-                             seed=seed, progress_bar=False)
-            rows.append(base | dict(method="df-irl", soft_k_l2=metric(fit_map.rewards()),
-                                    interval_width=np.nan, covered=np.nan, seconds=time.perf_counter() - start,
-                                    converged=np.nan, diagnostics="; ".join(fit_map.problems)))
-            start = time.perf_counter()
-            fit_maxent = maxent_irl(problem, train, n_steps=args.maxent_steps, learning_rate=args.maxent_learning_rate,
-                                    l2=args.maxent_l2, warn=False)
-            rows.append(base | dict(method="me-irl", soft_k_l2=metric(fit_maxent.rewards),
-                                    interval_width=np.nan, covered=np.nan, seconds=time.perf_counter() - start,
-                                    converged=float(fit_maxent.converged), diagnostics="; ".join(fit_maxent.problems)))
-            if args.nuts:
-                start = time.perf_counter()
-                fit_nuts = br.fit(problem, train, method=br.NUTS(num_chains=args.chains, num_warmup=args.warmup,
-                                                                 num_samples=args.samples),
-                                  temperature=args.temperature, seed=seed, progress_bar=False)
-                width, covered = _interval(np.asarray(fit_nuts.reward_draws()), np.asarray(true_rewards))
-                rows.append(base | dict(method="nuts", soft_k_l2=metric(fit_nuts.rewards()),
-                                        interval_width=width, covered=covered,
-                                        seconds=time.perf_counter() - start, converged=np.nan,
-                                        diagnostics="; ".join(fit_nuts.problems)))
-            print(f"instance {instance} (seed {seed}) J={n_trajectories}: "
-                  + ", ".join(f"{r['method']} {r['soft_k_l2']:.3f}" for r in rows if r["instance"] == instance
-                              and r["J"] == n_trajectories))
+def read_rows(path: Path) -> list[dict]:
+    """Rows of a fig2_metrics.csv, numbers as numbers."""
+    import csv
 
-    methods = [m for m in ("df-irl", "me-irl", "nuts") if any(r["method"] == m for r in rows)]
+    text = ("expert", "method", "diagnostics")
+    with open(path, newline="") as handle:
+        return [{key: value if key in text else (int(value) if key in ("instance", "seed", "J") else float(value))
+                 for key, value in row.items()} for row in csv.DictReader(handle)]
 
-    def column(method, name):  # (instances, len(J))
-        return np.array([[next(r[name] for r in rows if r["instance"] == i and r["J"] == j and r["method"] == method)
-                          for j in args.trajectories] for i in range(args.instances)], dtype=float)
 
-    summary = {"instances": args.instances, "seeds": [args.seed + i for i in range(args.instances)],
-               "J": list(args.trajectories)}
-    for method in methods:
-        values = column(method, "soft_k_l2")
-        summary[f"{method}_soft_k_l2_mean"] = [float(v) for v in values.mean(axis=0)]
-    summary["me-irl_converged_fraction"] = [float(v) for v in column("me-irl", "converged").mean(axis=0)]
-    if "nuts" in methods:
-        summary["nuts_interval_width_mean"] = [float(v) for v in column("nuts", "interval_width").mean(axis=0)]
-        summary["nuts_coverage90"] = [float(v) for v in column("nuts", "covered").mean(axis=0)]
+def finish(rows: list[dict], args, load_before: str) -> dict:
+    """Write the metrics, the summary and the figure."""
+    rows = sorted(rows, key=lambda r: (r["instance"], r["J"], r["expert"], METHODS.index(r["method"])))
+    args.instances = len({r["instance"] for r in rows})
+    args.trajectories = sorted({r["J"] for r in rows})
+    args.experts = [e for e in EXPERTS if any(r["expert"] == e for r in rows)]
+    summary = summarise(rows, args)
+    summary_rows = summary["rows"]
+    for row in summary_rows:
+        row.update(load_start=load_before, load_end=machine_load())
     write_csv(args.out / "fig2_metrics.csv", rows)
-    write_csv(args.out / "fig2_summary.csv", [
-        {"J": j} | {key: values[index] for key, values in summary.items() if key not in ("instances", "seeds", "J")}
-        | {"instances": args.instances, "seeds": " ".join(map(str, summary["seeds"]))}
-        for index, j in enumerate(args.trajectories)])
+    write_csv(args.out / "fig2_summary.csv", summary_rows)
+    plot(rows, args, args.out / "fig2.png")
+    print(f"wrote {args.out}/fig2.png and fig2_*.csv ({load_before} at the start, {machine_load()} at the end)")
+    return summary
 
+
+def summarise(rows: list[dict], args) -> dict:
+    """Per expert, J and method: means and standard deviations over instances."""
+    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
+    out = []
+    for expert in args.experts:
+        for n_trajectories in args.trajectories:
+            for method in methods:
+                chosen = [r for r in rows if (r["expert"], r["J"], r["method"]) == (expert, n_trajectories, method)]
+                column = {name: np.array([r[name] for r in chosen], dtype=float) for name in chosen[0]
+                          if name not in ("expert", "method", "diagnostics")}
+                gain = column["value_learned"] - column["value_random"]
+                possible = column["value_true"] - column["value_random"]
+                out.append(dict(
+                    expert=expert, J=n_trajectories, method=method, instances=len(chosen),
+                    soft_k_l2_mean=column["soft_k_l2"].mean(), soft_k_l2_sd=_sd(column["soft_k_l2"]),
+                    soft_k_l2_best_mean=column["soft_k_l2_best"].mean(),
+                    soft_k_l2_best_sd=_sd(column["soft_k_l2_best"]),
+                    normalised_mean=column["normalised"].mean(), normalised_sd=_sd(column["normalised"]),
+                    normalised_pooled=float(gain.sum() / possible.sum()),
+                    inverted_mean=column["inverted"].mean(), converged_fraction=np.nanmean(column["converged"])
+                    if np.isfinite(column["converged"]).any() else np.nan,
+                    interval_width_mean=np.nanmean(column["interval_width"])
+                    if np.isfinite(column["interval_width"]).any() else np.nan,
+                    coverage90=np.nanmean(column["covered"]) if np.isfinite(column["covered"]).any() else np.nan,
+                    off_budget_steps_mean=column["off_budget_steps"].mean(),
+                    seeds=" ".join(str(int(s)) for s in column["seed"])))
+    return {"instances": args.instances, "seeds": sorted({r["seed"] for r in rows}), "J": list(args.trajectories),
+            "experts": list(args.experts), "methods": methods, "rows": out}
+
+
+def _sd(values: np.ndarray) -> float:
+    return float(values.std(ddof=1)) if len(values) > 1 else np.nan
+
+
+def plot(rows: list[dict], args, path: Path) -> Path:
+    """Rows: experts; columns: soft-k L2 at the expert's temperature, at the oracle scale, decision value."""
     import matplotlib.pyplot as plt
 
-    panels = 2 if "nuts" in methods else 1
-    figure, axes = plt.subplots(1, panels, figsize=(5 * panels, 3.5), squeeze=False)
-    axis = axes[0, 0]
-    colours = {"df-irl": "tab:blue", "me-irl": "tab:orange", "nuts": "tab:green"}
-    labels = {"df-irl": "DF-IRL (MAP)", "me-irl": "ME-IRL", "nuts": "NUTS posterior mean"}
-    for method in methods:
-        values = column(method, "soft_k_l2")
-        axis.plot(args.trajectories, values.mean(axis=0), "o-", color=colours[method], label=labels[method])
-        axis.fill_between(args.trajectories, values.min(axis=0), values.max(axis=0), color=colours[method],
-                          alpha=0.2)
-    axis.set(xscale="log", xlabel="trajectories J", ylabel="soft-k L2 (all 4 joint states)",
-             title=f"N=2, K=1, H={args.horizon}: mean, min-max of {args.instances}")
-    axis.legend()
-    if panels == 2:
-        axis = axes[0, 1]
-        width, covered = column("nuts", "interval_width"), column("nuts", "covered")
-        axis.plot(args.trajectories, width.mean(axis=0), "o-", color="tab:green", label="90% width (mean)")
-        axis.fill_between(args.trajectories, width.min(axis=0), width.max(axis=0), color="tab:green", alpha=0.2)
-        axis.set(xscale="log", xlabel="trajectories J", ylabel="90% interval width of R[:,1]-R[:,0]")
-        twin = axis.twinx()
-        twin.plot(args.trajectories, covered.mean(axis=0), "s--", color="black", label="coverage")
-        twin.axhline(0.9, color="grey", linewidth=0.8, linestyle=":")
-        twin.set(ylabel="coverage (fraction of arms)", ylim=(-0.05, 1.05))
-        axis.legend(loc="upper right")
-        twin.legend(loc="lower left")
-    save_figure(figure, args.out / "fig2.png")
+    panels = (("soft_k_l2", f"soft-k L2 at T={args.temperature:g}"),
+              ("soft_k_l2_best", "soft-k L2, best scale (oracle)"), ("normalised", "normalised value"))
+    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
+    figure, axes = plt.subplots(len(args.experts), 3, figsize=(14, 3.6 * len(args.experts)), squeeze=False)
+    for row_axes, expert in zip(axes, args.experts):
+        for axis, (name, label) in zip(row_axes, panels):
+            for method in methods:
+                values = np.array([[next(r[name] for r in rows if (r["instance"], r["J"], r["expert"], r["method"])
+                                         == (i, j, expert, method)) for j in args.trajectories]
+                                   for i in sorted({r["instance"] for r in rows})], dtype=float)
+                mean = values.mean(axis=0)
+                axis.plot(args.trajectories, mean, marker="o", color=COLOURS[method], label=LABELS[method],
+                          markersize=3, linestyle="--" if method == "zero" else "-")
+                if args.instances > 1:
+                    error = values.std(axis=0, ddof=1) / np.sqrt(args.instances)
+                    axis.fill_between(args.trajectories, mean - error, mean + error, color=COLOURS[method], alpha=0.15)
+            axis.set(xscale="log", xlabel="trajectories J", title=f"{label}, {expert} expert")
+            axis.set_xticks(args.trajectories, [str(j) for j in args.trajectories])
+            axis.minorticks_off()
+    axes[0, 0].legend(fontsize=7)
+    figure.suptitle(f"N=2, K=1, H={args.horizon}: mean ± s.e. over {args.instances} instances")
+    figure.tight_layout()
+    save_figure(figure, path)
     plt.close(figure)
-    print(f"wrote {args.out}/fig2.png and fig2_*.csv; summary: {summary}")
-    return summary
+    return path
 
 
 if __name__ == "__main__":

@@ -42,40 +42,90 @@ def read_csv(path):
 
 
 def test_fig2_small_problem(tmp_path):
+    """One instance, J = 1, the exactly-K expert (the seed's DF-IRL row still fits the Bernoulli
+    likelihood, so both likelihoods run); the oracle metric is checked against `soft_k_l2` of the
+    rescaled rewards, which recomputes the Whittle indices (W(cR) = c W(R) is not assumed there)."""
     import math
 
+    import numpy as np
+
+    import bayes_rmab as br
+    from bayes_rmab.core.metrics import all_joint_states
+
     fig2 = load_example("fig2_small_problem")
-    args = fig2.parse_args(["--instances", "1", "--trajectories", "1", "--horizon", "5", "--epochs", "3",
-                            "--maxent-steps", "5", "--seed", "7", "--out", str(tmp_path)])
+    args = fig2.parse_args(["--instances", "1", "--trajectories", "1", "--experts", "exact_k", "--horizon", "5",
+                            "--epochs", "3", "--maxent-steps", "5", "--value-trajectories", "20", "--seed", "7",
+                            "--out", str(tmp_path)])
     summary = fig2.main(args)
     rows = read_csv(tmp_path / "fig2_metrics.csv")
-    assert set(rows[0]) >= {"instance", "seed", "J", "method", "soft_k_l2", "interval_width", "covered"}
-    keys = [(r["instance"], r["J"], r["method"]) for r in rows]
-    assert sorted(keys) == sorted((str(0), str(j), m) for j in (1,) for m in ("df-irl", "me-irl"))
-    assert {r["seed"] for r in rows} == {"7"}
+    methods = ("seed-dfirl", "map", "me-irl", "me-irl-l2", "zero")
+    assert sorted((r["expert"], r["J"], r["method"]) for r in rows) == sorted(("exact_k", "1", m) for m in methods)
+    keys = jax_keys(7, 4)
+    problem = br.random_rmab(keys[0], 2, 2, budget=1, discount=0.99)
+    truth = br.random_rewards(keys[1], 2, 2)
     for row in rows:
-        value = float(row["soft_k_l2"])
-        assert math.isfinite(value) and 0 <= value <= math.sqrt(2)  # N = 2 pull probabilities in [0, 1]
-    assert summary["J"] == [1] and len(summary["df-irl_soft_k_l2_mean"]) == 1
-    assert (tmp_path / "fig2.png").stat().st_size > 0 and (tmp_path / "fig2_summary.csv").is_file()
+        plain, best, scale = float(row["soft_k_l2"]), float(row["soft_k_l2_best"]), float(row["best_scale"])
+        assert math.isfinite(plain) and 0 <= best <= plain + 1e-6 <= math.sqrt(2)  # the grid holds scale 1
+        learned = np.array([[0.0, float(row["reward_difference_1"])], [0.0, float(row["reward_difference_2"])]])
+        again = br.soft_k_l2(problem.transitions, truth, scale * learned, all_joint_states(2, 2), budget=1,
+                             discount=0.99, temperature=0.1)
+        assert abs(again - best) < 1e-5
+        assert float(row["off_budget_steps"]) == 0  # the exactly-K expert pulls K arms at every step
+    by_method = {r["method"]: r for r in rows}
+    assert float(by_method["map"]["inverted"]) == 0  # monotone by construction
+    assert float(by_method["zero"]["soft_k_l2"]) == float(by_method["zero"]["soft_k_l2_best"])  # no scale helps
+    summary_rows = read_csv(tmp_path / "fig2_summary.csv")
+    assert [r["method"] for r in summary_rows] == list(methods) and summary["J"] == [1]
+    assert (tmp_path / "fig2.png").stat().st_size > 0
+
+
+def jax_keys(seed, count):
+    import jax
+
+    return jax.random.split(jax.random.key(seed), count)
+
+
+@pytest.mark.slow
+def test_fig3_large_problem(tmp_path):
+    """Three small fits (25 s on 2 cores at load 3, most of it compiling):
+    ``pytest -m slow tests/test_examples.py -k fig3``."""
+    fig3 = load_example("fig3_large_problem")
+    args = fig3.parse_args(["--instances", "1", "--arms", "6", "--budget", "2", "--trajectories", "2",
+                            "--held-out", "2", "--horizon", "4", "--epochs", "3", "--value-trajectories", "20",
+                            "--out", str(tmp_path)])
+    summary = fig3.main(args)
+    values = {r["method"]: r for r in read_csv(tmp_path / "fig3_values.csv")}
+    assert set(values) == {"seed-dfirl", "monotone-30", "map"}
+    curves = read_csv(tmp_path / "fig3_curves.csv")
+    for method, row in values.items():
+        epochs = [int(r["epoch"]) for r in curves if r["method"] == method]
+        assert epochs == list(range(int(row["epochs"]) + 1))  # the start and every update
+        assert 0 <= float(row["soft_k_l2_best"]) <= float(row["soft_k_l2"]) + 1e-6
+    assert int(values["seed-dfirl"]["epochs"]) == 3 and values["seed-dfirl"]["stop"] == "max_epochs"
+    assert float(values["map"]["inverted"]) == 0 == float(values["monotone-30"]["inverted"])
+    assert [r["method"] for r in summary["rows"]] == ["seed-dfirl", "monotone-30", "map"]
+    assert (tmp_path / "fig3.png").stat().st_size > 0
 
 
 def test_fig4_timing(tmp_path):
     import math
 
     fig4 = load_example("fig4_timing")
-    assert fig4.df_irl_sizes(10_000)[-2:] == [8192, 10_000] and fig4.budget_for(25) == 2
-    # cap 0 s: ME-IRL stops after its first size
-    args = fig4.parse_args(["--max-arms", "2", "--maxent-cap", "0", "--maxent-max-arms", "3", "--repeats", "1",
-                            "--out", str(tmp_path)])
+    assert fig4.df_irl_sizes(10_000)[-2:] == [8192, 10_000]
+    assert (fig4.budget_for(2), fig4.budget_for(25), fig4.budget_for(100)) == (1, 5, 20)  # the seed's two problems
+    # cap 0 s: ME-IRL is timed at its first size only, then sized
+    args = fig4.parse_args(["--states", "2", "--max-arms", "2", "--maxent-cap", "0", "--maxent-max-arms", "3",
+                            "--repeats", "1", "--out", str(tmp_path)])
     summary = fig4.main(args)
     rows = read_csv(tmp_path / "fig4_timing.csv")
-    assert set(rows[0]) >= {"method", "N", "K", "step_seconds", "compile_seconds", "note"}
-    assert [(r["method"], r["N"], r["K"]) for r in rows] == [("df-irl", "2", "1"), ("me-irl", "2", "1")]
-    for row in rows:
+    assert set(rows[0]) >= {"method", "M", "N", "K", "step_seconds", "compile_seconds", "note", "load"}
+    assert [(r["method"], r["M"], r["N"]) for r in rows] == [
+        ("df-irl-tables", "2", "2"), ("df-irl", "2", "2"), ("me-irl", "2", "2"), ("me-irl", "2", "3")]
+    for row in rows[:3]:
         assert math.isfinite(float(row["step_seconds"])) and float(row["step_seconds"]) > 0
         assert float(row["compile_seconds"]) >= 0
-    assert summary["maxent_stop"].startswith("step over")
+    assert rows[3]["note"].startswith("not timed") and rows[0]["load"].startswith("load ")
+    assert summary["maxent_stop"][2].startswith("step over")
     assert (tmp_path / "fig4.png").stat().st_size > 0
 
 
@@ -84,11 +134,12 @@ def test_fig4_records_maxent_refusal(tmp_path, monkeypatch):
 
     fig4 = load_example("fig4_timing")
     monkeypatch.setattr(maxent, "_machine_memory_gb", lambda: 1e-9)  # every size is refused
-    args = fig4.parse_args(["--max-arms", "2", "--maxent-max-arms", "5", "--repeats", "1", "--out", str(tmp_path)])
+    args = fig4.parse_args(["--states", "2", "--max-arms", "2", "--maxent-max-arms", "5", "--repeats", "1",
+                            "--out", str(tmp_path)])
     summary = fig4.main(args)
     rows = read_csv(tmp_path / "fig4_timing.csv")
     assert rows[-1]["method"] == "me-irl" and rows[-1]["note"].startswith("refused: ME-IRL")
-    assert summary["maxent_stop"] == "refused at N=2 (memory)"
+    assert summary["maxent_stop"] == {2: "refused at N=2 (memory)"}
 
 
 @pytest.mark.slow
