@@ -303,7 +303,7 @@ def _worker(job: dict) -> dict:
     if profile is not None:
         row["profile"] = _finish_profile(profile, fit_seconds)
     if job["method"] == "nuts":
-        increments = result.idata.posterior["rewards"].isel(state=1).to_dataset(name="rewards_1")
+        increments = result.idata.posterior["rewards"].isel(reward_state=0).to_dataset(name="rewards_1")
         stats = result.idata.sample_stats
         row.update(
             rhat_max=float(az.rhat(increments)["rewards_1"].max()),

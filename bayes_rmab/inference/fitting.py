@@ -1,8 +1,9 @@
 """``fit``: from expert trajectories to an ArviZ posterior over rewards, by MAP (DF-IRL), NUTS or VI.
 
 The three methods share one model program (see `bayes_rmab.inference.modelling`) and one output: a
-`FitResult` whose ``idata`` is an ``arviz.InferenceData`` with named dims and coords, the posterior,
-sample statistics, the observed trajectories and the pointwise log-likelihood per trajectory.  How
+`FitResult` whose ``idata`` is an ``arviz.InferenceData`` laid out as ArviZ expects (named dims and
+coords; free quantities in the posterior; the pointwise log-likelihood per decision, for ``az.loo``;
+simulated expert actions as the posterior predictive, for ``az.plot_ppc``; see `FitResult`).  How
 to infer is a settings object (`bayes_rmab.inference.methods`: ``MAP()``, ``VI()``, ``NUTS()``); MAP runs
 the DF-IRL kernel of `bayes_rmab.inference.dfirl` to convergence.
 """
@@ -27,7 +28,9 @@ import numpyro.infer
 import xarray as xr
 from numpyro.infer import MCMC, SVI, Trace_ELBO, init_to_median, init_to_value
 from numpyro.infer.autoguide import AutoLowRankMultivariateNormal, AutoNormal
+from numpyro.infer.util import initialize_model
 from numpyro.infer.util import log_likelihood as numpyro_log_likelihood
+from numpyro.util import is_prng_key
 
 from bayes_rmab.inference._arviz import az
 from bayes_rmab.core.data import RMABDataset
@@ -35,7 +38,9 @@ from bayes_rmab.inference.guides import AutoArmBlockNormal
 from bayes_rmab.inference.dfirl import RUNNING, STOP_REASONS, dfirl_init, dfirl_latents, dfirl_rewards, dfirl_step
 from bayes_rmab.inference.diagnostics import Problem, problems_from_json, problems_to_json
 from bayes_rmab.core.files import atomic_path
-from bayes_rmab.core.likelihood import ExpertData, expert_data
+from bayes_rmab.core.likelihood import ExpertData, arm_indices, expert_data, index_scores, with_transitions
+from bayes_rmab.core.simulate import sample_k_subset
+from bayes_rmab.core.topk import k_subset_log_prob, soft_topk, topk_threshold
 from bayes_rmab.inference.methods import MAP, NUTS, VI, as_method, settings
 from bayes_rmab.inference.modelling import ModelContext, ModelSpec, encode_groups, load_model
 from bayes_rmab.core.problem import RMAB, Trajectories
@@ -59,11 +64,28 @@ class FitResult:
     Attributes
     ----------
     idata : arviz.InferenceData
-        Groups ``posterior`` (``rewards`` (chain, draw, arm, state) and the model's own sites),
-        ``log_likelihood`` (per trajectory), ``observed_data`` (states, actions), ``constant_data``
-        (transitions, and true rewards when known), ``sample_stats`` (NUTS) and ``fit_history``
-        (MAP: loss and gradient norm per epoch, why it stopped in its attrs; VI: loss per step;
-        both: the callback's values at the start and after every step).
+        Laid out as ArviZ expects (see the README's "Working with ArviZ"):
+
+        ``posterior``
+            the model's sites and ``rewards`` (chain, draw, arm, reward_state): the rewards of every
+            state but the anchored first one (use `reward_table` for the whole table); with uncertain
+            transitions, ``transitions`` (arm, state, action, next_state)
+        ``log_likelihood``
+            ``actions``: the pointwise log-likelihood of every decision (trajectory, time, arm), or of
+            every step (trajectory, time) under ``kind="exact_k"`` or when the former would pass
+            2**23 values; its ``pointwise`` attribute says which, so ``az.loo`` and ``az.waic`` work
+        ``posterior_predictive``
+            ``actions`` (chain, draw, trajectory, time, arm): expert actions simulated at the observed
+            states, at up to 100 evenly spaced posterior draws (``draw`` names them), for ``az.plot_ppc``
+        ``observed_data``
+            ``actions``; ``constant_data``: ``states``, ``transitions``, ``anchored_rewards`` (the
+            fixed state-0 reward) and ``true_rewards`` when known
+        ``sample_stats``, ``fit_history``
+            NUTS statistics; MAP: loss and gradient norm per epoch, why it stopped in its attrs; VI:
+            loss per step; both: the callback's values at the start and after every step
+
+        ``time`` is the logged week when the trajectories are the call logs' own weeks (one
+        trajectory; several: a ``week`` (trajectory, time) coordinate), else the step 0..H-1.
     method, model : str
         ``"map"``, ``"nuts"`` or ``"vi"``, and the model's name.
     problems : list of Problem
@@ -79,13 +101,19 @@ class FitResult:
 
     def rewards(self, statistic: str = "mean") -> np.ndarray:
         """Posterior ``"mean"`` or ``"median"`` of the reward table, (N, M)."""
-        posterior = self.idata.posterior["rewards"]
-        reduce = {"mean": posterior.mean, "median": posterior.median}[statistic]
+        table = self.reward_table()
+        reduce = {"mean": table.mean, "median": table.median}[statistic]
         return np.asarray(reduce(dim=("chain", "draw")))
 
     def reward_draws(self) -> np.ndarray:
         """All posterior draws of the reward table, (draws, N, M)."""
-        return np.asarray(self.idata.posterior["rewards"].stack(sample=("chain", "draw")).transpose("sample", ...))
+        return np.asarray(self.reward_table().stack(sample=("chain", "draw")).transpose("sample", ...))
+
+    def reward_table(self):
+        """The whole reward table of every draw, anchored state included: an ``xarray.DataArray``
+        (chain, draw, arm, state).  The posterior itself holds only the rewards of the other states
+        (``rewards`` over ``reward_state``); the anchored one is ``constant_data["anchored_rewards"]``."""
+        return _reward_table(self.idata)
 
     def transition_draws(self) -> np.ndarray | None:
         """The transitions of every draw, (draws, N, M, 2, M), in the order of `reward_draws`; None
@@ -102,29 +130,38 @@ class FitResult:
     def summary(self, var_names=("rewards",), **kwargs):
         """ArviZ summary table of ``var_names`` and of every parameter a diagnostic flagged.
 
-        Identified quantities only (the anchored state-0 reward column is dropped).  The interval is
-        the report's 90% equal-tailed one (columns ``eti_5%`` and ``eti_95%``: the 5% and 95%
-        posterior quantiles), in place of ArviZ's 94% HDI unless ``hdi_prob`` is passed.  A flagged
-        parameter outside ``var_names`` (``Problem.quantity``, e.g. ``group_spread[high]``) adds its
-        own row, so the table shows what the diagnostics complain about.
+        Identified quantities only (the posterior holds no anchored reward).  The interval is the
+        report's 90% equal-tailed one (columns ``eti_5%`` and ``eti_95%``: the 5% and 95% posterior
+        quantiles), in place of ArviZ's 94% HDI unless ``hdi_prob`` is passed.  A flagged parameter
+        outside ``var_names`` (``Problem.quantity``, e.g. ``group_spread[high]``) adds its own row, so
+        the table shows what the diagnostics complain about.  One chain (VI): no ``r_hat``; MAP (one
+        draw): the ``mean`` column only, the point itself.
         """
-        posterior = self.idata.posterior
+        posterior = _identified(self.idata.posterior)
         flagged = [p.quantity for p in self.problems if getattr(p, "quantity", None)]
         extra = [name for name in dict.fromkeys(q.split("[")[0] for q in flagged)
                  if name in posterior.data_vars and name not in var_names]
-        data = {name: posterior[name] for name in (*var_names, *extra)}
-        if "rewards" in data:
-            data["rewards"] = data["rewards"].isel(state=slice(1, None))
-        kind = "stats" if self.method == "map" else "all"
-        equal_tailed = "hdi_prob" not in kwargs and "stat_funcs" not in kwargs
-        if equal_tailed:
-            kwargs.update(stat_funcs={"eti_5%": partial(np.quantile, q=0.05), "eti_95%": partial(np.quantile, q=0.95)},
-                          extend=True)
-        table = az.summary(xr.Dataset(data), kind=kind, **kwargs)
-        if equal_tailed:
-            columns = [c for c in table.columns if not c.startswith("hdi_") and not c.startswith("eti_")]
-            at = columns.index("sd") + 1 if "sd" in columns else len(columns)
-            table = table[columns[:at] + ["eti_5%", "eti_95%"] + columns[at:]]
+        data = xr.Dataset({name: posterior[name] for name in (*var_names, *extra)})
+        point = posterior.sizes["chain"] * posterior.sizes["draw"] == 1
+        if point:  # MAP: the point itself; a spread or an interval of one draw means nothing
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                table = az.summary(data, kind="stats", **kwargs)[["mean"]]
+        else:
+            kind = kwargs.pop("kind", "all")
+            equal_tailed = "hdi_prob" not in kwargs and "stat_funcs" not in kwargs
+            if equal_tailed:
+                kwargs.update(stat_funcs={"eti_5%": partial(np.quantile, q=0.05),
+                                          "eti_95%": partial(np.quantile, q=0.95)}, extend=True)
+            one_chain = posterior.sizes["chain"] == 1
+            with _quiet_shape_checks(one_chain):
+                table = az.summary(data, kind=kind, **kwargs)
+            if one_chain and "r_hat" in table.columns:
+                table = table.drop(columns="r_hat")
+            if equal_tailed:
+                columns = [c for c in table.columns if not c.startswith("hdi_") and not c.startswith("eti_")]
+                at = columns.index("sd") + 1 if "sd" in columns else len(columns)
+                table = table[columns[:at] + ["eti_5%", "eti_95%"] + columns[at:]]
 
         def shown(label):  # of an extra variable, only the flagged elements (a per-arm site would swamp the rewards)
             name = label.split("[")[0]
@@ -147,6 +184,50 @@ class FitResult:
         ]
         lines += [f"  warning: {problem}" for problem in self.problems] or ["  diagnostics: no problems found"]
         return "\n".join(lines)
+
+
+def _reward_table(idata):
+    """The reward table of every draw of a bayes-rmab posterior, (chain, draw, arm, state), with the
+    anchored state's constant put back (also reads files written before the posterior dropped it)."""
+    posterior = idata.posterior
+    rewards = posterior["rewards"]
+    if "reward_state" not in rewards.dims:
+        return rewards
+    states = posterior["state"].values if "state" in posterior.coords else np.arange(rewards.sizes["reward_state"] + 1)
+    values = rewards.transpose("chain", "draw", "arm", "reward_state").values
+    if values.shape[-1] < len(states):  # anchored: state 0 is zero in every draw
+        values = np.concatenate([np.zeros(values.shape[:-1] + (1,), values.dtype), values], axis=-1)
+    return xr.DataArray(values, dims=("chain", "draw", "arm", "state"),
+                        coords={"chain": rewards["chain"].values, "draw": rewards["draw"].values,
+                                "arm": rewards["arm"].values, "state": states}, name="rewards")
+
+
+def _identified(posterior):
+    """The posterior without an anchored reward column: as stored, or, in a file written before the
+    posterior dropped it (``rewards`` over ``state``), with a state-0 column that is zero in every
+    draw removed."""
+    rewards = posterior.get("rewards")
+    if rewards is None or "state" not in rewards.dims or not bool((rewards.isel(state=0) == 0).all()):
+        return posterior
+    return posterior.assign(rewards=rewards.isel(state=slice(1, None)))
+
+
+@contextlib.contextmanager
+def _quiet_shape_checks(enabled: bool = True):
+    """Silence ArviZ's "Shape validation failed" log lines (one per variable: the R-hat of one chain).
+    ArviZ logs through its own ``Logger("arviz")``, not one from `logging.getLogger`."""
+    import logging
+
+    logger = getattr(az, "_log", None) or logging.getLogger("arviz")
+    if not enabled:
+        yield
+        return
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def load_fit(path: str | Path) -> FitResult:
@@ -247,7 +328,7 @@ def fit(
     else:
         samples, history = _run_vi(spec, expert, context, key, method, progress_bar, callback, mesh)
     coords = _coords(dataset, group_names)
-    idata = _inference_data(spec, expert, context, samples, sample_stats, history, coords, dataset.true_rewards)
+    idata = _inference_data(spec, expert, context, samples, sample_stats, history, coords, dataset, key)
     problems = diagnose(idata, method.name, skip=spec.unidentified)
     messages, codes = problems_to_json(problems)
     attributes = dict(
@@ -526,31 +607,134 @@ def _vi_samples(key, state, data, context, *, model, method, arm_sites):
     return guide.sample_posterior(key, svi.get_params(state), sample_shape=(method.num_samples,))
 
 
-def _posterior_extras(spec, data, context, samples):
-    """Deterministic sites and the pointwise log-likelihood of every draw, in one compiled pass.
+# The pointwise log-likelihood is stored per decision (trajectory, step, arm) when it fits in this many
+# values (float64: 64 MiB), else per step; the posterior predictive group holds at most this many draws,
+# and at most this many simulated actions (int8) in all.
+_POINTWISE_PER_ARM_VALUES = 2**23
+_PREDICTIVE_DRAWS = 100
+_PREDICTIVE_VALUES = 2**25
+# (draw, J, H, N) intermediate values of one compiled batch of draws, at most
+_EXTRAS_BATCH_VALUES = 2**22
 
-    samples: name -> (chain, draw, ...); returns (deterministic, log_likelihood), same leading axes.
+
+def _posterior_extras(spec, data, context, samples, key):
+    """Deterministic sites, the pointwise log-likelihood and simulated expert actions, compiled.
+
+    samples: name -> (chain, draw, ...).  Returns (deterministic, log_likelihood, predictive, draws,
+    level): the first two with the samples' leading axes; ``predictive`` holds ``actions`` (chain,
+    selected draw, J, H, N) int8 at the posterior draws ``draws`` of each chain (evenly spaced);
+    ``level`` says what one pointwise value is (``"decision"``, ``"step"`` or ``"site"``).
     """
-    chains, draws = next(iter(samples.values())).shape[:2]
-    flat = {name: jnp.asarray(value).reshape((chains * draws,) + value.shape[2:]) for name, value in samples.items()}
+    chains, n_draws = next(iter(samples.values())).shape[:2]
+    flat = {name: jnp.asarray(value).reshape((chains * n_draws,) + value.shape[2:]) for name, value in samples.items()}
+    j, h, n = data.shape
+    per_arm = context.kind == "bernoulli" and chains * n_draws * j * h * n <= _POINTWISE_PER_ARM_VALUES
+    batch = int(max(1, min(64, chains * n_draws, _EXTRAS_BATCH_VALUES // (j * h * n))))
+    (sites, pointwise), factor = _extras(flat, data, context, model=spec.model, per_arm=per_arm, batch=batch)
 
-    def unflatten(values):
-        return {name: np.asarray(value).reshape((chains, draws) + value.shape[1:]) for name, value in values.items()}
+    def unflatten(value, draws=n_draws):
+        value = np.asarray(value)
+        return value.reshape((chains, draws) + value.shape[1:])
 
-    sites, log_lik = _extras(flat, data, context, model=spec.model)
-    return {k: v for k, v in unflatten(sites).items() if k not in samples}, unflatten(log_lik)
+    deterministic = {name: unflatten(value) for name, value in sites.items() if name not in samples}
+    first = np.asarray(pointwise[0], np.float64).reshape(j, -1).sum(-1)
+    # a model off the contract differs by far more than rounding: 1000 ulps of the data's precision
+    tolerance = 1e3 * float(jnp.finfo(jnp.asarray(pointwise).dtype).eps)
+    if factor is not None and np.allclose(first, np.asarray(factor, np.float64), rtol=tolerance, atol=tolerance):
+        log_lik = {"actions": unflatten(pointwise)}
+        level = "decision" if per_arm else "step"
+    else:  # a model whose likelihood is not `expert_factor` at the fit's temperature and kind: numpyro's values
+        log_lik = {name: unflatten(value) for name, value in numpyro_log_likelihood(spec.model, flat, data, context).items()
+                   if name != "transitions_prior"}
+        level = "site"
+    per_chain = int(max(1, min(n_draws, _PREDICTIVE_DRAWS // chains, _PREDICTIVE_VALUES // (chains * j * h * n))))
+    draws = np.unique(np.linspace(0, n_draws - 1, per_chain).round().astype(int))
+    chosen = (np.arange(chains)[:, None] * n_draws + draws[None, :]).reshape(-1)
+    table = {name: jnp.asarray(np.asarray(sites[name])[chosen]) for name in ("rewards", "transitions") if name in sites}
+    keys = jax.random.split(jax.random.fold_in(key, 1), chosen.size)
+    actions = _predicted_actions(table, keys, data, context, batch=int(min(batch, chosen.size)))
+    return deterministic, log_lik, {"actions": unflatten(actions, draws.size)}, draws, level
 
 
-@partial(jax.jit, static_argnames="model")
-def _extras(flat, data, context, *, model):
-    def deterministic(latent):
+@partial(jax.jit, static_argnames=("model", "per_arm", "batch"))
+def _extras(flat, data, context, *, model, per_arm, batch):
+    """Every draw's deterministic sites and pointwise log-likelihood (J, H, N) or (J, H), in batches
+    of draws (memory stays O(batch x J x H x N)), and the model's own factor at the first draw."""
+
+    def one(latent):
         trace = numpyro.handlers.trace(numpyro.handlers.substitute(numpyro.handlers.seed(model, 0), data=latent))
-        sites = trace.get_trace(data, context)
-        return {name: site["value"] for name, site in sites.items() if site["type"] == "deterministic"}
+        sites = {name: site["value"] for name, site in trace.get_trace(data, context).items()
+                 if site["type"] == "deterministic"}
+        values = _pointwise_log_likelihood(sites["rewards"], _at_transitions(data, sites), context, per_arm=per_arm)
+        return sites, values
 
-    # draws in batches (numpyro's log-likelihood goes one draw at a time): memory stays O(batch x J x H x N)
-    batch = min(64, next(iter(flat.values())).shape[0])
-    return jax.lax.map(deterministic, flat, batch_size=batch), numpyro_log_likelihood(model, flat, data, context)
+    first = {name: value[0] for name, value in flat.items()}
+    return jax.lax.map(one, flat, batch_size=batch), _model_factor(first, data, context, model=model)
+
+
+def _model_factor(latent, data, context, *, model):
+    """The model's own ``expert_actions`` factor (J,) at one draw, or None when it has none: the
+    reference the pointwise values must sum to."""
+    trace = numpyro.handlers.trace(numpyro.handlers.substitute(numpyro.handlers.seed(model, 0), data=latent))
+    site = trace.get_trace(data, context).get("expert_actions")
+    if site is None or site["type"] != "sample":
+        return None
+    return site["fn"].log_prob(site["value"])
+
+
+def _at_transitions(data, sites):
+    """The expert data at a draw's transitions when they are inferred, else unchanged."""
+    if data.transition_prior is None or "transitions" not in sites:
+        return data
+    return with_transitions(data, sites["transitions"])
+
+
+def _pointwise_log_likelihood(rewards, data, context, *, per_arm):
+    """The likelihood of `expert_factor`, pointwise.  rewards: (N, M) -> (J, H, N) per decision
+    (Bernoulli), or (J, H) per step (summed over arms; ``exact_k`` has no per-arm terms).
+
+    The same terms as `bayes_rmab.core.likelihood.trajectory_log_likelihood` (probabilities clamped to
+    [1e-10, 1 - 1e-10], ``-inf`` everywhere when an arm is not indexable), not summed; `fit` checks
+    at one draw that they sum to the model's own factor.
+    """
+    indices = arm_indices(rewards, data)
+    indexable = jnp.all(jnp.isfinite(indices))
+    scores = index_scores(jnp.where(jnp.isfinite(indices), indices, 0), data.states)  # (J, H, N)
+    temperature = jnp.asarray(context.temperature, scores.dtype)
+    if context.kind == "exact_k":
+        values = k_subset_log_prob(scores, data.actions, data.budget, temperature=temperature)
+    elif data.budget == scores.shape[-1]:
+        values = jnp.zeros(scores.shape, scores.dtype)
+    else:
+        bound = float(np.log((1 - 1e-10) / 1e-10))
+        z = jnp.clip((scores - topk_threshold(scores, data.budget, temperature)[..., None]) / temperature, -bound, bound)
+        values = jnp.where(data.actions > 0, jax.nn.log_sigmoid(z), jax.nn.log_sigmoid(-z))
+    if values.ndim == 3 and not per_arm:
+        values = jnp.sum(values, axis=-1)
+    return jnp.where(indexable, values, -jnp.inf)
+
+
+@partial(jax.jit, static_argnames="batch")
+def _predicted_actions(table, keys, data, context, *, batch):
+    """Expert actions simulated at the observed states (J, H, N) for each draw of ``table``, int8.
+
+    Bernoulli: each arm pulled with its soft top-k probability; ``exact_k``: exactly K arms per step."""
+
+    def one(inputs):
+        sites, key = inputs
+        at = _at_transitions(data, sites)
+        scores = index_scores(arm_indices(sites["rewards"], at), data.states)
+        temperature = jnp.asarray(context.temperature, scores.dtype)
+        if context.kind == "exact_k":
+            j, h, n = scores.shape
+            step_keys = jax.random.split(key, j * h)
+            logits = (scores / temperature).reshape(j * h, n)
+            actions = jax.vmap(sample_k_subset, in_axes=(0, 0, None))(step_keys, logits, data.budget).reshape(j, h, n)
+        else:
+            actions = jax.random.bernoulli(key, soft_topk(scores, data.budget, temperature=temperature))
+        return actions.astype(jnp.int8)
+
+    return jax.lax.map(one, (table, keys), batch_size=batch)
 
 
 def _run_nuts(spec, data, context, key, method: NUTS, progress_bar):
@@ -561,12 +745,17 @@ def _run_nuts(spec, data, context, key, method: NUTS, progress_bar):
     # recompiled on every run (seconds each, and the executables pile up over many fits), so the bar
     # always runs and is sent to the null device when not wanted
     mcmc = _mcmc(spec.model, dataclasses.replace(method, chain_method=chain_method), _signature(data, context))
+    start = _nuts_start(key, data, context, model=spec.model, num_chains=method.num_chains)
+    if not (np.isfinite(np.asarray(start.potential_energy)).all()
+            and all(np.isfinite(np.asarray(g)).all() for g in jax.tree_util.tree_leaves(start.z_grad))):
+        raise RuntimeError(f"NUTS found no starting point with a finite log density and gradient for model "
+                           f"{spec.name!r} (100 tries from the prior median and near it); check the model and the data")
     fields = ("diverging", "num_steps", "accept_prob", "energy", "potential_energy", "adapt_state.step_size")
     with warnings.catch_warnings(), contextlib.ExitStack() as stack:
         warnings.filterwarnings("ignore", message="There are not enough devices", category=UserWarning)
         if not progress_bar:
             stack.enter_context(contextlib.redirect_stderr(stack.enter_context(open(os.devnull, "w"))))
-        mcmc.run(key, data, context, extra_fields=fields)
+        mcmc.run(key, data, context, extra_fields=fields, init_params=start)
     samples = {name: np.asarray(value) for name, value in mcmc.get_samples(group_by_chain=True).items()}
     extra = mcmc.get_extra_fields(group_by_chain=True)
     sample_stats = {
@@ -577,15 +766,64 @@ def _run_nuts(spec, data, context, key, method: NUTS, progress_bar):
         "lp": -np.asarray(extra["potential_energy"]),
         "step_size": np.asarray(extra["adapt_state.step_size"]),
     }
+    # the cached MCMC object would otherwise keep this run's draws and data alive until its next run
+    mcmc._states = mcmc._states_flat = mcmc._last_state = None
+    mcmc._args, mcmc._kwargs = (), {}
     return samples, sample_stats
+
+
+_NUTS_INIT = init_to_median(num_samples=15)
+
+
+@partial(jax.jit, static_argnames=("model", "num_chains"))
+def _nuts_start(key, data, context, *, model, num_chains):
+    """Each chain's starting point (unconstrained values, potential energy, gradient), as numpyro's own
+    initialisation finds it (the same keys: numpyro splits ``key`` per chain, then each chain's key in
+    two and initialises from the second), but compiled once per model and data shapes: numpyro runs
+    it eagerly, and its loop over chains recompiles on every run (most of a small fit's time)."""
+    keys = jax.random.split(key, num_chains) if num_chains > 1 else key[None]
+
+    def one(chain_key):
+        init_key = jax.random.split(chain_key)[1]
+        info = initialize_model(init_key, model, init_strategy=_NUTS_INIT, dynamic_args=True, model_args=(data, context))
+        return info.param_info
+
+    start = jax.lax.map(one, keys)
+    return start if num_chains > 1 else jax.tree_util.tree_map(lambda value: value[0], start)
+
+
+class _NUTSKernel(numpyro.infer.NUTS):
+    """NumPyro's NUTS, started from `_nuts_start`'s points instead of its own initialisation.
+
+    ``_init_state`` (numpyro's hook that traces the model, builds the potential and finds the starting
+    points) runs in full once per kernel, on one chain's key, to build the sampler's functions: they
+    take the data as arguments (``dynamic_args``), and `_mcmc` keeps one kernel per model and data
+    shapes, so later runs only need the given starting points."""
+
+    _unbatched_sample_fn = None
+
+    def _init_state(self, rng_key, model_args, model_kwargs, init_params):
+        if init_params is None:
+            return super()._init_state(rng_key, model_args, model_kwargs, init_params)
+        if self._init_fn is None:
+            single = rng_key if is_prng_key(rng_key) else rng_key[0]
+            super()._init_state(single, model_args, model_kwargs, init_params)
+            self._unbatched_sample_fn = self._sample_fn
+        return init_params
+
+    def init(self, rng_key, num_warmup, init_params=None, model_args=(), model_kwargs={}):
+        # numpyro wraps the sampler in one more `vmap` on every vectorised run (a closure per fit that
+        # is never called again: the compiled sampler is traced once); start each run from the original
+        if self._unbatched_sample_fn is not None:
+            self._sample_fn = self._unbatched_sample_fn
+        return super().init(rng_key, num_warmup, init_params, model_args, model_kwargs)
 
 
 @functools.lru_cache(maxsize=8)
 def _mcmc(model, method: NUTS, signature):
     """One MCMC object per model, settings and data shapes: with ``jit_model_args`` its compiled
     sampler takes the data as an argument, so a second fit of same-shaped data does not recompile."""
-    kernel = numpyro.infer.NUTS(model, init_strategy=init_to_median(num_samples=15),
-                                target_accept_prob=method.target_accept_prob)
+    kernel = _NUTSKernel(model, init_strategy=_NUTS_INIT, target_accept_prob=method.target_accept_prob)
     return MCMC(
         kernel,
         num_warmup=method.num_warmup,
@@ -612,6 +850,9 @@ def _coords(dataset: RMABDataset, group_names):
         "trajectory": list(range(trajectories.n_trajectories)),
         "time": list(range(trajectories.horizon)),
     }
+    weeks = _logged_weeks(dataset)
+    if weeks is not None and weeks.shape[0] == 1:
+        coords["time"] = weeks[0].tolist()
     states = coords["state"]
     coords["increment"] = [f"{states[i]}->{states[i + 1]}" for i in range(m - 1)]
     coords["action"] = ["passive", "call"]
@@ -623,26 +864,76 @@ def _coords(dataset: RMABDataset, group_names):
     return coords
 
 
-def _inference_data(spec, data, context, samples, sample_stats, history, coords, true_rewards):
-    deterministic, log_lik = _posterior_extras(spec, data, context, samples)
-    samples = {**samples, **deterministic}
-    dims = {name: list(spec.dims[name]) for name in samples if name in spec.dims}
-    dims.update({name: ["trajectory"] for name in log_lik})
-    dims.update(states=["trajectory", "time", "arm"], actions=["trajectory", "time", "arm"])
-    dims.update(transitions=["arm", "state", "action", "next_state"], true_rewards=["arm", "state"],
+def _logged_weeks(dataset: RMABDataset) -> np.ndarray | None:
+    """The logged week of every (trajectory, step), (J, H), when the trajectories are the call logs'
+    own weeks (``ingest`` with the experts' edit: ``expert_method`` ``"edit_weeks"``, the logs' weeks
+    ``a..b`` in ``source_weeks``, cut into ``J`` trajectories of ``H`` consecutive weeks); else None."""
+    attrs = dataset.attrs
+    if attrs.get("expert_method") != "edit_weeks":
+        return None
+    first, _, last = str(attrs.get("source_weeks", "")).partition("..")
+    try:
+        first, last = int(first), int(last)
+    except ValueError:
+        return None
+    j, h = dataset.trajectories.n_trajectories, dataset.trajectories.horizon
+    if last - first + 1 != j * h:
+        return None
+    return first + np.arange(j * h).reshape(j, h)
+
+
+def _inference_data(spec, data, context, samples, sample_stats, history, coords, dataset, key):
+    deterministic, log_lik, predictive, predictive_draws, level = _posterior_extras(spec, data, context, samples, key)
+    posterior = {**samples, **deterministic}
+    # the anchored reward (state 0, zero in every draw: the per-arm shift the policy cannot see) is a
+    # constant of the model, not a quantity with a posterior: constant_data, and the posterior keeps
+    # the rewards of the other states (ArviZ's summaries of a constant are NaN and warnings)
+    rewards = np.asarray(posterior.pop("rewards"))
+    anchored = bool(np.all(rewards[..., 0] == 0))
+    states = coords["state"]
+    posterior["rewards"] = rewards[..., 1:] if anchored else rewards
+    coords = {**coords, "reward_state": states[1:] if anchored else states}
+    dims = {name: list(spec.dims[name]) for name in posterior if name in spec.dims}
+    steps = ["trajectory", "time", "arm"]
+    dims.update({name: steps[: np.ndim(value) - 2] if level != "site" else ["trajectory"] for name, value in log_lik.items()})
+    dims.update(rewards=["arm", "reward_state"], states=steps, actions=steps, true_rewards=["arm", "state"],
+                anchored_rewards=["arm"], transitions=["arm", "state", "action", "next_state"],
                 transitions_unconstrained=["arm", "state", "action", "next_state_free"])
-    constant = {"transitions": np.asarray(data.transitions)}
-    if true_rewards is not None:
-        constant["true_rewards"] = np.asarray(true_rewards, dtype=np.float64)
-    idata = az.from_dict(
-        posterior=samples,
-        log_likelihood=log_lik,
-        observed_data={"states": np.asarray(data.states), "actions": np.asarray(data.actions)},
-        constant_data=constant,
-        sample_stats=sample_stats,
-        coords=coords,
-        dims=dims,
-    )
+    constant = {"states": np.asarray(data.states), "transitions": np.asarray(data.transitions)}
+    if anchored:
+        constant["anchored_rewards"] = np.zeros(rewards.shape[2], rewards.dtype)
+    if dataset.true_rewards is not None:
+        constant["true_rewards"] = np.asarray(dataset.true_rewards, dtype=np.float64)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="More chains .* than draws", category=UserWarning)
+        idata = az.from_dict(
+            posterior=posterior,
+            log_likelihood=log_lik,
+            posterior_predictive=predictive,
+            observed_data={"actions": np.asarray(data.actions)},
+            constant_data=constant,
+            sample_stats=sample_stats,
+            coords=coords,
+            dims=dims,
+        )
+    # the posterior keeps the state labels even where no variable has a state axis (fixed transitions)
+    idata.posterior = idata.posterior.assign_coords(state=states)
+    idata.posterior["rewards"].attrs["anchored_state"] = str(states[0]) if anchored else ""
+    idata.log_likelihood.attrs["pointwise"] = {
+        "decision": "one value per decision: (trajectory, time, arm)",
+        "step": "one value per decision step: (trajectory, time), summed over arms",
+        "site": "the model's own likelihood sites, per trajectory",
+    }[level]
+    idata.posterior_predictive = idata.posterior_predictive.assign_coords(draw=predictive_draws)
+    idata.posterior_predictive.attrs["bayes_rmab_predictive"] = (
+        "expert actions simulated at the observed states, at the posterior draws of the draw coordinate")
+    if anchored:
+        idata.constant_data["anchored_rewards"].attrs["state"] = str(states[0])
+    weeks = _logged_weeks(dataset)
+    if weeks is not None and weeks.shape[0] > 1:
+        for group in ("log_likelihood", "posterior_predictive", "observed_data", "constant_data"):
+            if "trajectory" in idata[group].dims and "time" in idata[group].dims:
+                setattr(idata, group, idata[group].assign_coords(week=(("trajectory", "time"), weeks)))
     if history is not None:
         variables = {name: ("epoch", history[name]) for name in ("loss", "gradient_norm") if name in history}
         for name, values in history.get("tracked", {}).items():
@@ -660,8 +951,8 @@ def diagnose(idata, method: str, *, skip=()) -> list[Problem]:
     quantity is the worst parameter, as ``az.summary`` labels it), ``"nonfinite_loss"``,
     ``"map_unconverged"``, ``"vi_unconverged"`` (quantity ``"loss"``).
 
-    Checked: every posterior variable except those in ``skip`` (sites a model marks unidentified),
-    with the anchored state-0 reward column left out.
+    Checked: every posterior variable except those in ``skip`` (sites a model marks unidentified); the
+    posterior holds no anchored reward.
 
     NUTS: R-hat above 1.01, any divergence, bulk or tail ESS below 100 per chain.  MAP: a loss that
     is not finite, a stopping rule that never held within ``max_epochs`` (with what the loss was
@@ -685,22 +976,16 @@ def diagnose(idata, method: str, *, skip=()) -> list[Problem]:
 
 def _diagnose_nuts(idata, skip):
     problems = []
-    posterior = idata.posterior
-    identified = xr.Dataset(
-        {
-            name: (posterior[name].isel(state=slice(1, None)) if name == "rewards" else posterior[name])
-            for name in posterior.data_vars
-            if name not in skip
-        }
-    )
+    posterior = _identified(idata.posterior)
+    identified = posterior[[name for name in posterior.data_vars if name not in skip]]
     chains = posterior.sizes["chain"]
-    rhat = az.rhat(identified)
-    worst_rhat, worst = _extreme(rhat, largest=True)
-    if chains > 1 and not worst_rhat <= 1.01:
-        problems.append(Problem(
-            "rhat", f"R-hat up to {worst_rhat:.3f} (> 1.01), at {worst}: the chains disagree; run longer or "
-            "reparameterise", worst))
-    if chains == 1:
+    if chains > 1:
+        worst_rhat, worst = _extreme(az.rhat(identified), largest=True)
+        if not worst_rhat <= 1.01:
+            problems.append(Problem(
+                "rhat", f"R-hat up to {worst_rhat:.3f} (> 1.01), at {worst}: the chains disagree; run longer or "
+                "reparameterise", worst))
+    else:
         problems.append(Problem("one_chain", "only one chain: R-hat cannot detect non-convergence; use num_chains >= 2"))
     for method_name in ("bulk", "tail"):
         lowest, worst = _extreme(az.ess(identified, method=method_name), largest=False)

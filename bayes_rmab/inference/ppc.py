@@ -31,7 +31,6 @@ import math
 import os
 from functools import partial
 from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -181,50 +180,6 @@ class PPCResult:
         ax.set_title("Posterior predictive check: calls per step")
         ax.legend(loc="best", fontsize="small")
         return figure
-
-    def add_to_idata(self, idata, *, overwrite: bool = False):
-        """Store the simulations as the ``posterior_predictive`` group of ``idata``, in place; returns it.
-
-        Variables (one chain, ``num_draws`` draws): ``pull_rate`` (chain, draw, state),
-        ``group_pull_rate`` (chain, draw, group, state) when groups were checked, and
-        ``pulls_per_step`` (chain, draw, trajectory, time).  Its attributes record which posterior
-        draws were used, the kind, temperature and seed.  An existing ``posterior_predictive`` group
-        is a ``ValueError`` unless ``overwrite``.
-        """
-        import xarray as xr
-
-        if "posterior_predictive" in idata.groups():
-            if not overwrite:
-                raise ValueError("idata already has a posterior_predictive group; pass overwrite=True to replace it")
-            del idata.posterior_predictive
-        table = self.table
-        n_draws = self.simulated.shape[0]
-        coords: dict[str, Any] = {"chain": [0], "draw": np.arange(n_draws)}
-        variables = {}
-        pooled = ((table["check"] == "share called") & (table["group"] == ALL)).to_numpy()
-        states = table.loc[pooled, "state"].tolist()
-        coords["state"] = states
-        variables["pull_rate"] = (("chain", "draw", "state"), self.simulated[None, :, pooled])
-        grouped = ((table["check"] == "share called") & (table["group"] != ALL)).to_numpy()
-        if grouped.any():
-            groups = list(dict.fromkeys(table.loc[grouped, "group"]))
-            coords["group"] = groups
-            values = self.simulated[:, grouped].reshape(n_draws, len(groups), len(states))
-            variables["group_pull_rate"] = (("chain", "draw", "group", "state"), values[None])
-        n_trajectories, horizon = self.observed_pulls.shape
-        coords["trajectory"] = np.arange(n_trajectories)
-        coords["time"] = np.arange(horizon)
-        variables["pulls_per_step"] = (("chain", "draw", "trajectory", "time"), self.simulated_pulls[None])
-        attrs = dict(
-            bayes_rmab_check="posterior_predictive_check",
-            posterior_draws=self.draws.tolist(),
-            kind=self.kind,
-            temperature=self.temperature,
-            seed=self.seed,
-            budget=self.budget,
-        )
-        idata.add_groups({"posterior_predictive": xr.Dataset(variables, coords=coords, attrs=attrs)})
-        return idata
 
     def __str__(self) -> str:
         flagged = self.flagged()

@@ -97,22 +97,31 @@ def _dirichlet_rows(generator, concentration, count):
 
 
 def _pool(idatas, transition_draws):
-    """One InferenceData from the imputations': draws concatenated, each with its transitions."""
+    """One InferenceData from the imputations': draws concatenated, each with its transitions.
+
+    The posterior predictive draws of imputation ``d`` keep naming their posterior draws, shifted by
+    the draws of the imputations before it."""
     pooled = idatas[0].copy()
-    for group in ("posterior", "log_likelihood", "sample_stats"):
+    for group in ("posterior", "log_likelihood", "sample_stats", "posterior_predictive"):
         if group not in idatas[0].groups():
             continue
-        parts = []
+        parts, offset = [], 0
         for imputation, idata in enumerate(idatas):
             part = getattr(idata, group)
+            n_draws = idata.posterior.sizes["draw"]
             if group == "posterior":
-                n_draws = part.sizes["draw"]
                 values = np.broadcast_to(transition_draws[imputation], (part.sizes["chain"], n_draws,
                                                                         *transition_draws.shape[1:]))
                 part = part.assign(transitions=(("chain", "draw", "arm", "state", "action", "next_state"), values))
-            parts.append(part.drop_vars("draw"))
+            if group == "posterior_predictive":
+                part = part.assign_coords(draw=part["draw"].values + offset)
+            else:
+                part = part.drop_vars("draw")
+            parts.append(part)
+            offset += n_draws
         combined = xr.concat(parts, dim="draw", combine_attrs="override")
-        combined = combined.assign_coords(draw=np.arange(combined.sizes["draw"]))
+        if group != "posterior_predictive":
+            combined = combined.assign_coords(draw=np.arange(combined.sizes["draw"]))
         setattr(pooled, group, combined)
     pooled.posterior.attrs["bayes_rmab_cut_imputations"] = len(idatas)
     pooled.posterior.attrs["bayes_rmab_cut_draws_per_imputation"] = int(idatas[0].posterior.sizes["draw"])

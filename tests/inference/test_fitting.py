@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import shutil
 import subprocess
 import sys
@@ -30,6 +31,7 @@ from bayes_rmab.core.likelihood import expert_data, trajectory_log_likelihood
 from bayes_rmab.inference.methods import MAP, NUTS, VI
 from bayes_rmab.core.metrics import soft_k_l2_callback, soft_pull_probabilities
 from bayes_rmab.inference.modelling import BUILTIN_MODELS, load_model
+from bayes_rmab.core.problem import Trajectories
 from bayes_rmab.core.simulate import random_rewards, random_rmab, rollout
 
 REPOSITORY = Path(__file__).resolve().parents[2]
@@ -87,16 +89,42 @@ def vi_fit(problem, trajectories):
     return result
 
 
+class counting_compiles:
+    """Count JAX's tracings and XLA compilations inside the block (``.traces``, ``.compiles``), through
+    `jax.monitoring`'s events: a program served from the caches emits neither."""
+
+    def __enter__(self):
+        self.traces = self.compiles = 0
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+        return self
+
+    def _listen(self, event, duration, **kwargs):
+        self.traces += event == "/jax/core/compile/jaxpr_trace_duration"
+        self.compiles += event == "/jax/core/compile/backend_compile_duration"
+
+    def __exit__(self, *exc):
+        jax.monitoring.unregister_event_duration_listener(self._listen)
+
+
 @pytest.fixture(scope="module")
 def nuts_runs(named):
-    """Three far-too-short NUTS runs (seeds 0, 0 again, and 1): each must warn, and they test the seed."""
-    return [quiet_fit(named, method=SHORT_NUTS, temperature=TEMPERATURE, seed=seed) for seed in (0, 0, 1)]
+    """Three far-too-short NUTS runs (seeds 0, 0 again, and 1): each must warn, and they test the seed.
+    The second and third runs' tracings and compilations are counted (`nuts_repeat_compiles`)."""
+    runs = _Runs([quiet_fit(named, method=SHORT_NUTS, temperature=TEMPERATURE, seed=0)])
+    with counting_compiles() as counter:
+        runs += [quiet_fit(named, method=SHORT_NUTS, temperature=TEMPERATURE, seed=seed) for seed in (0, 1)]
+    runs.counter = counter
+    return runs
 
 
 @pytest.fixture(scope="module")
 def nuts_fit(nuts_runs):
     """The seed-0 run serves the structural tests too (2 x 20 draws are plenty for those)."""
     return nuts_runs[0][0]
+
+
+class _Runs(list):
+    """A list that can carry the compile counter."""
 
 
 FITS = {"map": "map_fit", "nuts": "nuts_fit", "vi": "vi_fit"}
@@ -111,17 +139,26 @@ def test_inference_data_has_the_documented_groups(method, request, problem, traj
     result = request.getfixturevalue(FITS[method])
     idata = result.idata
     assert result.method == method and result.model == "monotone"
-    assert {"posterior", "log_likelihood", "observed_data", "constant_data"} <= set(idata.groups())
+    groups = {"posterior", "log_likelihood", "posterior_predictive", "observed_data", "constant_data"}
+    assert groups <= set(idata.groups())
     chains, draws = DRAWS[method]
-    assert idata.posterior["rewards"].dims == ("chain", "draw", "arm", "state")
-    assert idata.posterior["rewards"].shape == (chains, draws, N_ARMS, N_STATES)
+    # the posterior holds the free rewards only; the anchored state-0 column is a constant
+    assert idata.posterior["rewards"].dims == ("chain", "draw", "arm", "reward_state")
+    assert idata.posterior["rewards"].shape == (chains, draws, N_ARMS, N_STATES - 1)
+    np.testing.assert_array_equal(idata.constant_data["anchored_rewards"], np.zeros(N_ARMS))
     assert idata.posterior["increments"].dims == ("chain", "draw", "arm", "increment")
-    log_lik = idata.log_likelihood["expert_actions"]
-    assert log_lik.dims == ("chain", "draw", "trajectory") and log_lik.shape == (chains, draws, J)
+    log_lik = idata.log_likelihood["actions"]  # one value per decision, named as the observations
+    assert log_lik.dims == ("chain", "draw", "trajectory", "time", "arm")
+    assert log_lik.shape == (chains, draws, J, H, N_ARMS)
     assert np.isfinite(log_lik.values).all() and (log_lik.values < 0).all()
-    assert idata.observed_data["states"].dims == ("trajectory", "time", "arm")
-    np.testing.assert_array_equal(idata.observed_data["states"], trajectories.states)
+    predictive = idata.posterior_predictive["actions"]
+    assert predictive.dims == ("chain", "draw", "trajectory", "time", "arm") and predictive.sizes["chain"] == chains
+    assert set(np.unique(predictive.values)) <= {0, 1}
+    assert set(predictive["draw"].values) <= set(idata.posterior["draw"].values)  # names the draws it used
+    assert list(idata.observed_data.data_vars) == ["actions"]  # the observations; the states are given
     np.testing.assert_array_equal(idata.observed_data["actions"], trajectories.actions)
+    assert idata.constant_data["states"].dims == ("trajectory", "time", "arm")
+    np.testing.assert_array_equal(idata.constant_data["states"], trajectories.states)
     assert idata.constant_data["transitions"].dims == ("arm", "state", "action", "next_state")
     np.testing.assert_allclose(idata.constant_data["transitions"], problem.transitions)
     assert ("sample_stats" in idata.groups()) == (method == "nuts")
@@ -146,34 +183,104 @@ def test_named_dims_and_coords(map_fit, nuts_fit):
         posterior = result.idata.posterior
         assert list(posterior["arm"].values) == ARM_IDS
         assert list(posterior["state"].values) == STATE_NAMES
+        assert list(posterior["reward_state"].values) == STATE_NAMES[1:]
         assert list(posterior["increment"].values) == ["silent->engaged"]
         assert list(result.idata.log_likelihood["trajectory"].values) == list(range(J))
+        assert list(result.idata.log_likelihood["time"].values) == list(range(H))  # no logged weeks: steps
         assert list(result.idata.observed_data["arm"].values) == ARM_IDS
+        transitions = result.idata.constant_data["transitions"]
+        assert list(transitions["action"].values) == ["passive", "call"]
+        assert list(transitions["next_state"].values) == STATE_NAMES
 
 
 def test_default_coords_are_integers(vi_fit):
     result = vi_fit
     assert list(result.idata.posterior["arm"].values) == list(range(N_ARMS))
     assert list(result.idata.posterior["state"].values) == list(range(N_STATES))
+    assert list(result.idata.posterior["reward_state"].values) == list(range(1, N_STATES))
     assert list(result.idata.posterior["increment"].values) == ["0->1"]
     assert "soft_k_l2" not in result.idata.fit_history  # no true rewards, no metric
     assert "true_rewards" not in result.idata.constant_data
 
 
 def test_pointwise_log_likelihood_is_the_likelihood_of_each_draw(nuts_fit, problem, trajectories):
+    """Summed over steps and arms, each draw's pointwise values are the library's trajectory likelihood."""
     data = expert_data(problem, trajectories)
-    rewards = nuts_fit.idata.posterior["rewards"].values
-    log_lik = nuts_fit.idata.log_likelihood["expert_actions"].values
+    rewards = nuts_fit.reward_table().values
+    log_lik = nuts_fit.idata.log_likelihood["actions"].values
+    assert "per decision" in nuts_fit.idata.log_likelihood.attrs["pointwise"]
     for chain, draw in [(0, 0), (1, 17), (0, SHORT_NUTS.num_samples - 1)]:
         want = trajectory_log_likelihood(rewards[chain, draw], data, temperature=TEMPERATURE)
-        np.testing.assert_allclose(log_lik[chain, draw], want, rtol=1e-10)
+        np.testing.assert_allclose(log_lik[chain, draw].sum(axis=(-2, -1)), want, rtol=1e-10)
+    # one decision by hand: the Bernoulli term log p or log(1 - p) of arm 2 at step 3 of trajectory 1
+    from bayes_rmab.core.likelihood import policy_probabilities
+
+    pulls = np.asarray(policy_probabilities(rewards[0, 0], data, temperature=TEMPERATURE))[1, 3, 2]
+    want = np.log(pulls if trajectories.actions[1, 3, 2] else 1 - pulls)
+    np.testing.assert_allclose(log_lik[0, 0, 1, 3, 2], want, rtol=1e-9)
+
+
+def test_exact_k_pointwise_values_are_per_step(problem, trajectories, true_rewards):
+    """``exact_k`` has no per-arm terms: one value per step, summing to the trajectory likelihood;
+    its simulated experts pull exactly K arms at every step."""
+    from bayes_rmab.inference.fitting import _pointwise_log_likelihood, _predicted_actions
+    from bayes_rmab.inference.modelling import ModelContext
+
+    exact = _exactly_k(trajectories)
+    data = expert_data(problem, exact)
+    context = ModelContext(temperature=TEMPERATURE, kind="exact_k")
+    values = _pointwise_log_likelihood(jax.numpy.asarray(true_rewards), data, context, per_arm=True)
+    assert values.shape == (J, H)
+    want = trajectory_log_likelihood(true_rewards, data, temperature=TEMPERATURE, kind="exact_k")
+    np.testing.assert_allclose(np.asarray(values).sum(-1), want, rtol=1e-10)
+    table = {"rewards": jax.numpy.asarray(np.stack([true_rewards] * 3))}
+    actions = _predicted_actions(table, jax.random.split(jax.random.key(0), 3), data, context, batch=3)
+    assert actions.shape == (3, J, H, N_ARMS) and (np.asarray(actions).sum(-1) == BUDGET).all()
+
+
+def test_a_model_with_its_own_likelihood_keeps_numpyros_values(problem, trajectories):
+    """A model file whose likelihood is not `expert_factor` at the fit's temperature: the pointwise
+    values cannot be rebuilt, so the log-likelihood group holds numpyro's per-site values instead."""
+    import jax.numpy as jnp
+    import numpyro
+
+    from bayes_rmab.core.likelihood import expert_factor
+    from bayes_rmab.inference.fitting import _posterior_extras
+    from bayes_rmab.inference.modelling import ModelContext, ModelSpec
+
+    def hotter(data, context):
+        free = numpyro.sample("free", numpyro.distributions.Normal(0, 1).expand([N_ARMS, 1]).to_event(2))
+        rewards = numpyro.deterministic("rewards", jnp.concatenate([jnp.zeros_like(free), free], axis=1))
+        expert_factor(rewards, data, temperature=2 * context.temperature)
+
+    spec = ModelSpec("hotter", hotter, {}, None, None, "", ())
+    samples = {"free": np.full((1, 2, N_ARMS, 1), 0.3)}
+    data = expert_data(problem, trajectories)
+    _, log_lik, _, _, level = _posterior_extras(spec, data, ModelContext(temperature=TEMPERATURE), samples,
+                                                jax.random.key(0))
+    assert level == "site" and list(log_lik) == ["expert_actions"]
+    want = trajectory_log_likelihood(np.concatenate([np.zeros((N_ARMS, 1)), np.full((N_ARMS, 1), 0.3)], 1), data,
+                                     temperature=2 * TEMPERATURE)
+    np.testing.assert_allclose(log_lik["expert_actions"][0, 1], want, rtol=1e-10)
+
+
+def _exactly_k(trajectories):
+    """The trajectories with exactly K pulls at every step (the first K arms where a step has none)."""
+    actions = np.asarray(trajectories.actions).copy()
+    empty = actions.sum(-1) != BUDGET
+    actions[empty] = 0
+    actions[empty, :BUDGET] = 1
+    return Trajectories(trajectories.states, actions, N_STATES, BUDGET)
 
 
 def test_rewards_follow_the_monotone_model(map_fit, nuts_fit, vi_fit):
     for result in (map_fit, nuts_fit, vi_fit):
-        posterior = result.idata.posterior
-        np.testing.assert_array_equal(posterior["rewards"].values[..., 0], 0.0)
-        np.testing.assert_allclose(posterior["rewards"].values[..., 1:], posterior["increments"].values, rtol=1e-12)
+        posterior, table = result.idata.posterior, result.reward_table()
+        assert table.dims == ("chain", "draw", "arm", "state") and list(table["state"].values) == list(
+            posterior["state"].values)
+        np.testing.assert_array_equal(table.values[..., 0], 0.0)
+        np.testing.assert_allclose(table.values[..., 1:], posterior["increments"].values, rtol=1e-12)
+        np.testing.assert_array_equal(posterior["rewards"].values, table.values[..., 1:])
         assert (posterior["increments"].values >= 0).all()
 
 
@@ -194,13 +301,77 @@ def test_fit_result_helpers(nuts_fit):
 
 def test_loo_runs_on_the_result(nuts_fit):
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # 3 observations and 40 draws: ArviZ rightly warns about Pareto k
+        warnings.simplefilter("ignore")  # 40 draws: ArviZ may warn about Pareto k
         loo = az.loo(nuts_fit.idata, pointwise=True)
-    assert np.isfinite(loo.elpd_loo) and loo.n_data_points == J
-    assert loo.loo_i.shape == (J,)
+        waic = az.waic(nuts_fit.idata)
+    assert np.isfinite(loo.elpd_loo) and loo.n_data_points == J * H * N_ARMS  # one point per decision
+    assert loo.loo_i.shape == (J, H, N_ARMS)
     # elpd_loo cannot beat the in-sample log pointwise predictive density
-    lppd = float(np.log(np.exp(nuts_fit.idata.log_likelihood["expert_actions"]).mean(("chain", "draw"))).sum())
-    assert loo.elpd_loo <= lppd + 1e-9
+    lppd = float(np.log(np.exp(nuts_fit.idata.log_likelihood["actions"]).mean(("chain", "draw"))).sum())
+    assert loo.elpd_loo <= lppd + 1e-9 and waic.elpd_waic <= lppd + 1e-9
+
+
+def test_arviz_summary_and_plots_work_as_arviz_users_expect(nuts_fit):
+    """``az.summary(idata)`` on the whole posterior: no RuntimeWarning, no NaN (the anchored constant
+    is not in the posterior); ``az.plot_ppc`` draws the simulated actions against the observed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        table = az.summary(nuts_fit.idata)
+    assert not table.isna().any().any()
+    assert len(table) == sum(nuts_fit.idata.posterior[name][0, 0].size for name in nuts_fit.idata.posterior.data_vars)
+    axes = az.plot_ppc(nuts_fit.idata, num_pp_samples=10)
+    assert np.ravel(axes)[0].figure is not None
+    matplotlib.pyplot.close("all")
+
+
+def test_one_chain_diagnostics_log_nothing(nuts_fit, map_fit, vi_fit):
+    """A one-chain NUTS posterior: R-hat is not computed (ArviZ would log "Shape validation failed"
+    for every variable), the problem says why; VI's and MAP's summaries log nothing either."""
+    from bayes_rmab.inference.fitting import diagnose
+
+    records = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            records.append(record.getMessage())
+
+    handler = Keep()
+    logger = az._log if hasattr(az, "_log") else logging.getLogger("arviz")
+    logger.addHandler(handler)
+    try:
+        problems = diagnose(nuts_fit.idata.sel(chain=[0]), "nuts")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
+            vi_table, map_table = vi_fit.summary(), map_fit.summary()
+    finally:
+        logger.removeHandler(handler)
+    assert records == []
+    assert "one_chain" in {p.code for p in problems} and "rhat" not in {p.code for p in problems}
+    assert "r_hat" not in vi_table.columns and "ess_bulk" in vi_table.columns
+    assert list(map_table.columns) == ["mean"]  # one draw: the point itself
+    np.testing.assert_allclose(map_table["mean"].values, map_fit.rewards()[:, 1], atol=1e-3)
+
+
+def test_logged_weeks_are_the_time_coordinate(named, map_fit, problem, true_rewards, trajectories):
+    """Trajectories that are the call logs' own weeks (the experts' edit, 'source_weeks' a..b) keep the
+    week numbers: as ``time`` for one trajectory, as a ``week`` (trajectory, time) coordinate for several."""
+    from bayes_rmab.inference.fitting import _coords
+
+    logged = dataclasses.replace(named, attrs={"expert_method": "edit_weeks", "source_weeks": f"40..{40 + J * H - 1}"})
+    callback = soft_k_l2_callback(problem, true_rewards, trajectories.states, temperature=TEMPERATURE)
+    result, _ = quiet_fit(logged, method=MAP.seed(EPOCHS), temperature=TEMPERATURE, callback=callback)
+    weeks = result.idata.log_likelihood["week"]
+    assert weeks.dims == ("trajectory", "time")
+    np.testing.assert_array_equal(weeks.values, 40 + np.arange(J * H).reshape(J, H))
+    np.testing.assert_array_equal(result.idata.observed_data["week"].values, weeks.values)
+    single = RMABDataset(problem, Trajectories(trajectories.states[:1], trajectories.actions[:1], N_STATES, BUDGET),
+                         attrs={"expert_method": "edit_weeks", "source_weeks": f"7..{7 + H - 1}"})
+    assert _coords(single, None)["time"] == list(range(7, 7 + H))
+    other = dataclasses.replace(single, attrs={"expert_method": "ideal_patterns", "source_weeks": "7..11"})
+    assert _coords(other, None)["time"] == list(range(H))  # simulated weeks are steps, not logged weeks
 
 
 # --- files --------------------------------------------------------------------------------------------
@@ -219,6 +390,10 @@ def test_save_and_load_round_trip(method, request, tmp_path):
         for name in original.data_vars:
             np.testing.assert_array_equal(back[name].values, original[name].values, err_msg=f"{group}/{name}")
             assert back[name].dims == original[name].dims
+        for name in original.coords:
+            np.testing.assert_array_equal(back[name].values, original[name].values, err_msg=f"{group}/{name}")
+    assert loaded.idata.log_likelihood.attrs["pointwise"] == result.idata.log_likelihood.attrs["pointwise"]
+    np.testing.assert_array_equal(loaded.reward_draws(), result.reward_draws())
     assert list(loaded.idata.posterior["arm"].values) == ARM_IDS
     assert loaded.idata.posterior.attrs["temperature"] == TEMPERATURE
     np.testing.assert_array_equal(loaded.rewards(), result.rewards())
@@ -272,15 +447,23 @@ def test_second_fit_of_same_shaped_data_reuses_the_compiled_programs(method, pro
         other = rollout(jax.random.key(seed), problem, true_rewards, n_trajectories=J, horizon=H, temperature=0.1)
         callback = soft_k_l2_callback(problem, true_rewards, other.states, temperature=temperature)
         before = traces
-        results.append(quiet_fit(problem, other, model=module, method=method, temperature=temperature, seed=seed,
-                                 callback=callback)[0])
+        with counting_compiles() as counter:
+            results.append(quiet_fit(problem, other, model=module, method=method, temperature=temperature, seed=seed,
+                                     callback=callback)[0])
     assert before > 0 and traces == before  # the first fit traced; the second did not
+    assert (counter.traces, counter.compiles) == (0, 0)  # nor anything else
     assert not np.allclose(results[0].rewards(), results[1].rewards())
+
+
+def test_a_second_nuts_fit_of_same_shaped_data_compiles_nothing(nuts_runs):
+    """numpyro's initialisation would recompile on every run (most of a small fit's time, and the
+    executables pile up: memory grows fit after fit); `fit` compiles it once per model and shapes."""
+    assert (nuts_runs.counter.traces, nuts_runs.counter.compiles) == (0, 0)
 
 
 def test_same_seed_same_result_other_seed_different(nuts_runs):
     (first, _), (again, _), (other, _) = nuts_runs
-    for group in ("posterior", "sample_stats", "log_likelihood"):
+    for group in ("posterior", "sample_stats", "log_likelihood", "posterior_predictive"):
         for name in first.idata[group].data_vars:
             np.testing.assert_array_equal(again.idata[group][name].values, first.idata[group][name].values)
     assert not np.allclose(other.idata.posterior["rewards"].values, first.idata.posterior["rewards"].values)

@@ -343,17 +343,6 @@ def test_plot_csv_and_idata(tiny, tmp_path):
     ppc.to_csv(path, overwrite=True)
     assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []
 
-    idata = ppc.add_to_idata(result.idata)
-    predictive = idata.posterior_predictive
-    assert dict(predictive["group_pull_rate"].sizes) == dict(chain=1, draw=50, group=2, state=3)
-    rates = ppc.rates
-    pooled = (rates["group"] == "all").to_numpy()
-    np.testing.assert_array_equal(predictive["pull_rate"].values[0], ppc.simulated[:, : pooled.size][:, pooled])
-    np.testing.assert_array_equal(predictive["pulls_per_step"].values[0], ppc.simulated_pulls)
-    with pytest.raises(ValueError, match="already has a posterior_predictive"):
-        ppc.add_to_idata(idata)
-    ppc.add_to_idata(idata, overwrite=True)
-
 
 def test_a_dataset_supplies_trajectories_and_groups(tiny):
     from bayes_rmab.core.data import RMABDataset

@@ -19,7 +19,8 @@ import bayes_rmab as br
 from bayes_rmab.core.data import RMABDataset, load_dataset, save_dataset
 from bayes_rmab.workflow.ingest import estimate_prior_strength, estimate_transitions, logs_to_dataset
 from bayes_rmab.core.likelihood import expert_data, non_indexable_count, trajectory_log_likelihood, with_transitions
-from bayes_rmab.core.simulate import random_transitions, simulate_call_logs
+from bayes_rmab.core.simulate import random_transitions
+from bayes_rmab.workflow.ingest import simulate_call_logs
 from bayes_rmab.core.whittle import two_state_tables, whittle
 
 TEMPERATURE = 0.1
@@ -317,6 +318,12 @@ def test_default_is_joint_when_the_dataset_records_the_logs(small_logged):
     draws = result.transition_draws()
     assert draws.shape == (50, 6, 2, 2, 2) and np.allclose(draws.sum(-1), 1.0)
     assert draws.std(0).min() > 1e-3  # uncertain: every row varies across draws
+    # the pointwise log-likelihood of a draw is at that draw's transitions
+    data = expert_data(small_logged.problem, small_logged.trajectories)
+    want = trajectory_log_likelihood(result.reward_draws()[7], with_transitions(data, jnp.asarray(draws[7])),
+                                     temperature=TEMPERATURE)
+    got = result.idata.log_likelihood["actions"].values[0, 7].sum(axis=(-2, -1))
+    np.testing.assert_allclose(got, want, rtol=1e-9)
     bare = br.RMABDataset(small_logged.problem, small_logged.trajectories)
     fixed = br.fit(bare, method=br.VI(num_steps=50, num_samples=10), progress_bar=False)
     assert fixed.transitions == "fixed" and fixed.transition_draws() is None
@@ -344,6 +351,9 @@ def test_cut_pools_one_fit_per_imputation(small_logged, tmp_path):
     assert result.idata.posterior.sizes["draw"] == 60
     draws = result.transition_draws()
     assert np.allclose(draws[:20], draws[0]) and not np.allclose(draws[0], draws[20])
+    assert result.idata.log_likelihood.sizes["draw"] == 60
+    # each imputation's simulated actions keep naming their (pooled) posterior draws
+    np.testing.assert_array_equal(result.idata.posterior_predictive["draw"].values, np.arange(60))
     loaded = br.load_fit(result.save(tmp_path / "cut.nc"))
     assert loaded.transitions == "cut"
     np.testing.assert_array_equal(loaded.transition_draws(), draws)
