@@ -179,3 +179,17 @@ def test_transition_uncertainty(tmp_path):
     for row in summary:
         assert 0 <= float(row["coverage_90"]) <= 1 and float(row["width_90"]) > float(row["width_50"]) > 0
     assert results["summary"] == study.summarise(results["runs"])
+
+
+def test_expert_edit_effect(tmp_path):
+    """The demo's edit over cohorts: a row per (seed, rate, group), the logged weeks moving no call."""
+    example = load_example("expert_edit_effect")
+    args = example.parse_args(["--seeds", "1", "--method", "vi", "--steps", "20", "--samples", "20",
+                               "--per-group", "3", "4", "3", "--weeks", "6", "--out", str(tmp_path)])
+    rows = example.main(args)
+    written = read_csv(tmp_path / "expert_edit_effect.csv")
+    assert [(r["rate"], r["group"]) for r in written] == [
+        (str(rate), group) for rate in (0.0, 0.8) for group in ("low", "medium", "high")]
+    assert all(r["moved"] == 0 for r in rows if r["rate"] == 0.0)
+    assert all(r["q05"] <= r["mean"] <= r["q95"] for r in rows)
+

@@ -15,6 +15,7 @@ import dataclasses
 import functools
 import json
 import os
+import sys
 import warnings
 from functools import partial
 from pathlib import Path
@@ -254,7 +255,7 @@ def fit(
     reward_scale: float = 1.0,
     model_options: dict | None = None,
     seed: int = 0,
-    progress_bar: bool = True,
+    progress_bar: bool | None = None,
     shard_arms: bool | None = None,
     callback: Callable | None = None,
     transitions: str | CutTransitions | None = None,
@@ -275,7 +276,8 @@ def fit(
     reward_scale : prior scale of reward differences
     model_options : model-specific options (hashable values), e.g. ``{"increment_prior": "lognormal"}``
     seed : every random choice (initialisation, sampling, draws) follows from it
-    progress_bar : a bar on stderr while optimising or sampling
+    progress_bar : a bar on stderr while optimising or sampling; None (default): only when stderr is a
+        terminal (a redirected stderr gets no bar)
     shard_arms : MAP and VI: split the arm axis of the data and of the per-arm parameters over the
         devices (`bayes_rmab.inference.sharding`); None (default) does so whenever more than one device is
         present, False never.  NUTS instead runs its chains in parallel, one per device.
@@ -292,6 +294,8 @@ def fit(
         (``transition_concentration``, as ``bayes-rmab ingest`` writes), else ``"fixed"``.
     """
     method = as_method(method)
+    if progress_bar is None:
+        progress_bar = sys.stderr.isatty()
     dataset = _dataset(data, trajectories)
     mode = resolve_transitions(transitions, dataset)
     if isinstance(mode, CutTransitions):
