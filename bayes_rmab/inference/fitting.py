@@ -828,7 +828,7 @@ def _mcmc(model, method: NUTS, signature):
     """One MCMC object per model, settings and data shapes: with ``jit_model_args`` its compiled
     sampler takes the data as an argument, so a second fit of same-shaped data does not recompile."""
     kernel = _NUTSKernel(model, init_strategy=_NUTS_INIT, target_accept_prob=method.target_accept_prob)
-    return MCMC(
+    mcmc = MCMC(
         kernel,
         num_warmup=method.num_warmup,
         num_samples=method.num_samples,
@@ -837,6 +837,8 @@ def _mcmc(model, method: NUTS, signature):
         progress_bar=True,
         jit_model_args=True,
     )
+    mcmc.progress_bar = True  # numpyro turns the bar off when $CI is set: then its loop recompiles every run
+    return mcmc
 
 
 def _signature(*trees):
