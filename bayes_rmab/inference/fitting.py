@@ -318,7 +318,7 @@ def fit(
         reward_scale=float(reward_scale),
         groups=group_codes,
         n_groups=len(group_names) if group_names is not None else 0,
-        features=_check_features(dataset.features, problem.n_arms),
+        features=dataset.features,  # (N, F) float64, checked by RMABDataset
         options=model_options,
     )
     mesh = _mesh(problem.n_arms, method, shard_arms)
@@ -427,18 +427,6 @@ def _mesh(n_arms, method, shard_arms):
     if shard_arms and mesh is None and jax.device_count() > 1:
         raise ValueError(f"shard_arms=True, but no device count from 2 to {jax.device_count()} divides N={n_arms} arms")
     return mesh
-
-
-def _check_features(features, n_arms):
-    if features is None:
-        return None
-    features = np.asarray(features, dtype=np.float64)
-    if features.ndim != 2 or features.shape[0] != n_arms:
-        raise ValueError(f"features must have shape (N, F) with N={n_arms}; got {features.shape}")
-    if not np.isfinite(features).all():
-        row, column = np.argwhere(~np.isfinite(features))[0]
-        raise ValueError(f"features[{row}, {column}] is not finite")
-    return features
 
 
 def _place(spec, data, context, mesh):
