@@ -52,7 +52,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="every problem's and fit's seed")
     parser.add_argument("--chains", type=int, default=4)
     parser.add_argument("--warmup", type=int, default=500, help="NUTS warm-up draws per chain")
-    parser.add_argument("--samples", type=int, default=500, help="NUTS draws per chain")
+    parser.add_argument("--samples", type=int, default=1000, help="NUTS draws per chain")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "models_methods",
                         help="folder of models_methods.csv")
     parser.add_argument("--quick", action="store_true",

@@ -11,7 +11,7 @@ Problems, at the demo's and the seed's settings (temperature 0.1, Bernoulli like
   (`random_rmab`, `random_rewards`, `rollout`), with three risk groups (arm i in group i mod 3) and
   two standard-normal features, so that every model can be fitted.
 
-Each fit is ``fit(dataset, model=..., method="nuts")`` with the demo's 4 chains x (500 + 500), and
+Each fit is ``fit(dataset, model=..., method="nuts")`` with the demo's 4 chains x (500 + 1000), and
 reports its divergences, the largest R-hat and smallest bulk / tail ESS over every identified site
 (the sites `bayes_rmab.inference.fitting.diagnose` checks), the wall time (compilation included for the
 first fit of a model and shape), and the problems ``fit`` reported.  ``--model-dir`` fits the model
@@ -51,7 +51,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="the seed problem's seed, and every fit's")
     parser.add_argument("--chains", type=int, default=4)
     parser.add_argument("--warmup", type=int, default=500)
-    parser.add_argument("--samples", type=int, default=500)
+    parser.add_argument("--samples", type=int, default=1000)
     parser.add_argument("--temperature", type=float, default=0.1)
     parser.add_argument("--model-dir", type=Path, default=None,
                         help="fit NAME.py from this folder instead of the built-in model NAME")

@@ -6,7 +6,7 @@ probability ``--rate``, to a high-risk one.  For each seed, the same cohort and 
 posterior mean and 90% equal-tailed interval of the group's average reward difference (adherent minus
 non-adherent, averaged over the group's beneficiaries, per draw), and the plan's calls to each group.
 
-    python examples/expert_edit_effect.py                        # 5 seeds, NUTS 4 x (500 + 500), as the demo
+    python examples/expert_edit_effect.py                        # 5 seeds, NUTS 4 x (500 + 1000), as the demo
     python examples/expert_edit_effect.py --method vi --seeds 10
 """
 
@@ -31,7 +31,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--method", choices=("nuts", "vi"), default="nuts")
     parser.add_argument("--chains", type=int, default=4)
     parser.add_argument("--warmup", type=int, default=500)
-    parser.add_argument("--samples", type=int, default=500)
+    parser.add_argument("--samples", type=int, default=1000)
     parser.add_argument("--steps", type=int, default=2000, help="VI steps")
     parser.add_argument("--per-group", type=int, nargs=3, default=(30, 40, 30), metavar=("LOW", "MEDIUM", "HIGH"))
     parser.add_argument("--weeks", type=int, default=26)

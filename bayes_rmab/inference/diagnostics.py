@@ -131,9 +131,11 @@ _PPC_ALPHA = 0.01
 
 def ppc_problems(ppc, level: float = 0.05) -> list[Problem]:
     """A ``"ppc_failed"`` problem when a `~bayes_rmab.inference.ppc.PPCResult` flags (``ppc.flagged(level)``)
-    more of its numbers than chance explains, naming them; empty otherwise."""
+    more of its counted numbers (``ppc.counted``) than chance explains, naming them; empty otherwise."""
+    counted = ppc.counted
     flagged = ppc.flagged(level)
-    checked = int(ppc.table["observed"].notna().sum())
+    flagged = flagged[counted[ppc.table.index.get_indexer(flagged.index)]]
+    checked = int((ppc.table["observed"].notna().to_numpy() & counted).sum())
     count = len(flagged)
     if count == 0 or _binomial_tail(checked, level, count) >= _PPC_ALPHA:
         return []

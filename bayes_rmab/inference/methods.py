@@ -153,7 +153,9 @@ class NUTS:
 
     num_chains: int = 4
     num_warmup: int = 500
-    num_samples: int = 500
+    # 4 x 1,000 draws: at 4 x 500 the largest R-hat over the demo's few hundred parameters sat at
+    # 1.011-1.018 on every model (above 1.01) although nothing was wrong; at 4 x 1,000, 1.006-1.009
+    num_samples: int = 1000
     chain_method: str | None = None
     target_accept_prob: float = 0.8
 

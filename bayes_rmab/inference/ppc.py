@@ -11,7 +11,8 @@ are set beside the same statistics of the observed ones:
   than the budget ``K`` (the budget behaviour: real experts rarely break it, Bernoulli experts do).
 
 The states are held at their observed values, so the check is of the *policy* (which arms get
-called in which state), conditional on where the arms were; the transitions are not checked.
+called in which state), conditional on where the arms were; the transitions are not checked.  A fit
+that inferred the transitions (``"joint"``, ``"cut"``) is simulated at each draw's own transitions.
 Because the number of decisions in each cell is fixed by the observed states, every simulated rate
 has the same denominator as the observed one.  Conditioning on the states is an approximation when
 the states follow the actions (a pull changes the next state, so the states after step ``h`` carry
@@ -39,7 +40,7 @@ import pandas as pd
 
 from bayes_rmab.core.data import RMABDataset
 from bayes_rmab.core.files import atomic_path
-from bayes_rmab.core.likelihood import KINDS, arm_indices, expert_data, index_scores
+from bayes_rmab.core.likelihood import KINDS, arm_indices, expert_data, index_scores, with_transitions
 from bayes_rmab.inference.modelling import encode_groups
 from bayes_rmab.core.problem import RMAB, Trajectories
 from bayes_rmab.core.simulate import sample_k_subset
@@ -114,6 +115,16 @@ class PPCResult:
     def pulls(self) -> pd.DataFrame:
         """The ``"calls per step"`` rows of ``table`` (per step, then pooled)."""
         return self.table[self.table["check"] == "calls per step"]
+
+    @property
+    def counted(self) -> np.ndarray:
+        """(rows,) bool: the rows a verdict counts.  Under ``kind="bernoulli"`` every row but ``"steps over
+        the budget"``: that observation model (the seed's Eq. 7) decides each arm separately and does not
+        keep the budget by design, so the row describes the observation model, not the rewards."""
+        counted = np.ones(len(self.table), bool)
+        if self.kind == "bernoulli":
+            counted &= (self.table["check"] != "steps over the budget").to_numpy()
+        return counted
 
     def flagged(self, level: float = 0.05) -> pd.DataFrame:
         """Rows whose observed statistic lies in either far tail of its predictive distribution.
@@ -265,8 +276,10 @@ def posterior_predictive_check(
         draws = np.resize(np.arange(available), num_draws)
     segments, n_segments = _segments(data.states, group_codes, m)
     j, h, _ = data.shape
+    transition_draws = _transition_draws(result, problem)
     counts, pulls, finite = _simulate_draws(
-        reward_draws[draws], seed, data, jnp.asarray(segments), temperature, kind=kind, n_segments=n_segments
+        reward_draws[draws], None if transition_draws is None else transition_draws[draws], seed, data,
+        jnp.asarray(segments), temperature, kind=kind, n_segments=n_segments,
     )
     if not finite.all():
         bad = draws[~finite]
@@ -400,8 +413,23 @@ def _segments(states, group_codes, n_states) -> tuple[np.ndarray, int]:
     return np.concatenate([states.ravel(), grouped.ravel()]), n_states * (1 + n_groups)
 
 
-def _simulate_draws(rewards, seed, data, segments, temperature, *, kind, n_segments):
-    """Every draw, in batches of a fixed size under ``vmap``.  rewards: (D, N, M) NumPy.
+def _transition_draws(result, problem) -> np.ndarray | None:
+    """(draws, N, M, 2, M) transitions of each posterior draw when the fit inferred them, else None."""
+    draws = getattr(result, "transition_draws", lambda: None)()
+    if draws is None:
+        return None
+    draws = np.asarray(draws)
+    if draws.shape[1:] != np.shape(problem.transitions):
+        raise ValueError(
+            f"the posterior's transition draws have shape {draws.shape}; expected (draws, *{np.shape(problem.transitions)}) "
+            "to match the problem"
+        )
+    return draws
+
+
+def _simulate_draws(rewards, transitions, seed, data, segments, temperature, *, kind, n_segments):
+    """Every draw, in batches of a fixed size under ``vmap``.  rewards: (D, N, M) NumPy; transitions:
+    (D, N, M, 2, M) each draw's (joint and cut fits) or None (the data's, taken as known).
 
     The batch size depends only on the data's shape, not on ``D`` (the last batch is padded with
     repeats, whose results are dropped), so checks of same-shaped data with any number of draws
@@ -412,12 +440,14 @@ def _simulate_draws(rewards, seed, data, segments, temperature, *, kind, n_segme
     total = rewards.shape[0]
     padded = -(-total // batch) * batch
     rewards = jnp.asarray(np.resize(rewards, (padded,) + rewards.shape[1:]))
+    if transitions is not None:
+        transitions = jnp.asarray(np.resize(transitions, (padded,) + transitions.shape[1:]), rewards.dtype)
     keys = jax.random.split(jax.random.key(seed), padded)
     temperature = jnp.asarray(temperature, rewards.dtype)
     outputs = [
         _simulate_batch(
-            rewards[start : start + batch], keys[start : start + batch], data, segments, temperature,
-            kind=kind, n_segments=n_segments,
+            rewards[start : start + batch], None if transitions is None else transitions[start : start + batch],
+            keys[start : start + batch], data, segments, temperature, kind=kind, n_segments=n_segments,
         )
         for start in range(0, padded, batch)
     ]
@@ -425,10 +455,16 @@ def _simulate_draws(rewards, seed, data, segments, temperature, *, kind, n_segme
 
 
 @partial(jax.jit, static_argnames=("kind", "n_segments"))
-def _simulate_batch(rewards, keys, data, segments, temperature, *, kind, n_segments):
+def _simulate_batch(rewards, transitions, keys, data, segments, temperature, *, kind, n_segments):
+    if transitions is None:
+        return jax.vmap(
+            lambda r, key: _simulate_draw(r, key, data, segments, temperature, kind=kind, n_segments=n_segments)
+        )(rewards, keys)
     return jax.vmap(
-        lambda r, key: _simulate_draw(r, key, data, segments, temperature, kind=kind, n_segments=n_segments)
-    )(rewards, keys)
+        lambda r, p, key: _simulate_draw(
+            r, key, with_transitions(data, p), segments, temperature, kind=kind, n_segments=n_segments
+        )
+    )(rewards, transitions, keys)
 
 
 def _simulate_draw(rewards, key, data, segments, temperature, *, kind, n_segments):

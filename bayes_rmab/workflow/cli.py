@@ -109,7 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     fitting.add_argument("--steps", type=int, default=2000, help="VI optimisation steps")
     fitting.add_argument("--chains", type=int, default=4, help="NUTS chains (run in parallel on CPU cores)")
     fitting.add_argument("--warmup", type=int, default=500, help="NUTS warm-up draws per chain")
-    fitting.add_argument("--samples", type=int, default=500, help="NUTS / VI posterior draws (per chain)")
+    fitting.add_argument("--samples", type=int, default=None,
+                         help="posterior draws (NUTS: per chain) (default: NUTS 1000, VI 500)")
     fitting.add_argument("--transitions", choices=("joint", "cut", "fixed"), default=None,
                          help="how to treat transitions estimated from call logs: joint (infer them with the rewards), "
                          "cut (a fit per draw of the transitions from the logs alone, pooled; --imputations fits), "
@@ -133,6 +134,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--quick", action="store_true", help="a smaller cohort and fewer weeks: about a minute")
     demo.add_argument("--rate", type=float, default=0.5,
                       help="share of the calls to low-risk beneficiaries that the experts move to high-risk ones")
+    demo.add_argument("--current-rule", choices=("planner", "weighted"), default="planner",
+                      help="the programme's rule behind the logs: planner (soft Whittle under one reward for "
+                      "everyone) or weighted (random calls, non-adherent 3x as likely: outside the model)")
+    demo.add_argument("--call-effect", choices=("reengage", "herlihy"), default="reengage",
+                      help="a call closes a fifth of the gap to adherence (reengage), or multiplies P(adherent "
+                      "next week) by 1.1 as in Herlihy et al. (herlihy: helps the adherent more)")
 
     simulate = commands.add_parser(
         "simulate", parents=[common, seeded, forced], formatter_class=_Formatter,
@@ -571,6 +578,8 @@ def _fit(args, dataset, progress):
     from bayes_rmab.workflow.pipeline import default_model
 
     model = args.model or default_model(dataset)
+    if args.samples is None:
+        args.samples = (NUTS() if args.method == "nuts" else VI()).num_samples
     if model == "hierarchical" and dataset.risk_groups is None:
         raise ValueError("the hierarchical model needs risk groups, and this dataset has none; use --model monotone")
     for name in ("epochs", "steps", "chains", "warmup", "samples"):
@@ -657,7 +666,8 @@ def _command_demo(args) -> int:
     progress = _Progress(args.quiet, total=8)
     sizes, weeks = ((10, 14, 10), 12) if args.quick else ((30, 40, 30), 26)
     progress.step(f"writing the demo cohort's call logs ({sum(sizes)} beneficiaries, {weeks} weeks)")
-    cohort = demo_cohort(args.seed, n_per_group=sizes, weeks=weeks)
+    cohort = demo_cohort(args.seed, n_per_group=sizes, weeks=weeks, current_rule=args.current_rule,
+                         call_effect=args.call_effect)
     logs_path, beneficiaries_path = write_demo_csvs(out, cohort, args.seed + 1, overwrite=args.force)
     progress.step("reading and checking the CSV files")
     logs = read_logs(logs_path, beneficiaries_path, budget=cohort.problem.budget)
@@ -668,7 +678,7 @@ def _command_demo(args) -> int:
     )
     dataset_path = save_dataset(dataset, out / "dataset.nc", overwrite=args.force)
     if args.quick and args.method == "nuts":
-        args.warmup, args.samples = min(args.warmup, 200), min(args.samples, 200)
+        args.warmup, args.samples = min(args.warmup, 200), min(args.samples or 200, 200)
     result = _fit(args, dataset, progress)
     posterior_path = result.save(out / "posterior.nc", overwrite=args.force)
     outputs = _write_report(

@@ -19,13 +19,23 @@ Sources
 * Herlihy, Prins, Srinivasan and Dickerson (2023), "Planning to fairly allocate: probabilistic
   fairness in the restless bandit setting", KDD 2023 (arXiv:2106.07677), who built a restless-bandit
   benchmark on these numbers with an intervention that multiplies the probability of moving to the
-  adherent state by 1.1.
+  adherent state by 1.1 (``call_effect="herlihy"`` here).
 
 What is ours, not the sources'
 ------------------------------
-* The cap: a call sets ``P(s→1) = min(1.1 · p, (1 + p) / 2)`` for passive ``p = P(s→1)``, so it is
-  exactly ×1.1 wherever that stays below 1 (every medium and high row), and otherwise goes halfway to
-  1: always below 1 and never below the passive value.
+* The call effect (``call_effect="reengage"``, the default): a call closes a fifth of the gap to
+  adherence, ``P(s→1) = p + 0.2 (1 - p)`` for passive ``p = P(s→1)``.  Its gain is largest for the
+  beneficiaries least likely to become adherent on their own: +0.15 from the non-adherent state in the
+  medium and high groups, +0.03 to +0.07 from the adherent one, +0.004 to +0.01 in the low group (who
+  are adherent 98% of the time anyway).  That is the situation a follow-up call is meant for, and it
+  makes a non-adherent medium- or high-risk beneficiary's Whittle index 2.6 to 5 times an adherent one's.
+  Herlihy et al.'s ×1.1 does the opposite: its gain grows with ``p``, so from the non-adherent state a
+  call adds only 0.010 / 0.027 / 0.023 (low / medium / high) against 0.025 / 0.083 / 0.067 from the
+  adherent one; every group's index is 2.5-2.7 times larger when adherent, under every increasing
+  reward, and effects that small are below what 26 weeks of logs resolve (standard error about 0.08).
+  Under it, experts who follow up the non-adherent are outside the model; with the weighted rule the
+  demo's check fails on seed 0 (6 of 35 numbers outside their range) but passes on seed 1 (README,
+  limits).  Its cap: ``min(1.1 p, (1 + p) / 2)``, below 1 and never below ``p``.
 * Per-arm variation: arm ``i`` of group ``g`` has passive ``P_i(s→1) ~ Beta(c·p_g, c·(1 - p_g))``,
   mean ``p_g`` (the table) and standard deviation ``sqrt(p_g(1 - p_g)/(c + 1))``, with concentration
   ``c = 50`` by default, clipped to [0.001, 0.999]; the call effect above is applied per arm.
@@ -34,21 +44,14 @@ What is ours, not the sources'
   demo, so that a feature-driven prior has something to find; they do not drive the dynamics.
 * The programme's current rule, which generates the demo call logs (``current_rule``):
 
-  - ``"planner"``: the programme already plans with a restless bandit: each week it calls exactly ``K`` beneficiaries, drawn with ``P(A) ∝ exp(sum_{i in A}
-    W_i / 0.1)`` from the Whittle indices ``W_i`` of their current states under one reward for
-    everyone (adherent 1, non-adherent 0) and the true transitions: a soft Whittle policy, the
-    behaviour the fitted model assumes.
-  - ``"weighted"`` (default, the demo's): random calls, a non-adherent beneficiary ``non_adherent_weight`` (3) times as
-    likely as an adherent one.  No soft Whittle policy does this here: a call raises ``P(s→1)`` by
-    0.010 / 0.027 / 0.023 (low / medium / high) from the non-adherent state and by 0.025 / 0.083 /
-    0.067 from the adherent one, so each group's Whittle index is 2.5-2.7 times larger when adherent,
-    under every increasing reward.  Experts whose edited weeks keep this rule's calls are outside the
-    model: fitted with the *true* transitions, the demo's posterior predictive check flags 9 of its
-    36 numbers (the planner rule: 4, within chance).  It stays the default because, with the
-    transitions *estimated* from the demo's 26 weeks, the planner rule does not pass either (6 of 36:
-    its logs call low-risk non-adherent beneficiaries even less, so the estimated call rows from
-    that state are worse; see the README's limits) and it turns the MAP fit of the edit toward
-    high-risk beneficiaries into nonsense (low-risk reward differences of 45).
+  - ``"planner"`` (default, the demo's): the programme already plans with a restless bandit: each week
+    it calls exactly ``K`` beneficiaries, drawn with ``P(A) ∝ exp(sum_{i in A} W_i / 0.1)`` from the
+    Whittle indices ``W_i`` of their current states under one reward for everyone (adherent 1,
+    non-adherent 0) and the true transitions: a soft Whittle policy, the behaviour the fitted model
+    assumes, so experts who edit its weeks stay close to the model.
+  - ``"weighted"``: random calls, a non-adherent beneficiary ``non_adherent_weight`` (3) times as
+    likely as an adherent one, whatever the risk group.  A low-risk beneficiary gets as many calls as
+    anyone though a call barely changes her week, which no soft Whittle policy does.
 
   First states come from each arm's passive stationary distribution.
 
@@ -90,7 +93,9 @@ KANG_PASSIVE = {
     "medium": ((0.731, 0.269), (0.172, 0.828)),
     "high": ((0.766, 0.234), (0.334, 0.666)),
 }
-CALL_EFFECT = 1.1
+CALL_EFFECT = 1.1  # Herlihy et al.'s multiplier of P(s -> 1)
+REENGAGE = 0.2  # the default effect: a call closes this share of the gap to P(s -> 1) = 1
+CALL_EFFECTS = ("reengage", "herlihy")
 RULES = ("planner", "weighted")
 PLANNER_TEMPERATURE = 0.1  # the planner rule's soft top-k temperature, reward units (adherence = 1)
 _CLIP = (0.001, 0.999)
@@ -113,15 +118,18 @@ class DemoCohort(NamedTuple):
     attrs: dict[str, Any]  # provenance
 
 
-def call_effect(passive_to_adherent):
-    """``P(s→1)`` under a call from the passive one: ``min(1.1 p, (1 + p) / 2)``."""
+def call_effect(passive_to_adherent, kind: str = "reengage"):
+    """``P(s→1)`` under a call from the passive one ``p``: ``p + 0.2 (1 - p)`` (``"reengage"``) or
+    ``min(1.1 p, (1 + p) / 2)`` (``"herlihy"``)."""
     p = np.asarray(passive_to_adherent, dtype=np.float64)
-    return np.minimum(CALL_EFFECT * p, (1.0 + p) / 2.0)
+    if kind == "herlihy":
+        return np.minimum(CALL_EFFECT * p, (1.0 + p) / 2.0)
+    return p + REENGAGE * (1.0 - p)
 
 
-def _with_calls(passive_to_adherent: np.ndarray) -> np.ndarray:
+def _with_calls(passive_to_adherent: np.ndarray, kind: str) -> np.ndarray:
     """(..., M) passive P(s→1) -> (..., M, 2, M) transitions for two states."""
-    pulled = call_effect(passive_to_adherent)
+    pulled = call_effect(passive_to_adherent, kind)
     to_adherent = np.stack([passive_to_adherent, pulled], axis=-1)  # (..., M, 2)
     return np.stack([1.0 - to_adherent, to_adherent], axis=-1)
 
@@ -134,8 +142,9 @@ def demo_cohort(
     discount: float = 0.95,
     weeks: int = 26,
     concentration: float = 50.0,
-    current_rule: str = "weighted",
+    current_rule: str = "planner",
     non_adherent_weight: float = 3.0,
+    call_effect: str = "reengage",
 ) -> DemoCohort:
     """The demo cohort of the module docstring.
 
@@ -149,6 +158,7 @@ def demo_cohort(
     concentration : ``c`` of the per-arm Beta variation; larger is closer to the group values
     current_rule : ``"planner"`` or ``"weighted"`` (module docstring; `simulate_current_rule`)
     non_adherent_weight : how much likelier the weighted rule calls a non-adherent beneficiary
+    call_effect : ``"reengage"`` or ``"herlihy"`` (module docstring)
     """
     generator, seed = numpy_generator(key)
     counts = tuple(int(n) for n in n_per_group)
@@ -156,6 +166,8 @@ def demo_cohort(
         raise ValueError(f"n_per_group must be three non-negative counts (low, medium, high), not all 0; got {n_per_group!r}")
     if not (np.isfinite(concentration) and concentration > 0):
         raise ValueError(f"concentration must be a positive number; got {concentration!r}")
+    if call_effect not in CALL_EFFECTS:
+        raise ValueError(f"call_effect must be one of {CALL_EFFECTS}; got {call_effect!r}")
     if current_rule not in RULES:
         raise ValueError(f"current_rule must be one of {RULES}; got {current_rule!r}")
     if not (np.isfinite(non_adherent_weight) and non_adherent_weight > 0):
@@ -167,7 +179,7 @@ def demo_cohort(
     group_passive = np.array([[row[1] for row in KANG_PASSIVE[g]] for g in GROUPS])  # (G, M): P(s -> 1)
     mean = group_passive[np.repeat(np.arange(len(GROUPS)), counts)]  # (N, M)
     passive = np.clip(generator.beta(concentration * mean, concentration * (1.0 - mean)), *_CLIP)
-    problem = RMAB(_with_calls(passive), budget, discount)
+    problem = RMAB(_with_calls(passive, call_effect), budget, discount)
 
     age = np.clip(
         np.array([_AGE_MEAN[g] for g in groups]) + 4.0 * generator.standard_normal(n_arms), 16.0, 45.0
@@ -178,8 +190,9 @@ def demo_cohort(
     features = (raw - raw.mean(0)) / np.where(spread > 0, spread, 1.0)
     attrs = {
         "cohort": "bayes-rmab demo cohort",
-        "cohort_source": "passive transitions: Kang et al. (2013, 2016), Markov models of treatment adherence; "
-        "call effect x1.1 as in Herlihy et al. (2023), capped at (1 + p) / 2",
+        "cohort_source": "passive transitions: Kang et al. (2013, 2016), Markov models of treatment adherence; " + (
+            "call effect x1.1 as in Herlihy et al. (2023), capped at (1 + p) / 2" if call_effect == "herlihy"
+            else f"a call closes {REENGAGE:g} of the gap to adherence (ours)"),
         "cohort_concentration": float(concentration),
         "cohort_current_rule": (
             f"K calls a week by the soft Whittle policy (temperature {PLANNER_TEMPERATURE:g}) under one reward for "
@@ -195,7 +208,7 @@ def demo_cohort(
         features=features,
         feature_names=np.array(["age_std", "gestational_week_std"]),
         state_names=STATE_NAMES,
-        group_transitions=_with_calls(group_passive),
+        group_transitions=_with_calls(group_passive, call_effect),
         weeks=int(weeks),
         current_rule=current_rule,
         non_adherent_weight=float(non_adherent_weight),

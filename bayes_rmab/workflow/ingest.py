@@ -29,7 +29,13 @@ each a Dirichlet posterior mean:
 * population: ``mu[s, a] = (n_pop[s, a] + 1) / (N_pop[s, a] + M)``.  A call row nobody in the whole
   cohort was ever called from, ``(s, 1)``, falls back to the passive row ``mu[s, 0]``: without data
   we assume the call changes nothing, and say so in ``notes``.
-* risk group: ``m_g[s, a] = (w · mu[s, a] + n_g[s, a]) / (w + N_g[s, a])`` with ``w = prior_strength``.
+* risk group: passive ``m_g[s, 0] = (w · mu[s, 0] + n_g[s, 0]) / (w + N_g[s, 0])`` with ``w =
+  prior_strength``; call ``m_g[s, 1] = (w · c_g[s] + n_g[s, 1]) / (w + N_g[s, 1])``, whose prior mean
+  ``c_g[s] ∝ m_g[s, 0] · mu[s, 1] / mu[s, 0]`` is the group's own passive row moved by the population's
+  call effect (a ratio per next state).  Shrinking a group's call row toward the *population's* call row
+  instead would, for a group rarely called in some state, borrow the other groups' passive behaviour
+  and make a call look harmful (the demo's low-risk group, whose ``P(0→1)`` is about 0.98 with or
+  without a call, got an estimated call effect of -0.2 to -0.5 that way).
 * arm: ``alpha_i[s, a] = w · m_g[s, a] + n_i[s, a]``, posterior mean ``alpha / sum(alpha)``.
 
 So an arm's row is its own frequencies once it has many more than ``w`` observations of that row,
@@ -552,14 +558,20 @@ def estimate_transitions(
             )
         if seen[s, 0] == 0:
             notes.append(f"no passive week in state {s} anywhere: its passive rows are uniform")
-    w = _GROUP_STRENGTH if estimated else float(prior_strength)
+    w = w_group = _GROUP_STRENGTH if estimated else float(prior_strength)
     if pool_within_groups:
         group_seen = group_counts.sum(-1, keepdims=True)
-        group_transitions = (w * mu + group_counts) / (w + group_seen)
+        group_transitions = (w_group * mu + group_counts) / (w_group + group_seen)
+        # a group's call rows are shrunk toward its own passive rows moved by the population's call
+        # effect, not toward the population's call rows: groups differ in where they go without a call
+        tilted = group_transitions[:, :, 0] * (mu[:, 1] / mu[:, 0])
+        call_prior = tilted / tilted.sum(-1, keepdims=True)
+        group_transitions[:, :, 1] = (w_group * call_prior + group_counts[:, :, 1]) / (w_group + group_seen[:, :, 1])
         for g, s, a in np.argwhere(group_seen[..., 0] == 0):
             notes.append(
                 f"risk group {str(groups[g])!r} has no week in state {s} {'with' if a else 'without'} a call: "
-                f"its arms use the population row"
+                + ("its arms use its passive row moved by the population's call effect" if a
+                   else "its arms use the population row")
             )
         prior_rows = group_transitions[membership]
     else:

@@ -105,9 +105,10 @@ class ModelCheck(NamedTuple):
     ``"above"``, ``"below"``, or ``"no decisions"``).  ``flagged``: every flagged number of every
     check, columns ``check`` (in words: "share called", "calls per week", "weeks over the budget"),
     ``risk_group``, ``state``, ``week`` (1-based step of the trajectories, or missing), ``observed``,
-    ``low``, ``high``, ``position``.  ``checked``: how many numbers were checked.  ``level``: the
-    range is the middle ``1 - level`` of the simulations.  ``over_budget``: (observed, predicted)
-    share of weeks with more calls than the budget, or None.
+    ``low``, ``high``, ``position``.  ``checked``: how many numbers were checked.  Both leave out the rows
+    the verdict does not count (`PPCResult.counted`).  ``level``: the range is the middle ``1 - level``
+    of the simulations.  ``over_budget``: (observed, predicted) share of weeks with more calls than the
+    budget under a Bernoulli fit, else None.
     """
 
     rates: pd.DataFrame
@@ -300,7 +301,8 @@ def model_check(ppc, state_names=None, *, level: float = _PPC_LEVEL) -> ModelChe
     from bayes_rmab.inference.ppc import CHECKS
 
     words = dict(zip(CHECKS, ("share called", "calls per week", "weeks over the budget")))
-    is_flagged = ppc.table.index.isin(ppc.flagged(level).index)  # (rows,), by position
+    # (rows,), by position; a row the verdict does not count (`PPCResult.counted`) is described, not flagged
+    is_flagged = ppc.table.index.isin(ppc.flagged(level).index) & ppc.counted
     table = ppc.table.reset_index(drop=True)
     simulated = np.asarray(ppc.simulated, dtype=np.float64)  # (D, rows)
     observed = table["observed"].to_numpy(float)
@@ -326,9 +328,12 @@ def model_check(ppc, state_names=None, *, level: float = _PPC_LEVEL) -> ModelChe
     rates = frame[is_rate][["risk_group", "state", "decisions", "observed", "predicted", "low", "high", "position"]]
     flagged = frame[is_flagged][["check", "risk_group", "state", "week", "observed", "low", "high", "position"]]
     over = frame[(table["check"] == CHECKS[2]).to_numpy()]
-    over_budget = None if over.empty else (float(over["observed"].iloc[0]), float(over["predicted"].iloc[0]))
+    # under exact_k every simulated week keeps the budget, as every observed one must: nothing to say
+    over_budget = (None if over.empty or ppc.kind != "bernoulli"
+                   else (float(over["observed"].iloc[0]), float(over["predicted"].iloc[0])))
     return ModelCheck(
-        rates=rates.reset_index(drop=True), flagged=flagged.reset_index(drop=True), checked=int(present.sum()),
+        rates=rates.reset_index(drop=True), flagged=flagged.reset_index(drop=True),
+        checked=int((present & ppc.counted).sum()),
         level=float(level), simulations=int(simulated.shape[0]), over_budget=over_budget,
     )
 

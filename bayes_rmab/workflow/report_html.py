@@ -342,7 +342,8 @@ def _check_html(check: ModelCheck) -> str:
             + _e(
                 f"Weeks with more calls than the budget: observed {_number(observed)}, the model predicts "
                 f"{_number(predicted)} (the model treats each call as a separate yes/no choice, so it "
-                "sometimes exceeds the budget; the plan below never does)."
+                "sometimes exceeds the budget; the plan below never does).  This number describes that "
+                "simplification, not the learned values, and is not counted in the verdict."
             )
             + "</p>"
         )

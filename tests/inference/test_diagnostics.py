@@ -145,12 +145,15 @@ def test_report_and_cli_say_not_yet_from_the_codes(tmp_path, dataset, capsys):
 
 
 class _Check:
-    """The two things `ppc_problems` reads from a PPCResult: ``table`` and ``flagged()``."""
+    """What `ppc_problems` reads from a PPCResult: ``table``, ``flagged()`` and ``counted``; the first
+    ``over_budget`` rows are "steps over the budget", which a Bernoulli fit does not count."""
 
-    def __init__(self, n_rows, n_flagged):
-        self.table = pd.DataFrame(dict(check="share called", group="g", state="s", time=np.nan, observed=0.2,
+    def __init__(self, n_rows, n_flagged, *, over_budget=0, kind="bernoulli"):
+        checks = ["steps over the budget"] * over_budget + ["share called"] * (n_rows - over_budget)
+        self.table = pd.DataFrame(dict(check=checks, group="g", state="s", time=np.nan, observed=0.2,
                                        low=0.05, high=0.15), index=range(n_rows))
         self.flagged = lambda level=0.05: self.table.iloc[:n_flagged]
+        self.counted = (self.table["check"] != "steps over the budget").to_numpy() | (kind != "bernoulli")
 
 
 def test_ppc_fails_only_beyond_chance():
@@ -158,6 +161,14 @@ def test_ppc_fails_only_beyond_chance():
     (problem,) = ppc_problems(_Check(36, 7))
     assert problem.code == "ppc_failed" and "7 of 36" in problem and "observed 0.2, predicted 0.05 to 0.15" in problem
     assert ppc_problems(_Check(36, 3)) == [] and ppc_problems(_Check(36, 0)) == []
+
+
+def test_ppc_counts_the_budget_row_only_where_the_model_keeps_the_budget():
+    """6 of 36 flagged fails (P = 0.008 by chance); with the budget row one of them and a Bernoulli fit, 5
+    of the 35 counted numbers remain (P = 0.029): no problem.  Under exact_k the row counts."""
+    assert ppc_problems(_Check(36, 6, over_budget=1, kind="bernoulli")) == []
+    (problem,) = ppc_problems(_Check(36, 6, over_budget=1, kind="exact_k"))
+    assert "6 of 36" in problem and "steps over the budget" in problem.quantity
 
 
 def test_failed_predictive_check_is_not_yet_in_report_and_cli(tmp_path, dataset):

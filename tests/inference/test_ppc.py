@@ -152,6 +152,38 @@ def test_predictive_mean_matches_the_policy_probabilities(tiny):
     assert pooled["predictive_mean"] == pytest.approx(problem.budget, abs=5 * np.sqrt(0.25 * 3 / 8 / 3000))
 
 
+def test_a_fit_that_inferred_the_transitions_is_simulated_at_each_draws_own(tiny):
+    """Two posterior draws, same rewards, different transitions (as a joint fit has): each cell's
+    predictive mean is the average of the soft Whittle policy at the two draws' transitions (NumPy soft
+    top-k), not at the dataset's.  5 standard errors of the Bernoulli average per cell."""
+    problem, trajectories, reward_draws, groups = tiny
+    rng = np.random.default_rng(11)
+    rewards = reward_draws[0]
+    drawn = np.stack([random_transitions(rng, 3, 3) for _ in range(2)])  # (2, N, M, 2, M)
+    for transitions in drawn:
+        assert non_indexable_arms(transitions, rewards, problem.discount).size == 0
+    idata = az.from_dict(
+        posterior={"rewards": np.stack([rewards] * 2)[None], "transitions": drawn[None]},
+        dims={"rewards": ["arm", "state"], "transitions": ["arm", "state", "action", "next_state"]},
+    )
+    idata.posterior.attrs.update(temperature=TEMPERATURE, kind="bernoulli")
+    ppc = posterior_predictive_check(FitResult(idata, "nuts", "monotone", []), problem, trajectories,
+                                     groups=groups, num_draws=3000)
+    states = trajectories.states
+    p = np.stack([soft_whittle_policy(RMAB(t, problem.budget, problem.discount), rewards, states) for t in drawn])
+    at_dataset = soft_whittle_policy(problem, rewards, states)
+    far_from_dataset = 0
+    for group, state, decisions, mean in ppc.rates[["group", "state", "decisions", "predictive_mean"]].itertuples(index=False):
+        if decisions == 0:
+            continue
+        mask = (states == state) & np.array([group in ("all", g) for g in groups])[None, None, :]
+        cell = p[:, mask]
+        standard_error = np.sqrt((cell * (1 - cell)).sum(1).mean() / decisions**2 / 3000)
+        assert abs(mean - cell.mean()) <= 5 * standard_error + 1e-12, (group, state, mean, cell.mean())
+        far_from_dataset += abs(mean - at_dataset[mask].mean()) > 10 * standard_error
+    assert far_from_dataset >= 2  # the two answers differ: the test can tell which transitions were used
+
+
 def test_exact_k_simulates_exactly_k_pulls_with_softmax_marginals(tiny):
     """kind='exact_k', K=1: one arm per step, arm i with probability softmax(W[i, s_i] / t)."""
     problem, trajectories, reward_draws, groups = tiny
@@ -166,6 +198,10 @@ def test_exact_k_simulates_exactly_k_pulls_with_softmax_marginals(tiny):
     exact = posterior_predictive_check(
         fake_fit(rewards, kind="exact_k"), problem, Trajectories(trajectories.states, one_arm), num_draws=100
     )
+    # every row counts under exact_k; a Bernoulli fit's budget row describes its observation model only
+    assert exact.counted.all()
+    bernoulli = posterior_predictive_check(fake_fit(rewards), problem, trajectories, num_draws=10)
+    np.testing.assert_array_equal(bernoulli.counted, bernoulli.table["check"] != "steps over the budget")
     budget_rows = exact.table["check"] != "share called"
     assert (exact.table.loc[budget_rows, "p_value"] == 1).all()
     assert not (exact.flagged()["check"] != "share called").any()

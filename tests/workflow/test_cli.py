@@ -24,7 +24,8 @@ def digest(path):
 @pytest.fixture(scope="module")
 def csvs(tmp_path_factory):
     folder = tmp_path_factory.mktemp("csv")
-    cohort = demo_cohort(0, n_per_group=(4, 5, 4), budget=BUDGET, weeks=8)
+    # the weighted rule calls low-risk beneficiaries as often as anyone, so the experts' edit has calls to move
+    cohort = demo_cohort(0, n_per_group=(4, 5, 4), budget=BUDGET, weeks=8, current_rule="weighted")
     return write_demo_csvs(folder, cohort, 1)
 
 
@@ -189,3 +190,22 @@ def test_help_documents_exit_codes(capsys):
     for command in ("demo", "simulate", "ingest", "fit", "summary", "report", "plan"):
         assert main([command, "--help"]) == EXIT_OK
         assert len(capsys.readouterr().out) > 300
+
+
+@pytest.mark.parametrize("flags, want", [
+    ([], dict(current_rule="planner", call_effect="reengage")),
+    (["--current-rule", "weighted", "--call-effect", "herlihy"], dict(current_rule="weighted", call_effect="herlihy")),
+])
+def test_demo_passes_its_cohort_choices_on(tmp_path, monkeypatch, flags, want):
+    """The demo's cohort options reach `demo_cohort` (stopped there: the rest of the path is tested above)."""
+    import bayes_rmab.workflow.cohort as cohort_module
+
+    seen = {}
+
+    def stop(seed, **options):
+        seen.update(options)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cohort_module, "demo_cohort", stop)
+    main(["demo", "--out", str(tmp_path / "demo"), "--quiet", *flags])
+    assert {name: seen[name] for name in want} == want

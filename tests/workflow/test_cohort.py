@@ -17,17 +17,29 @@ def test_group_table_is_the_published_one(cohort):
     np.testing.assert_allclose(want[1:], [[[0.731, 0.269], [0.172, 0.828]], [[0.766, 0.234], [0.334, 0.666]]])
     np.testing.assert_allclose(want[0], [[0.020, 0.980], [0.050, 0.950]])
     pulled = cohort.group_transitions[:, :, 1, 1]
-    # x1.1 where that stays below 1 (medium, high); halfway to 1 otherwise (both low rows)
-    np.testing.assert_allclose(pulled[1:], 1.1 * want[1:, :, 1])
-    np.testing.assert_allclose(pulled[0], [(1 + 0.98) / 2, (1 + 0.95) / 2])
+    # the default effect: a call closes a fifth of the gap to adherence, from every row
+    np.testing.assert_allclose(pulled, want[:, :, 1] + 0.2 * (1 - want[:, :, 1]))
     np.testing.assert_allclose(cohort.group_transitions.sum(-1), 1.0)
+    herlihy = demo_cohort(0, n_per_group=(30, 40, 30), budget=10, call_effect="herlihy").group_transitions[:, :, 1, 1]
+    # x1.1 where that stays below 1 (medium, high); halfway to 1 otherwise (both low rows)
+    np.testing.assert_allclose(herlihy[1:], 1.1 * want[1:, :, 1])
+    np.testing.assert_allclose(herlihy[0], [(1 + 0.98) / 2, (1 + 0.95) / 2])
 
 
-def test_call_effect_is_capped_below_one_and_never_harms():
+@pytest.mark.parametrize("kind", ["reengage", "herlihy"])
+def test_call_effect_is_below_one_and_never_harms(kind):
     p = np.linspace(0.0, 0.999, 1000)
-    q = call_effect(p)
+    q = call_effect(p, kind)
     assert np.all(q >= p) and np.all(q < 1)
-    np.testing.assert_allclose(q[p < 0.8], 1.1 * p[p < 0.8])
+    if kind == "herlihy":
+        np.testing.assert_allclose(q[p < 0.8], 1.1 * p[p < 0.8])
+    else:  # the gain shrinks as p grows: largest for who is least likely to become adherent unaided
+        assert np.all(np.diff(q - p) < 0)
+
+
+def test_unknown_call_effect_is_an_error():
+    with pytest.raises(ValueError, match="call_effect"):
+        demo_cohort(0, call_effect="x1.1")
 
 
 def test_arm_means_match_the_table():
@@ -68,8 +80,8 @@ def test_reproducible_by_key(cohort):
     assert not np.array_equal(other.problem.transitions, cohort.problem.transitions)
 
 
-def test_weighted_rule_calls_k_a_week_favouring_non_adherent(cohort):
-    assert cohort.current_rule == "weighted"  # the default
+def test_weighted_rule_calls_k_a_week_favouring_non_adherent():
+    cohort = demo_cohort(0, n_per_group=(30, 40, 30), budget=10, current_rule="weighted")
     states, calls = simulate_current_rule(cohort, 3, 60)
     assert states.shape == calls.shape == (60, 100)
     assert np.all(calls.sum(1) == 10)
@@ -89,7 +101,8 @@ def test_planner_rule_is_the_soft_whittle_policy_under_equal_rewards():
     standard errors: fails with probability < 1e-4 when the code is right."""
     from reference import brute_force_whittle
 
-    cohort = demo_cohort(2, n_per_group=(0, 1, 1), budget=1, current_rule="planner")
+    cohort = demo_cohort(2, n_per_group=(0, 1, 1), budget=1)
+    assert cohort.current_rule == "planner"  # the default
     assert "soft Whittle" in cohort.attrs["cohort_current_rule"]
     states, calls = simulate_current_rule(cohort, 5, 2500)
     assert np.all(calls.sum(1) == 1)

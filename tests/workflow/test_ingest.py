@@ -270,6 +270,33 @@ def test_no_calls_from_a_state_falls_back_to_passive_and_says_so():
     np.testing.assert_allclose(estimate.transitions.sum(-1), 1.0)
 
 
+def test_a_group_never_called_in_a_state_keeps_its_own_passive_row_moved_by_the_call_effect():
+    """Group 'a' almost always moves to state 1, group 'b' rarely; a call raises P(0→1) in both.
+    Nobody in 'a' is called in state 0, so that call row has no data: it must stay near 'a''s own passive
+    row (raised by the population's effect), not fall to the population's call row, which is mostly 'b''s."""
+    n, m = 8, 2
+    transitions = np.zeros((n, m, 2, m))
+    to_one = np.where(np.arange(n) < 4, 0.9, 0.2)[:, None]  # passive P(s -> 1): 'a' then 'b'
+    called = np.minimum(to_one + 0.3 * (1 - to_one), 0.99)
+    transitions[:, :, 0, 1], transitions[:, :, 1, 1] = to_one, called
+    transitions[..., 0] = 1 - transitions[..., 1]
+    logs = _random_logs(13, transitions, ["a"] * 4 + ["b"] * 4, 300, call_rate=0.3)
+    calls = np.array(logs.calls)
+    calls[:, :4] = np.where(logs.states[:, :4] == 0, 0, calls[:, :4])  # 'a' never called in state 0
+    estimate = estimate_transitions(logs._replace(calls=calls), prior_strength=5.0)
+    a = list(estimate.groups).index("a")
+    assert estimate.group_counts[a, 0, 1].sum() == 0
+    passive, call = estimate.group_transitions[a, 0, 0, 1], estimate.group_transitions[a, 0, 1, 1]
+    population = estimate.counts.sum(0)
+    mu = (population + 1.0) / (population.sum(-1, keepdims=True) + m)
+    assert mu[0, 1, 1] < 0.6 < passive  # the population's call row is far below 'a''s passive row
+    assert passive <= call <= 1.0  # the call helps, as it does in every group's data
+    # its value: 'a''s passive odds times the population's odds ratio of a call (the ratio form, for M = 2)
+    odds_ratio = (mu[0, 1, 1] / mu[0, 1, 0]) / (mu[0, 0, 1] / mu[0, 0, 0])
+    expected = passive / (1 - passive) * odds_ratio
+    np.testing.assert_allclose(call / (1 - call), expected, rtol=1e-10)
+
+
 def test_logs_without_calls_are_an_error():
     rng = np.random.default_rng(8)
     logs = _random_logs(9, _random_transitions(rng, 3, 2), ["a"] * 3, 10, call_rate=0.0)

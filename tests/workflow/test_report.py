@@ -185,7 +185,10 @@ def test_model_check_range_agrees_with_the_flags(full, check):
             assert (row["low"], row["high"]) == (low, high)
             assert row["position"] == ("above" if observed[r] > high else "below" if observed[r] < low else "inside")
     assert got.rates["position"].tolist()[:5] == ["above", "below", "inside", "below", "no decisions"]
-    assert len(got.flagged) == len(check.flagged()) and got.checked == int(np.isfinite(observed).sum())
+    # a Bernoulli fit's budget row is described, not counted (`PPCResult.counted`)
+    counted = check.table["check"].to_numpy() != "steps over the budget"
+    assert len(got.flagged) == int(counted[check.table.index.get_indexer(check.flagged().index)].sum())
+    assert got.checked == int((np.isfinite(observed) & counted).sum())
     assert got.over_budget == pytest.approx((observed[-1], simulated[:, -1].mean()), rel=1e-12)
     # in words on the page: no p-values, no "pull", no observation model's name
     assert "above the range" in page and "below the range" in page and "inside the range" in page
