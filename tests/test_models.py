@@ -231,7 +231,7 @@ def test_features_predict_shapes_and_monotone_rewards(data):
 @pytest.mark.parametrize(
     "method, settings",
     [
-        ("vi", VI(num_steps=1500, num_samples=400)),
+        pytest.param("vi", VI(num_steps=1500, num_samples=400), marks=pytest.mark.slow),
         pytest.param("nuts", NUTS(num_chains=2, num_warmup=200, num_samples=200), marks=pytest.mark.slow),
     ],
 )

@@ -135,7 +135,7 @@ def test_hierarchical_map_spread_is_interior_with_uncertain_transitions(tmp_path
     from bayes_rmab.workflow.ingest import read_logs
     from bayes_rmab.workflow.pipeline import EditWeeks, build_dataset
 
-    cohort = demo_cohort(0, n_per_group=(6, 8, 6), weeks=12)
+    cohort = demo_cohort(0, n_per_group=(6, 8, 6), weeks=12, current_rule="weighted")
     logs = read_logs(*write_demo_csvs(tmp_path, cohort, 1), budget=cohort.problem.budget)
     dataset = build_dataset(logs, EditWeeks(), budget=cohort.problem.budget, discount=cohort.problem.discount)
     result = quiet_fit(dataset, model="hierarchical")

@@ -203,7 +203,7 @@ def test_cut_problems_keep_their_codes(tmp_path):
     from bayes_rmab.workflow.experts import edit_weeks
     from bayes_rmab.workflow.ingest import estimate_transitions, logs_to_dataset, read_logs
 
-    cohort = demo_cohort(0, n_per_group=(2, 2, 2), budget=2, weeks=8)
+    cohort = demo_cohort(0, n_per_group=(2, 2, 2), budget=2, weeks=8, current_rule="weighted")
     logs = read_logs(*write_demo_csvs(tmp_path, cohort, 1), budget=2)
     logged = logs_to_dataset(logs, estimate_transitions(logs), budget=2, discount=cohort.problem.discount,
                              trajectories=edit_weeks(logs, rate=0.5, key=2), state_names=cohort.state_names)

@@ -339,7 +339,7 @@ def test_count_agrees_with_the_number():
 def csvs(tmp_path_factory):
     from bayes_rmab.workflow.cohort import demo_cohort, write_demo_csvs
 
-    cohort = demo_cohort(0, n_per_group=(3, 3, 3), budget=2, weeks=6)
+    cohort = demo_cohort(0, n_per_group=(3, 3, 3), budget=2, weeks=6, current_rule="weighted")
     return write_demo_csvs(tmp_path_factory.mktemp("csv"), cohort, 1)
 
 

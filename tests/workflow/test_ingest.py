@@ -316,7 +316,7 @@ def test_min_observations_names_the_thin_group_row():
 
 
 def test_demo_csvs_round_trip(tmp_path):
-    cohort = demo_cohort(0, n_per_group=(4, 5, 3), budget=3, weeks=7)
+    cohort = demo_cohort(0, n_per_group=(4, 5, 3), budget=3, weeks=7, current_rule="weighted")
     logs_path, beneficiaries_path = write_demo_csvs(tmp_path, cohort, 1)
     logs = read_logs(logs_path, beneficiaries_path, budget=3)
     states, calls = simulate_current_rule(cohort, 1)
@@ -331,7 +331,7 @@ def test_demo_csvs_round_trip(tmp_path):
 
 
 def test_logs_to_dataset_records_provenance(tmp_path):
-    cohort = demo_cohort(0, n_per_group=(4, 5, 3), budget=3, weeks=8)
+    cohort = demo_cohort(0, n_per_group=(4, 5, 3), budget=3, weeks=8, current_rule="weighted")
     logs = read_logs(*write_demo_csvs(tmp_path, cohort, 1), budget=3)
     estimate = estimate_transitions(logs)
     experts = edit_weeks(logs, key=2)

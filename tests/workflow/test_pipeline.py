@@ -19,7 +19,7 @@ BUDGET = 2
 
 @pytest.fixture(scope="module")
 def logs_files(tmp_path_factory):
-    cohort = demo_cohort(0, n_per_group=(3, 4, 3), budget=BUDGET, weeks=6)
+    cohort = demo_cohort(0, n_per_group=(3, 4, 3), budget=BUDGET, weeks=6, current_rule="weighted")
     return write_demo_csvs(tmp_path_factory.mktemp("csv"), cohort, 1)
 
 

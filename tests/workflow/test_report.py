@@ -27,7 +27,7 @@ SIMULATIONS = 200
 @pytest.fixture(scope="module")
 def dataset():
     """6 beneficiaries (2 per group), one hostile id and group name; 6 weeks of the current rule."""
-    cohort = demo_cohort(0, n_per_group=(2, 2, 2), budget=2, weeks=6)
+    cohort = demo_cohort(0, n_per_group=(2, 2, 2), budget=2, weeks=6, current_rule="weighted")
     states, calls = simulate_current_rule(cohort, 1)
     ids = cohort.arm_ids.copy().astype(object)
     ids[0] = EVIL
