@@ -197,6 +197,7 @@ def test_unconverged_vi_is_a_problem_and_a_long_run_is_not():
     assert not any("plateau" in p for p in long.problems)
 
 
+@pytest.mark.slow  # statistical, about 14 s
 def test_vi_low_rank_guide_gives_correlated_draws():
     """``VI(guide="lowrank")``: the draws of two arms' increments are not independent by construction."""
     result = quiet_fit(small_dataset(6, seed=4), model="unconstrained",

@@ -8,6 +8,7 @@ means and covariances must match the closed form (tolerances sized by the optimi
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import numpyro
 import numpyro.distributions as dist
 from numpyro.infer import SVI, Trace_ELBO
@@ -29,6 +30,7 @@ def model(shift):
     numpyro.factor("pair", dist.MultivariateNormal(shift, COVARIANCE).log_prob(pair).sum())
 
 
+@pytest.mark.slow  # statistical, about 15 s: the guide itself runs in every default VI fit of the suite
 def test_block_guide_recovers_per_arm_correlation():
     shift = jnp.asarray(np.random.default_rng(0).normal(size=(N, 2)))
     guide = AutoArmBlockNormal(model, arm_sites=("a", "b"), n_arms=N)
