@@ -96,3 +96,19 @@ def save_figure(figure, path: Path) -> Path:
     with atomic_path(path, overwrite=True) as temporary:
         figure.savefig(temporary, dpi=120, bbox_inches="tight", format="png")
     return path
+
+
+def paired_difference(first, second) -> dict:
+    """The paired difference ``first - second`` over the same instances (arrays of equal length):
+    its mean, standard deviation, standard error ``sd / sqrt(n)`` and paired t (mean / s.e.; NaN
+    when every difference is 0, infinite when they are all equal and not 0)."""
+    differences = np.asarray(first, dtype=float) - np.asarray(second, dtype=float)
+    n = differences.size
+    mean = float(differences.mean())
+    sd = float(differences.std(ddof=1)) if n > 1 else float("nan")
+    se = sd / np.sqrt(n)
+    if se > 0:
+        t = mean / se
+    else:
+        t = float("nan") if mean == 0 or not np.isfinite(se) else float(np.sign(mean) * np.inf)
+    return dict(n=n, mean=mean, sd=sd, se=float(se), t=float(t))

@@ -34,10 +34,17 @@ Metrics (CSV columns):
   the true-reward plan, 0 a random plan).  Scale-free: top-K ignores the scale.
 * ``inverted``: the fraction of arms whose learned rewards fall from state 0 to state 1.
 
+``fig2_paired.csv``: paired differences over the instances (same seeds, same data sets) of these three
+metrics, ``first - second``, with their standard deviation, standard error ``sd / sqrt(n)`` and paired t
+(`_shared.paired_difference`), and how many instances favour ``first`` (lower soft-k L2, higher value)
+or tie: between every two methods at each J (``J == J_second``) and averaged over the values of J per
+instance (``J == "all"``), and within each method between each J and the largest (``first == second``).
+
 FitWarnings are silenced while fitting; each fit's diagnostics are in the CSV's ``diagnostics``.
 
     python examples/fig2_small_problem.py             # 3 instances, J = 1, 2, 5, 10, a few minutes
     python examples/fig2_small_problem.py --paper     # 10 instances, J = 1, 2, 3, 4, 5, 10, 20, 50, NUTS
+    python examples/fig2_small_problem.py --merge docs/results/fig2/fig2_metrics.csv  # fits nothing
 """
 
 from __future__ import annotations
@@ -52,13 +59,16 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _shared import best_scale_soft_k_l2, machine_load, save_figure, seed_dfirl, write_csv  # noqa: E402
+from _shared import (best_scale_soft_k_l2, machine_load, paired_difference, save_figure, seed_dfirl,  # noqa: E402
+                     write_csv)
 
 PAPER_TRAJECTORIES = (1, 2, 3, 4, 5, 10, 20, 50)
 EXPERTS = ("bernoulli", "exact_k")
 METHODS = ("seed-dfirl", "map", "nuts", "me-irl", "me-irl-l2", "zero")
 LABELS = {"seed-dfirl": "seed's DF-IRL (30 Adam epochs, no prior)", "map": "MAP (monotone, converged)",
           "nuts": "NUTS posterior mean", "me-irl": "ME-IRL", "me-irl-l2": "ME-IRL + L2", "zero": "zero rewards"}
+# metric -> +1 when higher is better, -1 when lower is (for the paired statistics)
+PAIRED_METRICS = {"soft_k_l2": -1, "soft_k_l2_best": -1, "normalised": 1}
 COLOURS = {"seed-dfirl": "tab:purple", "map": "tab:blue", "nuts": "tab:green", "me-irl": "tab:orange",
            "me-irl-l2": "tab:red", "zero": "grey"}
 
@@ -213,6 +223,7 @@ def finish(rows: list[dict], args, load_before: str) -> dict:
         row.update(load_start=load_before, load_end=machine_load())
     write_csv(args.out / "fig2_metrics.csv", rows)
     write_csv(args.out / "fig2_summary.csv", summary_rows)
+    write_csv(args.out / "fig2_paired.csv", paired(rows, args))
     plot(rows, args, args.out / "fig2.png")
     print(f"wrote {args.out}/fig2.png and fig2_*.csv ({load_before} at the start, {machine_load()} at the end)")
     return summary
@@ -246,6 +257,37 @@ def summarise(rows: list[dict], args) -> dict:
                     seeds=" ".join(str(int(s)) for s in column["seed"])))
     return {"instances": args.instances, "seeds": sorted({r["seed"] for r in rows}), "J": list(args.trajectories),
             "experts": list(args.experts), "methods": methods, "rows": out}
+
+
+def paired(rows: list[dict], args) -> list[dict]:
+    """Paired differences over instances (see the module docstring): between methods at each J and
+    averaged over J, and within each method between each J and the largest."""
+    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
+    instances = sorted({r["instance"] for r in rows})
+    value = {(r["expert"], r["J"], r["method"], r["instance"]): r for r in rows}
+    last = max(args.trajectories)
+    out = []
+
+    def add(expert, metric, first, j_first, second, j_second, a, b):
+        sign = PAIRED_METRICS[metric]
+        out.append(dict(expert=expert, metric=metric, first=first, J=j_first, second=second, J_second=j_second,
+                        **paired_difference(a, b), first_better=int(np.sum(sign * (a - b) > 0)),
+                        ties=int(np.sum(a == b))))
+
+    for expert in args.experts:
+        for metric in PAIRED_METRICS:
+            table = {(m, j): np.array([value[expert, j, m, i][metric] for i in instances], dtype=float)
+                     for m in methods for j in args.trajectories}
+            for a, b in ((a, b) for k, a in enumerate(methods) for b in methods[k + 1:]):
+                for j in args.trajectories:
+                    add(expert, metric, a, j, b, j, table[a, j], table[b, j])
+                if len(args.trajectories) > 1:
+                    add(expert, metric, a, "all", b, "all", np.mean([table[a, j] for j in args.trajectories], axis=0),
+                        np.mean([table[b, j] for j in args.trajectories], axis=0))
+            for m in methods:
+                for j in args.trajectories[:-1]:
+                    add(expert, metric, m, j, m, last, table[m, j], table[m, last])
+    return out
 
 
 def _sd(values: np.ndarray) -> float:
