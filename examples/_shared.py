@@ -98,6 +98,31 @@ def save_figure(figure, path: Path) -> Path:
     return path
 
 
+def nuts_diagnostics(result, model: str) -> dict:
+    """A NUTS fit's own diagnostics, over the variables `fit` checks (every posterior variable but
+    the model's unidentified sites): divergent transitions, the largest R-hat (NaN with one chain),
+    the smallest bulk and tail ESS, and the codes of the fit's problems (space-separated)."""
+    import arviz as az
+
+    from bayes_rmab.inference.modelling import load_model
+
+    skip = set(load_model(model).unidentified)
+    posterior = result.idata.posterior
+    posterior = posterior[[name for name in posterior.data_vars if name not in skip]]
+
+    def extreme(statistics, reduce):
+        values = np.concatenate([np.asarray(v, dtype=float).reshape(-1) for v in statistics.data_vars.values()])
+        values = values[np.isfinite(values)]
+        return float(reduce(values)) if values.size else float("nan")
+
+    chains = posterior.sizes["chain"]
+    return dict(divergences=int(result.idata.sample_stats["diverging"].sum()),
+                max_rhat=extreme(az.rhat(posterior), np.max) if chains > 1 else float("nan"),
+                min_ess_bulk=extreme(az.ess(posterior, method="bulk"), np.min),
+                min_ess_tail=extreme(az.ess(posterior, method="tail"), np.min),
+                problem_codes=" ".join(getattr(problem, "code", "unspecified") for problem in result.problems))
+
+
 def paired_difference(first, second) -> dict:
     """The paired difference ``first - second`` over the same instances (arrays of equal length):
     its mean, standard deviation, standard error ``sd / sqrt(n)`` and paired t (mean / s.e.; NaN

@@ -11,8 +11,13 @@
    inverts the order of some arms' rewards; `monotone` cannot.
 
 Every comparison uses NUTS posterior means, the same data for both models, and seeds ``seed + r``.
+Each row also records its fit's own diagnostics (`_shared.nuts_diagnostics`: divergent transitions,
+the largest R-hat, the smallest bulk and tail ESS, over the variables `fit` checks, and the codes of
+the fit's problems); the two rows of the features part come from one fit and share them.  The
+summary gives, per part and model, the divergences summed over replications, the largest R-hat, the
+smallest ESS and the number of fits with any problem.
 
-    python examples/model_comparison.py              # 3 replications, about 10 minutes
+    python examples/model_comparison.py              # 3 replications, 5 minutes at a load of 6-7 on 2 cores
     python examples/model_comparison.py --replications 10
 """
 
@@ -20,13 +25,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _shared import write_csv  # noqa: E402
+from _shared import machine_load, nuts_diagnostics, write_csv  # noqa: E402
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -49,6 +55,7 @@ def main(args: argparse.Namespace) -> dict:
     from bayes_rmab.inference.modelling import load_model
 
     args.out.mkdir(parents=True, exist_ok=True)
+    load_start, started = machine_load(), time.perf_counter()
     nuts = dict(method=br.NUTS(num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples),
                 temperature=args.temperature, progress_bar=False)
     rows = []
@@ -68,7 +75,8 @@ def main(args: argparse.Namespace) -> dict:
             result = br.fit(br.RMABDataset(problem, expert, risk_groups=groups), model=model, seed=seed, **nuts)
             error = br.reward_difference_error(truth, result.rewards())
             rows.append(dict(part="pooling", replication=replication, seed=seed, model=model, rmse=error.rmse,
-                             inverted_fraction=np.nan, diagnostics="; ".join(result.problems)))
+                             inverted_fraction=np.nan, **nuts_diagnostics(result, model),
+                             diagnostics="; ".join(result.problems)))
 
         # 2. features: predict beneficiaries never seen
         features = np.asarray(jax.random.normal(keys[3], (2 * n, 2)))
@@ -88,10 +96,12 @@ def main(args: argparse.Namespace) -> dict:
         predicted_difference = np.asarray(predicted[..., 1] - predicted[..., 0]).mean(axis=0)
         true_difference = truth[unseen, 1] - truth[unseen, 0]
         population = np.mean(result.rewards()[:, 1] - result.rewards()[:, 0])
+        diagnostics = nuts_diagnostics(result, "features")
         for model, guess in (("features", predicted_difference), ("population average", population)):
             rmse = float(np.sqrt(np.mean((guess - true_difference) ** 2)))
             rows.append(dict(part="features (unseen beneficiaries)", replication=replication, seed=seed, model=model,
-                             rmse=rmse, inverted_fraction=np.nan, diagnostics="; ".join(result.problems)))
+                             rmse=rmse, inverted_fraction=np.nan, **diagnostics,
+                             diagnostics="; ".join(result.problems)))
 
         # 3. the monotone constraint on the seed's problem
         problem = br.random_rmab(keys[7], n, 2, budget=max(1, n // 5), discount=0.99)
@@ -103,7 +113,7 @@ def main(args: argparse.Namespace) -> dict:
             rows.append(dict(part="constraint", replication=replication, seed=seed, model=model,
                              rmse=br.reward_difference_error(truth, result.rewards()).rmse,
                              inverted_fraction=float(br.inverted_fraction(result.rewards())),
-                             diagnostics="; ".join(result.problems)))
+                             **nuts_diagnostics(result, model), diagnostics="; ".join(result.problems)))
         print(f"replication {replication} (seed {seed}) done")
 
     write_csv(args.out / "model_comparison.csv", rows)
@@ -117,12 +127,23 @@ def main(args: argparse.Namespace) -> dict:
                 rmse_sem=float(rmse.std(ddof=1) / np.sqrt(len(rmse))) if len(rmse) > 1 else float("nan"),
                 inverted_fraction=float(np.mean([row["inverted_fraction"] for row in chosen])),
                 replications=len(chosen),
+                divergences=int(sum(row["divergences"] for row in chosen)),
+                max_rhat=float(np.max([row["max_rhat"] for row in chosen])),
+                min_ess_bulk=float(np.min([row["min_ess_bulk"] for row in chosen])),
+                min_ess_tail=float(np.min([row["min_ess_tail"] for row in chosen])),
+                fits_with_problems=int(sum(bool(row["problem_codes"]) for row in chosen)),
             )
+    load_end, minutes = machine_load(), (time.perf_counter() - started) / 60
     write_csv(args.out / "model_comparison_summary.csv",
-              [dict(part=part, model=model, **values) for (part, model), values in summary.items()])
+              [dict(part=part, model=model, **values, minutes=minutes, load_start=load_start, load_end=load_end)
+               for (part, model), values in summary.items()])
     for (part, model), values in summary.items():
         print(f"{part:32s} {model:20s} RMSE {values['rmse_mean']:.3f} ± {values['rmse_sem']:.3f}"
-              + (f"  inverted {100 * values['inverted_fraction']:.0f}%" if part == "constraint" else ""))
+              + (f"  inverted {100 * values['inverted_fraction']:.0f}%" if part == "constraint" else "")
+              + f"  divergences {values['divergences']}, R-hat <= {values['max_rhat']:.3f}, ESS >= "
+              f"{min(values['min_ess_bulk'], values['min_ess_tail']):.0f}, "
+              f"{values['fits_with_problems']}/{values['replications']} fits with problems")
+    print(f"{minutes:.1f} minutes ({load_start} at the start, {load_end} at the end)")
     return summary
 
 
