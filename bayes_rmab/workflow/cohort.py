@@ -62,7 +62,6 @@ the role of "engaged with the voice calls".
 
 from __future__ import annotations
 
-import csv
 import os
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -70,7 +69,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from bayes_rmab.workflow.experts import numpy_generator, stationary_distribution
-from bayes_rmab.core.files import atomic_path
+from bayes_rmab.core.csv_files import write_csv
 from bayes_rmab.core.problem import RMAB
 
 __all__ = [
@@ -273,7 +272,8 @@ def write_demo_csvs(
 
     ``logs.csv`` has one row per beneficiary per week: ``id, week, state, called`` (weeks numbered from
     1); ``beneficiaries.csv`` has ``id, risk_group`` and one column per feature.  Both are written
-    atomically; an existing file is an error unless ``overwrite``.  -> (logs_path, beneficiaries_path)
+    atomically (`bayes_rmab.core.csv_files.write_csv`: no cell runs as a spreadsheet formula); an
+    existing file is an error unless ``overwrite``.  -> (logs_path, beneficiaries_path)
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -282,17 +282,16 @@ def write_demo_csvs(
         if path.exists() and not overwrite:
             raise FileExistsError(f"{str(path)!r} already exists; pass overwrite=True (--force) to replace it")
     states, calls = simulate_current_rule(cohort, key, weeks)
-    with atomic_path(beneficiaries_path, overwrite=overwrite) as temporary:
-        with open(temporary, "w", newline="", encoding="utf-8") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(["id", "risk_group", *cohort.feature_names.tolist()])
-            for arm_id, group, row in zip(cohort.arm_ids, cohort.risk_groups, cohort.features):
-                writer.writerow([arm_id, group, *(f"{x:.6f}" for x in row)])
-    with atomic_path(logs_path, overwrite=overwrite) as temporary:
-        with open(temporary, "w", newline="", encoding="utf-8") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(["id", "week", "state", "called"])
-            for i, arm_id in enumerate(cohort.arm_ids):
-                for week in range(states.shape[0]):
-                    writer.writerow([arm_id, week + 1, int(states[week, i]), int(calls[week, i])])
+    write_csv(
+        beneficiaries_path, ["id", "risk_group", *cohort.feature_names.tolist()],
+        ([arm_id, group, *(f"{x:.6f}" for x in row)]
+         for arm_id, group, row in zip(cohort.arm_ids, cohort.risk_groups, cohort.features)),
+        overwrite=overwrite,
+    )
+    write_csv(
+        logs_path, ["id", "week", "state", "called"],
+        ([arm_id, week + 1, int(states[week, i]), int(calls[week, i])]
+         for i, arm_id in enumerate(cohort.arm_ids) for week in range(states.shape[0])),
+        overwrite=overwrite,
+    )
     return logs_path, beneficiaries_path

@@ -16,6 +16,12 @@ trajectory covers consecutive logged weeks, all trajectories equally many, with 
 beneficiary per week; ``called`` says whom the experts would have called that week.  The states
 are the logged ones.
 
+Every field is read through `bayes_rmab.core.csv_files.read_cell`: a leading ``'`` before ``=``, ``+``,
+``-``, ``@``, a tab, a carriage return or another ``'`` is dropped (the quote the program's own CSV
+files put there so that no spreadsheet runs such a cell as a formula, and a spreadsheet's own "this
+is text" mark), so ``'=x`` is the id ``=x``, and the ids of a file the program wrote come back as
+they were.
+
 Bad input raises `InputError`, a ``ValueError`` whose message starts with ``FILE, row R, column C:``,
 ``R`` being the 1-based line number in the file (the header is row 1).  Rows are never dropped; only
 completely blank lines are skipped.
@@ -54,6 +60,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from bayes_rmab.core.csv_files import read_cell
 from bayes_rmab.core.data import RMABDataset
 from bayes_rmab.core.problem import RMAB, Trajectories
 
@@ -229,7 +236,7 @@ def _open_rows(path):
     header_line, header = next(rows, (1, None))
     if header is None:
         raise InputError(name, 1, None, "the file is empty; expected a header row and one row per record")
-    header = [column.strip() for column in header]
+    header = [read_cell(column.strip()) for column in header]
     for position, column in enumerate(header):
         if not column:
             raise InputError(name, header_line, f"#{position + 1}", "the header has an empty column name")
@@ -286,7 +293,7 @@ def _fields(name, line, fields, header):
                 f"#{len(header) + 1}",
                 f"the row has {len(fields)} fields but the header has {len(header)} columns",
             )
-    return {column: fields[i].strip() for i, column in enumerate(header)}
+    return {column: read_cell(fields[i].strip()) for i, column in enumerate(header)}
 
 
 def _integer(name, line, column, text) -> int:

@@ -158,6 +158,7 @@ def plan_next_week(dataset: RMABDataset, result, *, budget: int | None = None, s
     return plan_calls(
         dataset.problem, result.reward_draws(), last_states(dataset), budget=budget, arm_ids=dataset.arm_ids,
         risk_groups=dataset.risk_groups, seed=seed, transition_draws=result.transition_draws(),
+        state_names=dataset.state_names,
     )
 
 

@@ -8,10 +8,12 @@ When the fit had uncertain transitions, each draw's indices use that draw's tran
 probabilities include what the call logs leave unknown.
 
 The CSV (`CallPlan.to_csv`) has one row per beneficiary, most likely to be called first: ``id``,
-``risk_group``, ``state``, ``call`` (True for the K to call), ``probability_in_top_k`` (3 decimals),
-and ``index_mean``, ``index_5%``, ``index_95%`` (the index in the current state: its posterior
-mean and 90% interval, in subsidy units, all three with the same fixed decimals, enough for 4
-significant digits on the largest of them).
+``risk_group``, ``state`` (the current state's name when the plan has ``state_names``, else its
+number), ``call`` (True for the K to call), ``probability_in_top_k`` (3 decimals), and
+``index_mean``, ``index_5%``, ``index_95%`` (the index in the current state: its posterior mean and
+90% interval, in subsidy units, all three with the same fixed decimals, enough for 4 significant
+digits on the largest of them).  It is written by `bayes_rmab.core.csv_files.write_csv`: an id or a
+name that a spreadsheet would run as a formula gets a leading ``'``.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bayes_rmab.core.files import atomic_path
+from bayes_rmab.core.csv_files import write_csv
 from bayes_rmab.core.problem import RMAB
 from bayes_rmab.core.topk import top_k_mask
 from bayes_rmab.core.whittle import whittle
@@ -39,13 +41,15 @@ class CallPlan(NamedTuple):
     probability: np.ndarray  # (N,) posterior probability of being among the top K
     index_mean: np.ndarray  # (N,) posterior mean of the index in the current state
     index_interval: np.ndarray  # (N, 2) 5% and 95% posterior quantiles of that index
+    state_names: tuple | None = None  # (M,) the CSV's names of the states; None: their numbers
 
     def to_csv(self, path: str | Path, *, overwrite: bool = False) -> Path:
-        """Write the table atomically, numbers in fixed decimals per column (see the module's
-        docstring); an existing file is kept unless ``overwrite``."""
-        with atomic_path(path, overwrite=overwrite) as temporary:
-            _formatted(self.table).to_csv(temporary, index=False)
-        return Path(path)
+        """Write the table atomically, numbers in fixed decimals per column, states by name (see the
+        module's docstring); an existing file is kept unless ``overwrite``."""
+        table = _formatted(self.table)
+        if self.state_names is not None:
+            table["state"] = [str(self.state_names[int(s)]) for s in self.table["state"]]
+        return write_csv(path, list(table.columns), table.itertuples(index=False, name=None), overwrite=overwrite)
 
 
 PROBABILITY_DECIMALS = 3  # a share of at most 1000 draws (max_draws) needs no more
@@ -92,6 +96,7 @@ def plan_calls(
     max_draws: int = 1000,
     seed: int = 0,
     transition_draws=None,
+    state_names=None,
 ) -> CallPlan:
     """Plan the next step's calls from posterior reward draws.
 
@@ -105,6 +110,7 @@ def plan_calls(
     max_draws : at most this many draws are used (a seeded random subset)
     transition_draws : (D, N, M, 2, M) the transitions of each draw (``FitResult.transition_draws()``
         of a fit with uncertain transitions); None uses ``problem.transitions`` for every draw
+    state_names : (M,) names of the states for the CSV's ``state`` column (the table keeps the numbers)
     """
     import pandas as pd
 
@@ -118,6 +124,8 @@ def plan_calls(
     bad = np.flatnonzero((states < 0) | (states >= m))
     if bad.size:
         raise ValueError(f"current_states[{bad[0]}] = {states[bad[0]]} is outside 0..{m - 1}")
+    if state_names is not None and len(state_names) != m:
+        raise ValueError(f"state_names must name the M={m} states; got {len(state_names)} names")
     budget = problem.budget if budget is None else int(budget)
     if not 1 <= budget <= n:
         raise ValueError(f"budget must be between 1 and N={n}; got {budget}")
@@ -162,5 +170,6 @@ def plan_calls(
             "index_95%": interval[:, 1],
         }
     ).iloc[order]
-    return CallPlan(table.reset_index(drop=True), called, probability, index_mean, interval)
+    names = None if state_names is None else tuple(str(name) for name in state_names)
+    return CallPlan(table.reset_index(drop=True), called, probability, index_mean, interval, names)
 

@@ -28,7 +28,8 @@ diagnostics and the posterior predictive check, `bayes_rmab.inference.diagnostic
 (the codes behind a "not yet", ``;``-separated, e.g. ``"rhat;ppc_failed"``; empty when trusted).  A
 group's (or the cohort's) value in each draw is the mean over its beneficiaries of their
 differences in that draw; its quantiles are taken over draws.  Numbers are written with 7
-significant digits (the posterior is single precision).
+significant digits (the posterior is single precision).  A text cell a spreadsheet would run as a
+formula (an id ``=HYPERLINK(...)``) is written with a leading ``'`` (`bayes_rmab.core.csv_files`).
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ import numpy as np
 import pandas as pd
 
 from bayes_rmab.core.data import group_order
+from bayes_rmab.core.csv_files import write_csv
 from bayes_rmab.core.files import atomic_path
 from bayes_rmab.inference.diagnostics import Verdict, verdict
 
@@ -503,8 +505,9 @@ def write_report(
 
     numbers = report_numbers(result, dataset, ppc=ppc, plan=plan, current_rule_plan=current_rule_plan)
     page = render_html(numbers, title=title)
-    with atomic_path(csv_path, overwrite=overwrite) as temporary:
-        report_table(numbers).to_csv(temporary, index=False, float_format="%.7g")
+    table = report_table(numbers)
+    write_csv(csv_path, list(table.columns), table.itertuples(index=False, name=None), overwrite=overwrite,
+              float_format="%.7g")
     with atomic_path(html_path, overwrite=overwrite) as temporary:
         temporary.write_text(page, encoding="utf-8")
     return html_path, csv_path
