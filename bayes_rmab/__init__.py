@@ -29,7 +29,7 @@ _DEFINED_IN = {
     "bayes_rmab.workflow.ingest": ("read_logs", "simulate_call_logs"),
     "bayes_rmab.workflow.pipeline": (
         "DecisionsFile", "EditWeeks", "IdealPatterns", "ReportOutputs", "build_dataset", "current_rule_plan",
-        "default_model", "last_states", "plan_next_week", "write_outputs",
+        "default_method", "default_model", "last_states", "plan_next_week", "write_outputs",
     ),
 }
 _MODULE_OF = {name: module for module, names in _DEFINED_IN.items() for name in names}
@@ -115,6 +115,7 @@ __all__ = [
     "EditWeeks",
     "IdealPatterns",
     "DecisionsFile",
+    "default_method",
     "default_model",
     "last_states",
     "plan_next_week",

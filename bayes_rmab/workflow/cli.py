@@ -22,6 +22,8 @@ import traceback
 import warnings
 from pathlib import Path
 
+from bayes_rmab.inference import methods  # settings objects only: no JAX
+
 EXIT_OK = 0
 EXIT_ERROR = 1  # unexpected error (a bug): please report it
 EXIT_BAD_INPUT = 2  # bad input or usage, missing file, output exists without --force
@@ -31,7 +33,7 @@ EXIT_INTERRUPTED = 130
 _EPILOG = """\
 the path, step by step:
   bayes-rmab ingest logs.csv beneficiaries.csv --out data.nc --budget 10 --state-names non-adherent,adherent
-  bayes-rmab fit data.nc --out posterior.nc            (MAP; --method nuts for intervals)
+  bayes-rmab fit data.nc --out posterior.nc            (method auto: {auto_rule})
   bayes-rmab summary posterior.nc
   bayes-rmab report data.nc posterior.nc --out report.html
   bayes-rmab plan data.nc posterior.nc --out plan.csv
@@ -52,22 +54,82 @@ before any work starts.
 
 _STATE_NAMES_HELP = "comma-separated names of the states, least engaged first (e.g. 'non-adherent,adherent')"
 
+# `fit`'s default method, in the words of `bayes_rmab.workflow.pipeline.DEFAULT_METHOD_RULE`: filled in only
+# when a help is printed (`_filled`), because that module brings xarray and pandas with it
+_AUTO_RULE = "{auto_rule}"
+# the library's defaults that live in modules too heavy to import for --help (JAX); a test checks them
+_TEMPERATURE = 0.1  # fit(temperature=...)
+_IMPUTATIONS = 8  # CutTransitions(imputations=...)
+
+
+def _filled(text: str) -> str:
+    if _AUTO_RULE not in text:
+        return text
+    from bayes_rmab.workflow.pipeline import DEFAULT_METHOD_RULE
+
+    return text.replace(_AUTO_RULE, DEFAULT_METHOD_RULE)
+
 
 class _Formatter(argparse.HelpFormatter):
     """Wraps paragraphs of the description one by one; shows defaults that say something."""
 
     def _fill_text(self, text, width, indent):
+        text = _filled(text)
         return "\n\n".join(super(_Formatter, self)._fill_text(part, width, indent) for part in text.split("\n\n"))
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if "default" not in text and action.default not in (None, False, argparse.SUPPRESS) and action.option_strings:
+        silent = action.default is None or action.default is False or action.default is argparse.SUPPRESS  # 0 is said
+        if "default" not in text and not silent and action.option_strings:
             text += " (default: %(default)s)"
-        return text
+        return _filled(text)
+
+
+class _RawFormatter(argparse.RawDescriptionHelpFormatter):
+    """The main help: description and epilog as written, the default method's rule filled in."""
+
+    def _fill_text(self, text, width, indent):
+        return super()._fill_text(_filled(text), width, indent)
 
 
 class _Untrusted(Exception):
     """The fit's diagnostics found problems and --strict was given."""
+
+
+def _add_fitting_arguments(parser: argparse.ArgumentParser, *, auto: bool) -> None:
+    """The options of a fit, for ``fit`` (``auto=True``: ``--method auto`` is the default) and ``demo``
+    (NUTS).  Every method default is read from the method objects (`bayes_rmab.inference.methods`), so
+    the help and the run say the library's numbers."""
+    defaults = {name: settings() for name, settings in methods.METHODS.items()}  # the methods' own defaults
+    names = ("auto", *methods.METHODS) if auto else tuple(methods.METHODS)
+    rule = f"auto: {_AUTO_RULE}, and the run says which and why; " if auto else ""
+    parser.add_argument("--model", default=None,
+                        help="built-in model (monotone, hierarchical, features, unconstrained) or the path of a "
+                        "model file; default: hierarchical when the data have risk groups, else monotone")
+    parser.add_argument("--method", choices=names, default="auto" if auto else "nuts",
+                        help=f"how to infer: {rule}map: fast best estimate, no intervals; nuts: full posterior with "
+                        "credible intervals (slower); vi: fast approximate posterior")
+    parser.add_argument("--temperature", type=float, default=_TEMPERATURE,
+                        help="how consistently experts follow their priorities (smaller: more consistent); "
+                        "fixes the scale of the rewards")
+    parser.add_argument("--epochs", type=int, default=defaults["map"].max_epochs,
+                        help="MAP: most optimisation steps (it stops earlier, at convergence)")
+    parser.add_argument("--steps", type=int, default=defaults["vi"].num_steps, help="VI optimisation steps")
+    parser.add_argument("--chains", type=int, default=defaults["nuts"].num_chains,
+                        help="NUTS chains (run in parallel on CPU cores)")
+    parser.add_argument("--warmup", type=int, default=defaults["nuts"].num_warmup, help="NUTS warm-up draws per chain")
+    parser.add_argument("--samples", type=int, default=None,
+                        help=f"posterior draws (NUTS: per chain) (default: NUTS {defaults['nuts'].num_samples}, "
+                        f"VI {defaults['vi'].num_samples})")
+    parser.add_argument("--transitions", choices=("joint", "cut", "fixed"), default=None,
+                        help="how to treat transitions estimated from call logs: joint (infer them with the rewards), "
+                        "cut (a fit per draw of the transitions from the logs alone, pooled; --imputations fits), "
+                        "fixed (taken as known: intervals too narrow); default: joint when the dataset records "
+                        "the logs (ingest, demo), else fixed")
+    parser.add_argument("--imputations", type=int, default=_IMPUTATIONS,
+                        help="cut: draws of the transitions, one fit each")
+    parser.add_argument("--strict", action="store_true",
+                        help="exit with code 3 when the fit's diagnostics say it is not trustworthy")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
         "rewards of a restless multi-armed bandit, learned from expert trajectories (who was called when), "
         "then a report with credible intervals and next week's call list.",
         epilog=_EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=_RawFormatter,
     )
     parser.add_argument("--version", action="version", version=f"bayes-rmab {__version__}")
     parser.add_argument("--traceback", action="store_true", help="show the full traceback of an unexpected error")
@@ -94,34 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
     seeded.add_argument("--seed", type=int, default=0, help="seed of every random choice in this step")
     forced = argparse.ArgumentParser(add_help=False)
     forced.add_argument("--force", action="store_true", help="replace existing output files")
-    fitting = argparse.ArgumentParser(add_help=False)
-    fitting.add_argument("--model", default=None,
-                         help="built-in model (monotone, hierarchical, features, unconstrained) or the path of a "
-                         "model file; default: hierarchical when the data have risk groups, else monotone")
-    fitting.add_argument("--method", choices=("map", "nuts", "vi"), default="map",
-                         help="map: fast best estimate, no intervals; nuts: full posterior with credible "
-                         "intervals (slower); vi: fast approximate posterior")
-    fitting.add_argument("--temperature", type=float, default=0.1,
-                         help="how consistently experts follow their priorities (smaller: more consistent); "
-                         "fixes the scale of the rewards")
-    fitting.add_argument("--epochs", type=int, default=1000,
-                         help="MAP: most optimisation steps (it stops earlier, at convergence)")
-    fitting.add_argument("--steps", type=int, default=2000, help="VI optimisation steps")
-    fitting.add_argument("--chains", type=int, default=4, help="NUTS chains (run in parallel on CPU cores)")
-    fitting.add_argument("--warmup", type=int, default=500, help="NUTS warm-up draws per chain")
-    fitting.add_argument("--samples", type=int, default=None,
-                         help="posterior draws (NUTS: per chain) (default: NUTS 1000, VI 500)")
-    fitting.add_argument("--transitions", choices=("joint", "cut", "fixed"), default=None,
-                         help="how to treat transitions estimated from call logs: joint (infer them with the rewards), "
-                         "cut (a fit per draw of the transitions from the logs alone, pooled; --imputations fits), "
-                         "fixed (taken as known: intervals too narrow); default: joint when the dataset records "
-                         "the logs (ingest, demo), else fixed")
-    fitting.add_argument("--imputations", type=int, default=8, help="cut: draws of the transitions, one fit each")
-    fitting.add_argument("--strict", action="store_true",
-                         help="exit with code 3 when the fit's diagnostics say it is not trustworthy")
-
     demo = commands.add_parser(
-        "demo", parents=[common, seeded, forced, fitting], formatter_class=_Formatter,
+        "demo", parents=[common, seeded, forced], formatter_class=_Formatter,
         help="run the whole path on the built-in demo cohort",
         description="Run the whole path on the built-in demo cohort (Kang et al. adherence dynamics, 100 "
         "beneficiaries in three risk groups, 26 weeks): write its call logs as CSV, ingest them, build expert "
@@ -129,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(NUTS by default: credible intervals, about a minute on 2 cores; --method map for a point estimate in "
         "seconds), check the fit, write the report and next week's call list, and say where each file is.",
     )
-    demo.set_defaults(method="nuts")
+    _add_fitting_arguments(demo, auto=False)
     demo.add_argument("--out", default="bayes-rmab-demo", help="folder for every output")
     demo.add_argument("--quick", action="store_true", help="a smaller cohort and fewer weeks: about a minute")
     demo.add_argument("--rate", type=float, default=0.5,
@@ -201,21 +237,25 @@ def build_parser() -> argparse.ArgumentParser:
     ingest.add_argument("--trajectories", type=int, default=3, help="ideal: number of trajectories")
 
     fit = commands.add_parser(
-        "fit", parents=[common, seeded, forced, fitting], formatter_class=_Formatter,
+        "fit", parents=[common, seeded, forced], formatter_class=_Formatter,
         help="infer the rewards from a dataset's expert trajectories",
         description="Infer the rewards the experts act on from the dataset's trajectories and write the posterior "
-        "(an ArviZ InferenceData NetCDF file). MAP (default) is fast and gives a best estimate only; NUTS gives "
-        "credible intervals and convergence diagnostics. The diagnostics are printed; with --strict an untrustworthy "
-        "fit exits with code 3 (the file is still written).",
+        "(an ArviZ InferenceData NetCDF file). The method, by default (--method auto): " + _AUTO_RULE + ". "
+        "NUTS gives credible intervals and convergence diagnostics; VI a fast approximate posterior (its "
+        "intervals can be too narrow); --method map a best estimate only, in seconds. The diagnostics are "
+        "printed; with --strict an untrustworthy fit exits with code 3 (the file is still written).",
     )
+    _add_fitting_arguments(fit, auto=True)
     fit.add_argument("dataset", help="dataset file (.nc) from ingest or simulate")
     fit.add_argument("--out", required=True, help="posterior file to write (.nc)")
 
     summary = commands.add_parser(
         "summary", parents=[common], formatter_class=_Formatter,
         help="print a fit's summary and diagnostics",
-        description="Print a posterior file's settings, its diagnostics in words, and the ArviZ summary table of "
-        "the identified reward differences (each state's reward above the least engaged state's).",
+        description="Print the ArviZ summary table of a posterior file's identified reward differences (each "
+        "state's reward above the least engaged state's; one row per beneficiary and state) and of any parameter "
+        "the diagnostics flagged, then the fit's settings and its verdict in words: last, so that they stay on "
+        "the screen.",
     )
     summary.add_argument("posterior", help="posterior file (.nc) from fit")
     summary.add_argument("--strict", action="store_true", help="exit with code 3 when the diagnostics found problems")
@@ -573,23 +613,14 @@ def _build_dataset(args, logs, experts, *, budget, state_names, discount, progre
 
 def _fit(args, dataset, progress):
     from bayes_rmab.inference.fitting import fit
-    from bayes_rmab.inference.methods import MAP, NUTS, VI
     from bayes_rmab.inference.uncertain_transitions import CutTransitions
     from bayes_rmab.workflow.pipeline import default_model
 
     model = args.model or default_model(dataset)
-    if args.samples is None:
-        args.samples = (NUTS() if args.method == "nuts" else VI()).num_samples
     if model == "hierarchical" and dataset.risk_groups is None:
         raise ValueError("the hierarchical model needs risk groups, and this dataset has none; use --model monotone")
-    for name in ("epochs", "steps", "chains", "warmup", "samples"):
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name} must be a positive integer; got {getattr(args, name)}")
-    detail = {
-        "map": f"MAP, L-BFGS to convergence, at most {args.epochs} steps",
-        "vi": f"VI, {args.steps} steps",
-        "nuts": f"NUTS, {_count(args.chains, 'chain')} x ({args.warmup} warm-up + {args.samples} draws)",
-    }[args.method]
+    method = _method(args)
+    detail = _method_words(method)
     transitions = args.transitions
     if transitions is None:
         transitions = "joint" if dataset.transition_concentration is not None else "fixed"
@@ -598,11 +629,6 @@ def _fit(args, dataset, progress):
         detail += f", {_count(args.imputations, 'imputation')} of the transitions"
     else:
         detail += f", transitions {transitions}"
-    method = {
-        "map": lambda: MAP(max_epochs=args.epochs),
-        "vi": lambda: VI(num_steps=args.steps, num_samples=args.samples),
-        "nuts": lambda: NUTS(num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples),
-    }[args.method]()
     progress.step(f"fitting model {model!r} ({detail}; the first run compiles, which takes a while)")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the problems are reported below, in words
@@ -612,6 +638,38 @@ def _fit(args, dataset, progress):
         )
     progress.done()
     return result
+
+
+def _method(args):
+    """The settings object of ``args.method`` (``auto`` resolved before) with its flags applied; the flags'
+    defaults are the object's own (`_add_fitting_arguments`), and ``--samples`` left out keeps them."""
+    settings = {
+        "map": dict(max_epochs=args.epochs),
+        "vi": dict(num_steps=args.steps, num_samples=args.samples),
+        "nuts": dict(num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples),
+    }[args.method]
+    return methods.METHODS[args.method](**{name: value for name, value in settings.items() if value is not None})
+
+
+def _method_words(method) -> str:
+    if method.name == "map":
+        return f"MAP, L-BFGS to convergence, at most {_count(method.max_epochs, 'step')}"
+    if method.name == "vi":
+        return f"VI, {_count(method.num_steps, 'step')}"
+    return f"NUTS, {_count(method.num_chains, 'chain')} x ({method.num_warmup} warm-up + {method.num_samples} draws)"
+
+
+def _resolve_method(args, dataset) -> None:
+    """``--method auto``: the library's rule (`bayes_rmab.workflow.pipeline.default_method`), said in one line;
+    with NUTS, one CPU device per chain, as an explicit ``--method nuts`` gets in `main`."""
+    if args.method != "auto":
+        return
+    from bayes_rmab.workflow.pipeline import default_method
+
+    args.method, reason = default_method(dataset)
+    _say(args, f"method: {args.method.upper()} ({reason})")
+    if args.method == "nuts" and args.chains > 1:
+        _set_cpu_devices(args.chains)  # JAX has not computed anything yet: only the dataset was read
 
 
 def _diagnostics_lines(result, ppc=None) -> list[str]:
@@ -770,6 +828,7 @@ def _command_fit(args) -> int:
     from bayes_rmab.core.data import load_dataset
 
     dataset = load_dataset(args.dataset)
+    _resolve_method(args, dataset)
     progress = _Progress(args.quiet)
     result = _fit(args, dataset, progress)
     path = result.save(args.out, overwrite=args.force)
@@ -794,8 +853,10 @@ def _command_summary(args) -> int:
     heading = ("reward differences (each state's reward above the least engaged state's)"
                + (", and the parameters the diagnostics flagged" if flagged else "") + interval + ":")
     with pd.option_context("display.max_rows", 200, "display.width", 120, "display.max_columns", 20):
-        _say(args, "\n".join([str(result).splitlines()[0], f"  settings: {settings}", *_diagnostics_lines(result),
-                              "", heading, table.to_string()]))
+        rows = table.to_string()
+    # the table first (one row per arm: 100 on the demo) and the verdict last, where the terminal leaves it
+    _say(args, "\n".join([heading, rows, "", str(result).splitlines()[0], f"  settings: {settings}",
+                          *_diagnostics_lines(result)]))
     if args.strict and result.problems:
         raise _Untrusted("the fit is not trustworthy (see above); exit code 3 because of --strict")
     return EXIT_OK

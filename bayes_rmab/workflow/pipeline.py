@@ -29,9 +29,9 @@ from bayes_rmab.workflow.experts import ExpertTrajectories, edit_weeks, ideal_pa
 from bayes_rmab.workflow.ingest import CallLogs, estimate_transitions, logs_to_dataset, read_expert_decisions
 
 __all__ = [
-    "DecisionsFile", "EditWeeks", "IdealPatterns", "ReportOutputs", "build_dataset", "call_rates",
-    "current_rule_allocation", "current_rule_plan",
-    "default_model", "last_states", "plan_next_week", "write_outputs",
+    "DEFAULT_METHOD_RULE", "DecisionsFile", "EditWeeks", "IdealPatterns", "NUTS_MAX_ARMS", "ReportOutputs",
+    "build_dataset", "call_rates", "current_rule_allocation", "current_rule_plan",
+    "default_method", "default_model", "last_states", "plan_next_week", "write_outputs",
 ]
 
 
@@ -129,6 +129,26 @@ def _expert_trajectories(logs, experts, transitions, budget, discount, seed) -> 
     raise TypeError(
         f"experts must be EditWeeks, IdealPatterns, DecisionsFile or ExpertTrajectories; got {type(experts).__name__}"
     )
+
+
+# ``bayes-rmab fit --method auto``: NUTS up to this many beneficiaries, VI above.  NUTS's intervals are the
+# ones that cover (README, "Do the intervals cover?"); VI's can be too narrow, but at programme scale
+# NUTS's time and memory grow past a working day, and VI stays linear in N (README, "Programme scale").
+NUTS_MAX_ARMS = 1_000
+DEFAULT_METHOD_RULE = f"NUTS for up to {NUTS_MAX_ARMS:,} beneficiaries, VI above"
+
+
+def default_method(dataset: RMABDataset) -> tuple[str, str]:
+    """The method ``bayes-rmab fit`` uses by default (``--method auto``), and why, in words.
+
+    ``("nuts", "100 beneficiaries; VI is used above 1,000")`` up to `NUTS_MAX_ARMS` beneficiaries,
+    else ``("vi", "5,000 beneficiaries; NUTS is used up to 1,000")`` (`DEFAULT_METHOD_RULE`).  The one
+    place of this rule: the command line calls it, and the library's `fit` keeps its own default, ``MAP()``.
+    """
+    n_arms = dataset.problem.n_arms
+    if n_arms <= NUTS_MAX_ARMS:
+        return "nuts", f"{n_arms:,} beneficiaries; VI is used above {NUTS_MAX_ARMS:,}"
+    return "vi", f"{n_arms:,} beneficiaries; NUTS is used up to {NUTS_MAX_ARMS:,}"
 
 
 def default_model(dataset: RMABDataset) -> str:

@@ -87,7 +87,7 @@ def test_whole_path(path_run):
     assert plan["probability_in_top_k"].between(0, 1).all()
     last = json.loads(dataset.attrs["last_logged_states"])
     states = dict(zip(dataset.arm_ids, last))
-    assert all(states[i] == s for i, s in zip(plan["id"], plan["state"]))
+    assert all(dataset.state_names[states[i]] == s for i, s in zip(plan["id"], plan["state"]))  # --state-names
 
     # the logs' uncertainty about the transitions went through: recorded, fitted jointly, reported
     assert dataset.transition_counts is not None and dataset.transition_concentration is not None
@@ -209,3 +209,132 @@ def test_demo_passes_its_cohort_choices_on(tmp_path, monkeypatch, flags, want):
     monkeypatch.setattr(cohort_module, "demo_cohort", stop)
     main(["demo", "--out", str(tmp_path / "demo"), "--quiet", *flags])
     assert {name: seen[name] for name in want} == want
+
+
+# ---------------------------------------------------------------------------------------------------
+# defaults: what the help says is what the run does (issues 19 and 25)
+
+# what each command needs to parse at all: its positional arguments and required options
+MINIMAL_ARGS = {
+    "demo": [], "simulate": ["--out", "x.nc"], "ingest": ["a.csv", "b.csv", "--out", "x.nc"],
+    "fit": ["d.nc", "--out", "x.nc"], "summary": ["p.nc"], "report": ["d.nc", "p.nc", "--out", "r.html"],
+    "plan": ["d.nc", "p.nc", "--out", "p.csv"],
+}
+
+
+def help_text(capsys, *argv):
+    assert main([*argv, "--help"]) == EXIT_OK
+    return capsys.readouterr().out
+
+
+def option_helps(text):
+    """{dest: the option's help, on one line} from a command's --help."""
+    options, current = {}, None
+    for line in text.splitlines():
+        if re.match(r"\s{2}-", line):
+            flags = re.findall(r"--([a-z][a-z0-9-]*)", line.split("  ")[1] if "  " in line.strip() else line)
+            current = flags[0].replace("-", "_") if flags else None
+            options[current] = line
+        elif current and line.startswith(" " * 6):
+            options[current] += " " + line.strip()
+        elif not line.strip():
+            current = None
+    return {dest: " ".join(words.split()) for dest, words in options.items() if dest}
+
+
+@pytest.mark.parametrize("command", sorted(MINIMAL_ARGS))
+def test_help_states_the_defaults_the_command_uses(command, capsys):
+    """Every "(default: X)" in a command's --help is the value the parsed arguments hold (a parent parser
+    shared between commands once made fit's help say map while it ran nuts)."""
+    from bayes_rmab.workflow.cli import build_parser
+
+    parsed = vars(build_parser().parse_args([command, *MINIMAL_ARGS[command]]))
+    # "(default: 4)", or "'estimate' (default)" where the value starts a sentence
+    stated = {dest: re.search(r"\(default: ([^()]*(?:\([^()]*\))?[^()]*)\)|'?([\w.-]+)'? \(default\)", words)
+              for dest, words in option_helps(help_text(capsys, command)).items()}
+    stated = {dest: match[1] or match[2] for dest, match in stated.items() if match}
+    assert stated or command == "summary", "no defaults found in the help"
+    for dest, value in stated.items():
+        if parsed[dest] is not None:  # None: decided later, and the help says how ("the dataset's K")
+            assert value == str(parsed[dest]), (command, dest, value, parsed[dest])
+    required = {arg[2:].replace("-", "_") for arg in MINIMAL_ARGS[command] if arg.startswith("--")}
+    for dest, value in parsed.items():  # and a default that is a value is stated (0 too)
+        if dest in stated or dest in required or dest not in option_helps(help_text(capsys, command)):
+            continue
+        assert value is None or isinstance(value, bool), (command, dest, value)
+
+
+def test_cli_defaults_are_the_librarys(capsys):
+    """The method settings come from the method objects; the two literals kept for a JAX-free --help equal
+    the library's defaults."""
+    import inspect
+
+    from bayes_rmab.inference.fitting import fit
+    from bayes_rmab.inference.methods import METHODS, NUTS, VI
+    from bayes_rmab.inference.uncertain_transitions import CutTransitions
+    from bayes_rmab.workflow.cli import _method, build_parser
+
+    args = build_parser().parse_args(["fit", "d.nc", "--out", "x.nc"])
+    assert args.temperature == inspect.signature(fit).parameters["temperature"].default
+    assert args.imputations == CutTransitions().imputations
+    for name, settings in METHODS.items():
+        args.method = name
+        assert _method(args) == settings()  # no flag given: the object's own defaults, all of them
+    samples = option_helps(help_text(capsys, "fit"))["samples"]
+    assert f"(default: NUTS {NUTS().num_samples}, VI {VI().num_samples})" in samples
+    args.method, args.samples, args.chains = "nuts", 7, 2
+    assert _method(args) == NUTS(num_chains=2, num_samples=7)
+
+
+def test_default_method_rule():
+    from types import SimpleNamespace
+
+    from bayes_rmab.workflow.pipeline import NUTS_MAX_ARMS, default_method
+
+    def cohort(n):
+        return SimpleNamespace(problem=SimpleNamespace(n_arms=n))
+
+    assert default_method(cohort(100)) == ("nuts", "100 beneficiaries; VI is used above 1,000")
+    assert default_method(cohort(NUTS_MAX_ARMS))[0] == "nuts"
+    assert default_method(cohort(NUTS_MAX_ARMS + 1)) == ("vi", "1,001 beneficiaries; NUTS is used up to 1,000")
+
+
+@pytest.mark.parametrize("flags, want, line", [
+    ([], "nuts", "method: NUTS (13 beneficiaries; VI is used above 1,000)\n"),
+    (["--method", "map"], "map", None),
+    (["--method", "vi", "--steps", "5"], "vi", None),
+])
+def test_fit_default_is_stated_identically_in_help_readme_and_run(path_run, tmp_path, monkeypatch, capsys, flags,
+                                                                  want, line):
+    """fit's default method: one sentence (pipeline.DEFAULT_METHOD_RULE) in `bayes-rmab --help`, `fit --help`
+    and the README, and the run says which it chose and why; an explicit --method is obeyed."""
+    from pathlib import Path
+
+    import bayes_rmab.inference.fitting as fitting
+    import bayes_rmab.workflow.cli as cli
+    from bayes_rmab.workflow.pipeline import DEFAULT_METHOD_RULE
+
+    words = lambda text: " ".join(text.split())  # noqa: E731
+    assert f"(method auto: {DEFAULT_METHOD_RULE})" in words(help_text(capsys))
+    fit_help = words(help_text(capsys, "fit"))
+    assert f"by default (--method auto): {DEFAULT_METHOD_RULE}." in fit_help
+    assert f"auto: {DEFAULT_METHOD_RULE}, and the run says which and why" in fit_help and "(default: auto)" in fit_help
+    readme = words((Path(__file__).parents[2] / "README.md").read_text(encoding="utf-8"))
+    assert f"`bayes-rmab fit --method auto`, the default: {DEFAULT_METHOD_RULE}" in readme
+
+    seen, devices = {}, []
+
+    def stop(dataset, **options):
+        seen.update(options)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(fitting, "fit", stop)
+    monkeypatch.setattr(cli, "_set_cpu_devices", devices.append)  # no XLA_FLAGS left for later tests' children
+    _, paths = path_run
+    main(["fit", str(paths["data.nc"]), "--out", str(tmp_path / "p.nc"), *flags])
+    out = capsys.readouterr().out
+    assert seen["method"].name == want
+    if line is None:
+        assert "method:" not in out
+    else:
+        assert out == line and devices == [4]  # NUTS's chains in parallel, as with --method nuts
