@@ -211,14 +211,16 @@ def test_readme_blocks_run(tmp_path):
     started = time.perf_counter()
     done = subprocess.run([sys.executable, "driver.py", "blocks.json", "2"], cwd=tmp_path, env=environment,
                           capture_output=True, text=True, timeout=3600)
-    print(done.stdout[-6000:], f"\nall blocks: {time.perf_counter() - started:.0f} s")
+    print(*(line for line in done.stdout.splitlines() if line.startswith("=== ")), sep="\n")
+    print(f"all blocks, Python ones twice: {time.perf_counter() - started:.0f} s")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     out = done.stdout
     assert out.count("method: NUTS (100 beneficiaries; VI is used above 1,000)") == 3  # Python twice, the CLI's fit
     assert len(re.findall(r"stopped after \d+ epochs: (?:gradient|loss)", out)) == 2  # the DF-IRL kernel converged
     assert out.count("one value per decision step") == 2  # the quick start's pointwise layout, as the README says
     cli = next(part for part in out.split("=== run 1, block ") if "cli_fit" in part and "(bash)" in part[:20])
-    assert cli.rindex("rewards[") < cli.index("verdict:")  # summary: the table first, the verdict last
+    summary = cli[cli.index("reward differences (each state's"):]
+    assert summary.rindex("rewards[") < summary.index("verdict:")  # summary: the table first, the verdict last
     for name in ("demo/plan.csv", "python_fit/report.csv", "python_fit/plan.csv", "cli_fit/plan.csv",
                  "cli_fit/report.html", "quickstart.nc"):
         assert (tmp_path / name).is_file(), name
