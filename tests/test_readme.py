@@ -4,8 +4,8 @@ ones.
 
 Which block runs where: the install line of "Two commands" is not run (the suite runs inside the
 installed package) and neither is its `pytest` block (this suite) nor the signature block (checked
-against `inspect.signature`).  Every other block fits a model, so `test_readme_blocks_run` is `slow`:
-``pytest -m slow tests/test_readme.py``.
+against `inspect.signature`).  Every other block fits a model or uses the quick start's problem, so
+`test_readme_blocks_run` is `slow` (about 10 minutes on 2 busy cores): ``pytest -m slow tests/test_readme.py``.
 """
 
 from __future__ import annotations
