@@ -232,7 +232,7 @@ def write_outputs(
     """The posterior predictive check (``draws`` simulations), next week's plan and the report at ``path``
     (HTML, and its numbers beside it as CSV): what ``bayes-rmab report`` does."""
     from bayes_rmab.inference.ppc import posterior_predictive_check
-    from bayes_rmab.workflow.report import write_report
+    from bayes_rmab.workflow.report_html import write_report
 
     say = progress or (lambda message: None)
     say(f"posterior predictive check ({draws} simulations)")

@@ -1,16 +1,17 @@
 """A report for health partners: one self-contained HTML file and a CSV of the numbers in it.
 
-`write_report` explains a fit to someone who has never heard of Whittle indices: what the
+`bayes_rmab.workflow.report_html.write_report` explains a fit to someone who has never heard of Whittle indices: what the
 programme's experts seem to value (the learned reward of each engagement state, as a *difference*
 from the least engaged state, since only differences are identified), per risk group and per
 beneficiary with 90% credible intervals; a forest plot; whether the fit can be trusted, in plain
 words; a posterior predictive check; and how the learned priorities would change who gets called
 next week compared with the programme's current rule.
 
-Numbers and page are apart: `report_numbers` (this module) computes everything the report shows as
-plain data (a `ReportNumbers` of NamedTuples and DataFrames); `report_table` turns it into the CSV and
+Numbers and page are apart, and the page imports the numbers, never the other way round:
+`report_numbers` (this module) computes everything the report shows as plain data (a `ReportNumbers`
+of NamedTuples and DataFrames); `report_table` turns it into the CSV and
 `bayes_rmab.workflow.report_html.render_html` into the page (its plots and HTML, nothing computed
-there but formatting); `write_report` does both and writes the files.  The verdict comes from the
+there but formatting); `bayes_rmab.workflow.report_html.write_report` does both and writes the files.  The verdict comes from the
 problems' codes (`bayes_rmab.inference.diagnostics.verdict`), never from their wording.
 
 The HTML has no external assets (plots are base64 PNG ``data:`` URIs, styles are inline, no
@@ -36,17 +37,14 @@ from __future__ import annotations
 import json
 import math
 import ntpath
-import os
 import re
 from collections import Counter
-from pathlib import Path
 from typing import Mapping, NamedTuple
 
 import numpy as np
 import pandas as pd
 
 from bayes_rmab.core.data import group_order
-from bayes_rmab.core.files import atomic_path
 from bayes_rmab.inference.diagnostics import Verdict, verdict
 
 __all__ = [
@@ -65,7 +63,6 @@ __all__ = [
     "report_table",
     "reward_differences",
     "uncertainty_sources",
-    "write_report",
 ]
 
 _DIFFERENCE_COLUMNS = ("level", "id", "risk_group", "state", "compared_with", "mean", "median", "q05", "q95", "draws")
@@ -457,57 +454,6 @@ def check_same_arms(result, dataset) -> None:
             f"{fitted[first] if first < len(fitted) else 'none'!r} vs {own[first] if first < len(own) else 'none'!r}); "
             "was this posterior fitted on this dataset?"
         )
-
-
-# ---------------------------------------------------------------------------------------------------
-# the report
-
-
-def write_report(
-    path: str | os.PathLike,
-    result,
-    dataset,
-    *,
-    ppc=None,
-    plan=None,
-    current_rule_plan=None,
-    overwrite: bool = False,
-    title: str | None = None,
-) -> tuple[Path, Path]:
-    """Write the report: ``path`` (HTML) and, beside it, the same name with ``.csv`` (the numbers).
-
-    Parameters
-    ----------
-    path : the HTML file; the CSV is ``path`` with its suffix replaced by ``.csv``
-    result : FitResult
-    dataset : RMABDataset the posterior was fitted on
-    ppc : PPCResult, optional; adds the posterior predictive check section
-    plan : CallPlan, optional (`bayes_rmab.workflow.planning.plan_calls`); adds next week's call list
-    current_rule_plan : what the programme would do instead: a ``{risk group: calls}`` mapping (e.g.
-        `bayes_rmab.workflow.pipeline.current_rule_plan`), or a CallPlan / DataFrame with ``risk_group`` and ``call`` columns
-    overwrite : replace existing files; without it an existing HTML or CSV is a ``FileExistsError``
-    title : the page title
-
-    Returns
-    -------
-    (html_path, csv_path)
-    """
-    html_path = Path(path)
-    csv_path = html_path.with_suffix(".csv")
-    if html_path == csv_path:
-        raise ValueError(f"the report path {str(html_path)!r} must not end in .csv; give the .html path")
-    for target in (html_path, csv_path):
-        if target.exists() and not overwrite:
-            raise FileExistsError(f"{str(target)!r} already exists; pass overwrite=True (--force) to replace it")
-    from bayes_rmab.workflow.report_html import render_html  # the page's modules import this one
-
-    numbers = report_numbers(result, dataset, ppc=ppc, plan=plan, current_rule_plan=current_rule_plan)
-    page = render_html(numbers, title=title)
-    with atomic_path(csv_path, overwrite=overwrite) as temporary:
-        report_table(numbers).to_csv(temporary, index=False, float_format="%.7g")
-    with atomic_path(html_path, overwrite=overwrite) as temporary:
-        temporary.write_text(page, encoding="utf-8")
-    return html_path, csv_path
 
 
 # ---------------------------------------------------------------------------------------------------

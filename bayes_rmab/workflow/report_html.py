@@ -1,4 +1,5 @@
-"""The report's page: `ReportNumbers` (`bayes_rmab.workflow.report`) as self-contained HTML, and its plots.
+"""The report's page: `ReportNumbers` (`bayes_rmab.workflow.report`) as self-contained HTML, its plots,
+and `write_report`, which writes the page and the CSV of its numbers.
 
 Nothing is computed here beyond formatting.  The plots are sized to stay readable when the page
 shrinks them to a phone's width; the page has no external assets and no fixed width (see
@@ -11,14 +12,19 @@ import base64
 import html
 import io
 import math
+import os
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from bayes_rmab.core.files import atomic_path
 from bayes_rmab.inference.diagnostics import Verdict, plain_words
-from bayes_rmab.workflow.report import ALL, ModelCheck, Overview, PlanComparison, ReportNumbers
+from bayes_rmab.workflow.report import (
+    ALL, ModelCheck, Overview, PlanComparison, ReportNumbers, report_numbers, report_table,
+)
 
-__all__ = ["forest_plot", "model_check_plot", "render_html"]
+__all__ = ["forest_plot", "model_check_plot", "render_html", "write_report"]
 
 # ---------------------------------------------------------------------------------------------------
 # plots: sized to stay readable when the page shrinks them to a phone's width (about 390 px)
@@ -518,3 +524,52 @@ _PAGE = """<!DOCTYPE html>
 </body>
 </html>
 """
+
+
+# ---------------------------------------------------------------------------------------------------
+# the files
+
+
+def write_report(
+    path: str | os.PathLike,
+    result,
+    dataset,
+    *,
+    ppc=None,
+    plan=None,
+    current_rule_plan=None,
+    overwrite: bool = False,
+    title: str | None = None,
+) -> tuple[Path, Path]:
+    """Write the report: ``path`` (HTML) and, beside it, the same name with ``.csv`` (the numbers).
+
+    Parameters
+    ----------
+    path : the HTML file; the CSV is ``path`` with its suffix replaced by ``.csv``
+    result : FitResult
+    dataset : RMABDataset the posterior was fitted on
+    ppc : PPCResult, optional; adds the posterior predictive check section
+    plan : CallPlan, optional (`bayes_rmab.workflow.planning.plan_calls`); adds next week's call list
+    current_rule_plan : what the programme would do instead: a ``{risk group: calls}`` mapping (e.g.
+        `bayes_rmab.workflow.pipeline.current_rule_plan`), or a CallPlan / DataFrame with ``risk_group`` and ``call`` columns
+    overwrite : replace existing files; without it an existing HTML or CSV is a ``FileExistsError``
+    title : the page title
+
+    Returns
+    -------
+    (html_path, csv_path)
+    """
+    html_path = Path(path)
+    csv_path = html_path.with_suffix(".csv")
+    if html_path == csv_path:
+        raise ValueError(f"the report path {str(html_path)!r} must not end in .csv; give the .html path")
+    for target in (html_path, csv_path):
+        if target.exists() and not overwrite:
+            raise FileExistsError(f"{str(target)!r} already exists; pass overwrite=True (--force) to replace it")
+    numbers = report_numbers(result, dataset, ppc=ppc, plan=plan, current_rule_plan=current_rule_plan)
+    page = render_html(numbers, title=title)
+    with atomic_path(csv_path, overwrite=overwrite) as temporary:
+        report_table(numbers).to_csv(temporary, index=False, float_format="%.7g")
+    with atomic_path(html_path, overwrite=overwrite) as temporary:
+        temporary.write_text(page, encoding="utf-8")
+    return html_path, csv_path

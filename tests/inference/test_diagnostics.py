@@ -18,7 +18,7 @@ from bayes_rmab.inference.fitting import FitResult, diagnose, load_fit
 from bayes_rmab.baseline.maxent import maxent_irl
 from bayes_rmab.inference.ppc import posterior_predictive_check
 from bayes_rmab.core.problem import RMAB, Trajectories
-from bayes_rmab.workflow.report import write_report
+from bayes_rmab.workflow.report_html import write_report
 
 
 @pytest.fixture(scope="module")

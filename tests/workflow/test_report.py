@@ -16,9 +16,8 @@ from bayes_rmab.inference.fitting import FitResult
 from bayes_rmab.inference.ppc import CHECKS, COLUMNS, PPCResult
 from bayes_rmab.workflow.planning import CallPlan
 from bayes_rmab.core.problem import Trajectories
-from bayes_rmab.workflow.report import (
-    CSV_COLUMNS, model_check, provenance, report_numbers, write_report,
-)
+from bayes_rmab.workflow.report import CSV_COLUMNS, model_check, provenance, report_numbers
+from bayes_rmab.workflow.report_html import write_report
 
 EVIL = "<script>alert('x')</script>&"
 SIMULATIONS = 200
