@@ -19,7 +19,7 @@ import numpyro
 import numpyro.distributions as dist
 
 from bayes_rmab.core.likelihood import expert_factor
-from bayes_rmab.inference.modelling import rewards_from_increments
+from bayes_rmab.inference.modelling import rewards_from_increments, spread_prior
 
 MAX_SPREAD = 0.5  # default upper bound of the arm-level spread of log increments
 
@@ -31,12 +31,6 @@ DIMS = {
     "increments": ["arm", "increment"],
     "rewards": ["arm", "state"],
 }
-
-
-def spread_prior(max_spread):
-    """``max_spread * Beta(2, 2)``: mean ``max_spread / 2``, density ``6 x (1 - x) / max_spread``, ``x = spread / max_spread``."""
-    scale = dist.transforms.AffineTransform(0.0, float(max_spread), domain=dist.constraints.unit_interval)
-    return dist.TransformedDistribution(dist.Beta(2.0, 2.0), scale)
 
 
 def model(data, context):

@@ -17,8 +17,9 @@ A model file (see ``models/monotone.py``) is a plain Python module that defines
 * optionally ``init_values(data, context) -> dict``: where MAP starts (default: the prior median),
 * optionally ``predict(posterior, features, rng_key) -> (draws, N_new, M)`` rewards for new arms.
 
-Helpers for model files: `rewards_from_increments` (the anchored, monotone reward table) and
-`encode_groups` (the risk-group codes a model sees in ``context.groups``).
+Helpers for model files: `rewards_from_increments` (the anchored, monotone reward table),
+`spread_prior` (a bounded prior for the spread of arms around a shared level) and `encode_groups`
+(the risk-group codes a model sees in ``context.groups``).
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ import numpy as np
 
 from bayes_rmab.core.data import group_order
 
-__all__ = ["ModelContext", "ModelSpec", "encode_groups", "load_model", "rewards_from_increments", "BUILTIN_MODELS"]
+__all__ = ["ModelContext", "ModelSpec", "encode_groups", "load_model", "rewards_from_increments", "spread_prior",
+           "BUILTIN_MODELS"]
 
 BUILTIN_MODELS = ("monotone", "hierarchical", "features", "unconstrained")
 
@@ -105,6 +107,17 @@ def rewards_from_increments(increments):
     make the rewards monotone in the state.
     """
     return jnp.concatenate([jnp.zeros_like(increments[..., :1]), jnp.cumsum(increments, axis=-1)], axis=-1)
+
+
+def spread_prior(max_spread):
+    """``max_spread * Beta(2, 2)``: mean ``max_spread / 2``, density ``6 x (1 - x) / max_spread``, ``x = spread / max_spread``.
+
+    For a spread of log increments around a shared level (``models/hierarchical.py`` says why bounded,
+    and why a density that vanishes at both bounds)."""
+    import numpyro.distributions as dist
+
+    scale = dist.transforms.AffineTransform(0.0, float(max_spread), domain=dist.constraints.unit_interval)
+    return dist.TransformedDistribution(dist.Beta(2.0, 2.0), scale)
 
 
 def encode_groups(groups, n_arms: int) -> tuple[np.ndarray | None, list[str] | None]:
