@@ -19,6 +19,7 @@ __all__ = [
     "random_transitions",
     "rollout",
     "start_states",
+    "sample_actions",
     "sample_k_subset",
     "SAMPLINGS",
 ]
@@ -136,7 +137,7 @@ def _simulate(key, transitions, indices, start, temperature, *, horizon, budget,
     def step(states, step_key):  # states: (J, N)
         action_key, move_key = jax.random.split(step_key)
         scores = indices[arms, states]
-        actions = _sample_actions(action_key, scores, budget, temperature, sampling)
+        actions = sample_actions(action_key, scores, budget, temperature=temperature, sampling=sampling)
         next_distribution = transitions[arms, states, actions]  # (J, N, M)
         next_states = jax.random.categorical(move_key, jnp.log(next_distribution), axis=-1)
         return next_states.astype(jnp.int32), (states, actions)
@@ -145,22 +146,30 @@ def _simulate(key, transitions, indices, start, temperature, *, horizon, budget,
     return jnp.swapaxes(states, 0, 1), jnp.swapaxes(actions, 0, 1)  # (J, H, N)
 
 
-def _sample_actions(key, scores, budget, temperature, sampling) -> Array:
-    """scores: (J, N) -> actions (J, N) int32."""
+def sample_actions(key, scores: Array, budget: int, *, temperature, sampling: str = "bernoulli") -> Array:
+    """The expert's actions at given index scores: the one sampler of expert actions (rollouts, the
+    fit's posterior predictive, the posterior predictive check).  scores: (..., N) -> (..., N) int32.
+
+    ``sampling``: ``"bernoulli"`` (each arm with its soft top-k probability), ``"exact_k"`` (exactly
+    ``budget`` arms, ``P(A) ∝ exp(sum_{i in A} scores_i / temperature)``), ``"top_k"`` (the ``budget``
+    largest scores, ties at random).  Every row of the leading axes gets its own randomness.
+    """
     if sampling == "bernoulli":
         p = soft_topk(scores, budget, temperature=temperature)
         return jax.random.bernoulli(key, p).astype(jnp.int32)
+    rows = scores.reshape(-1, scores.shape[-1])
+    keys = jax.random.split(key, rows.shape[0])
     if sampling == "top_k":
-        # random tie-breaking, drawn afresh for every trajectory (one shared order would make
-        # all trajectories break a tie the same way at each step)
-        keys = jax.random.split(key, scores.shape[0])
-        order = jax.vmap(lambda k: jax.random.permutation(k, scores.shape[-1]))(keys)  # (J, N)
+        # random tie-breaking, drawn afresh for every row (one shared order would make all
+        # trajectories break a tie the same way at each step)
+        order = jax.vmap(lambda k: jax.random.permutation(k, rows.shape[-1]))(keys)  # (rows, N)
         # the top-k of the shuffled scores prefers the earlier shuffled position: a random arm
-        chosen = top_k_mask(jnp.take_along_axis(scores, order, axis=-1), budget)
-        rows = jnp.arange(scores.shape[0])[:, None]
-        return jnp.zeros(scores.shape, jnp.int32).at[rows, order].set(chosen.astype(jnp.int32))
-    keys = jax.random.split(key, scores.shape[0])
-    return jax.vmap(sample_k_subset, in_axes=(0, 0, None))(keys, scores / temperature, budget)
+        chosen = top_k_mask(jnp.take_along_axis(rows, order, axis=-1), budget)
+        index = jnp.arange(rows.shape[0])[:, None]
+        actions = jnp.zeros(rows.shape, jnp.int32).at[index, order].set(chosen.astype(jnp.int32))
+    else:
+        actions = jax.vmap(sample_k_subset, in_axes=(0, 0, None))(keys, rows / temperature, budget)
+    return actions.reshape(scores.shape)
 
 
 def sample_k_subset(key, logits, k) -> Array:
