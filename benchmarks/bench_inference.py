@@ -339,8 +339,8 @@ def _start_profile(job) -> dict:
         return wrapper
 
     names = {
-        "expert_data": "expert_data (index tables)", "_run_svi": "SVI (compile + steps)", "_run_nuts": "NUTS (compile + sampling)",
-        "_inference_data": "InferenceData (log-lik + ArviZ)", "diagnose": "diagnose",
+        "expert_data": "expert_data (index tables)", "run_map": "MAP (compile + steps)", "run_vi": "VI (compile + steps)",
+        "run_nuts": "NUTS (compile + sampling)", "to_inference_data": "InferenceData (log-lik + ArviZ)", "diagnose": "diagnose",
     }
     for attribute, label in names.items():
         setattr(inference, attribute, timed(label, getattr(inference, attribute)))

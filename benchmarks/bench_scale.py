@@ -168,7 +168,7 @@ def _worker(job: dict) -> dict:
             if job.get("transitions") == "joint":
                 dataset = br.RMABDataset(problem, trajectories, transition_concentration=20 * problem.transitions)
             result = br.fit(dataset, method=method, progress_bar=False, seed=job["seed"],
-                            transitions=job.get("transitions", "fixed"))
+                            transition_mode=job.get("transitions", "fixed"))
         out["seconds"] = time.perf_counter() - start
         out["finite"] = bool(np.isfinite(result.rewards()).all())
     out["peak_mib"] = rss_mib()

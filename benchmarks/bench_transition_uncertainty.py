@@ -65,7 +65,7 @@ def main(args: argparse.Namespace) -> list[dict]:
                 warnings.simplefilter("ignore")
                 result = br.fit(dataset, method=method, seed=seed, progress_bar=False)
             seconds = time.perf_counter() - start
-            row = dict(stage=stage, seed=seed, n_arms=n, transitions=result.transitions, seconds=round(seconds, 1),
+            row = dict(stage=stage, seed=seed, n_arms=n, transitions=result.transition_mode, seconds=round(seconds, 1),
                        problems=len(result.problems))
             if stage == "nuts":
                 posterior = result.idata.posterior

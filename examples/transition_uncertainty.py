@@ -117,14 +117,14 @@ def main(args: argparse.Namespace) -> dict:
             for method_name in args.methods:
                 for mode in args.modes:
                     dataset = known if mode == "known" else from_logs
-                    transitions = "fixed" if mode == "known" else mode
+                    transition_mode = "fixed" if mode == "known" else mode
                     if mode == "cut":
-                        transitions = br.CutTransitions(imputations=args.imputations)
+                        transition_mode = br.CutTransitions(imputations=args.imputations)
                     start = time.perf_counter()
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore", br.FitWarning)
                         result = br.fit(dataset, model="monotone", method=method_for(method_name, args),
-                                        temperature=args.temperature, transitions=transitions, seed=seed,
+                                        temperature=args.temperature, transition_mode=transition_mode, seed=seed,
                                         progress_bar=False)
                     seconds = time.perf_counter() - start
                     divergences = (int(result.idata.sample_stats["diverging"].sum())

@@ -71,11 +71,21 @@ def main() -> dict:
         "loss": relative(fits[True].idata.fit_history["loss"], fits[False].idata.fit_history["loss"]),
         "soft_k_l2": relative(fits[True].idata.fit_history["soft_k_l2"], fits[False].idata.fit_history["soft_k_l2"]),
     }
+    compiles = []
+
+    def listen(event, duration, **kwargs):
+        compiles.append(event == "/jax/core/compile/backend_compile_duration")
+
+    method = br.NUTS(num_chains=2, num_warmup=20, num_samples=20)  # 2 of 4 devices: chains in parallel
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        nuts = br.fit(problem, trajectories, method=br.NUTS(num_chains=2, num_warmup=20, num_samples=20),
-                      progress_bar=False)
+        nuts = br.fit(problem, trajectories, method=method, progress_bar=False)
+        jax.monitoring.register_event_duration_secs_listener(listen)
+        again = br.fit(problem, trajectories, method=method, progress_bar=False, seed=1)
+        jax.monitoring.unregister_event_duration_listener(listen)
     out["nuts_chains"] = int(nuts.idata.posterior.sizes["chain"])
+    out["nuts_repeat_compiles"] = int(sum(compiles))
+    out["nuts_seeds_differ"] = bool(not np.allclose(nuts.rewards(), again.rewards()))
     return out
 
 

@@ -788,7 +788,7 @@ def maxent_irl(
         "rewards"),
     )
     if warn and problems:
-        from bayes_rmab.inference.fitting import FitWarning  # not at import: it pulls in NumPyro and ArviZ
+        from bayes_rmab.inference.results import FitWarning  # not at import: it pulls in NumPyro and ArviZ
 
         for text in problems:
             warnings.warn(text, FitWarning, stacklevel=2)

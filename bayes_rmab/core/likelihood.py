@@ -12,11 +12,12 @@ are left out: the value is the log-likelihood up to a reward-independent constan
 
 Uncertain transitions
 ---------------------
-When `ExpertData` carries ``transition_prior`` (the Dirichlet parameters of each transition row,
-estimated from call logs), `expert_factor` makes the transitions a latent site ``"transitions"``
-``(N, M, 2, M)`` with that prior and computes the Whittle indices from each sampled value: rewards
-and transitions are then inferred together (the ``"joint"`` option of `bayes_rmab.fit`).  Every
-model that adds the likelihood through `expert_factor` gets this without a change.  For ``M = 2``
+When `ExpertData` carries a ``transition_prior`` (`bayes_rmab.core.transition_priors`; e.g. the
+Dirichlet parameters of each transition row, estimated from call logs), `expert_factor` samples the
+transitions from it (the deterministic site ``"transitions"`` ``(N, M, 2, M)``) and computes the
+Whittle indices from each sampled value: rewards and transitions are then inferred together (the
+``"joint"`` mode of `bayes_rmab.fit`).  Every model that adds the likelihood through `expert_factor`
+gets this without a change.  For ``M = 2``
 the indices are a closed form in the transitions (`bayes_rmab.core.whittle.two_state_tables`), so a
 sampled value costs O(N) more; for ``M > 2`` the exact solver runs at every evaluation.
 
@@ -37,6 +38,7 @@ from jax import Array
 
 from bayes_rmab.core.problem import RMAB, Trajectories
 from bayes_rmab.core.topk import k_subset_log_prob, soft_topk, topk_threshold
+from bayes_rmab.core.transition_priors import as_transition_prior
 from bayes_rmab.core.whittle import two_state_indices, two_state_tables, whittle_indices
 
 __all__ = [
@@ -47,10 +49,12 @@ __all__ = [
     "policy_probabilities",
     "log_likelihood",
     "trajectory_log_likelihood",
+    "decision_log_likelihood",
     "expert_factor",
     "arm_indices",
     "with_transitions",
-    "sample_transitions",
+    "with_sampled_transitions",
+    "at_drawn_transitions",
     "non_indexable_count",
 ]
 
@@ -73,9 +77,9 @@ class ExpertData:
     budget: int = dataclasses.field(metadata=dict(static=True))
     discount: float = dataclasses.field(metadata=dict(static=True))
     exactly_k: bool = dataclasses.field(metadata=dict(static=True))  # every step pulls exactly K arms
-    # (N, M, 2, M) Dirichlet parameters of each transition row when the transitions are uncertain
-    # (`expert_factor` then samples them); None when they are taken as known
-    transition_prior: Array | None = None
+    # a prior of the transitions when they are uncertain (`bayes_rmab.core.transition_priors`;
+    # `expert_factor` then samples them); None when they are taken as known
+    transition_prior: object | None = None
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -87,28 +91,14 @@ def expert_data(problem: RMAB, trajectories: Trajectories, *, dtype=None, transi
     """Pack a problem and its expert trajectories for the jitted likelihood.
 
     For 2-state problems the index tables are computed here, once, so that each likelihood
-    evaluation costs O(J H N) with no linear solves.  ``transition_prior`` (N, M, 2, M), positive:
-    the Dirichlet parameters of each transition row, which makes the transitions uncertain (module
-    docstring); None takes ``problem.transitions`` as known.
+    evaluation costs O(J H N) with no linear solves.  ``transition_prior`` makes the transitions
+    uncertain (module docstring): a prior of `bayes_rmab.core.transition_priors`, or an array
+    (N, M, 2, M), positive, of the Dirichlet parameters of each transition row; None takes
+    ``problem.transitions`` as known.
     """
     trajectories.check_against(problem)
     transitions = jnp.asarray(problem.transitions, dtype=dtype)
-    if transition_prior is not None:
-        transition_prior = np.asarray(transition_prior, dtype=np.float64)
-        if transition_prior.shape != transitions.shape:
-            raise ValueError(
-                f"transition_prior must have the shape of the transitions (N, M, 2, M) = {transitions.shape}; "
-                f"got {transition_prior.shape}"
-            )
-        bad = np.argwhere(~(transition_prior > 0) | ~np.isfinite(transition_prior))
-        if bad.size:
-            arm, state, action, next_state = bad[0]
-            raise ValueError(
-                f"transition_prior[{arm}, {state}, {action}, {next_state}] = "
-                f"{transition_prior[arm, state, action, next_state]:g}: Dirichlet parameters must be "
-                f"positive and finite ({len(bad)} entries like this)"
-            )
-        transition_prior = jnp.asarray(transition_prior, dtype=transitions.dtype)
+    transition_prior = as_transition_prior(transition_prior, transitions.shape, transitions.dtype)
     tables = None
     if problem.n_states == 2:
         result = two_state_tables(transitions, problem.discount)
@@ -136,6 +126,23 @@ def with_transitions(data: ExpertData, transitions: Array) -> ExpertData:
     """
     tables = None if data.tables is None else two_state_tables(transitions, data.discount).indices
     return dataclasses.replace(data, transitions=transitions, tables=tables, transition_prior=None)
+
+
+def with_sampled_transitions(data: ExpertData) -> ExpertData:
+    """Inside a NumPyro model: ``data`` at transitions sampled from its ``transition_prior`` (the site
+    ``"transitions"``), or unchanged when the transitions are known.  `expert_factor` calls it; a
+    model that reads ``data.transitions`` itself calls it first to see the sampled rows."""
+    if data.transition_prior is None:
+        return data
+    return with_transitions(data, data.transition_prior.sample())
+
+
+def at_drawn_transitions(data: ExpertData, sites: dict) -> ExpertData:
+    """``data`` at a posterior draw's transitions (its ``"transitions"`` site) when they were inferred,
+    else unchanged.  sites: site name -> value of one draw."""
+    if data.transition_prior is None or "transitions" not in sites:
+        return data
+    return with_transitions(data, sites["transitions"])
 
 
 @jax.custom_vjp
@@ -200,6 +207,35 @@ def policy_probabilities(rewards: Array, data: ExpertData, *, temperature) -> Ar
     return soft_topk(scores, data.budget, temperature=temperature)
 
 
+def _checked(rewards, data, kind):
+    """``rewards`` as an array, after the checks `trajectory_log_likelihood` and `decision_log_likelihood` share."""
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}; got {kind!r}")
+    rewards = jnp.asarray(rewards)
+    if rewards.shape != data.transitions.shape[:2]:
+        raise ValueError(f"rewards must have shape (N, M) = {data.transitions.shape[:2]}; got {rewards.shape}")
+    if kind == "exact_k" and not data.exactly_k:
+        raise ValueError(
+            f"kind='exact_k' needs every step to pull exactly K={data.budget} arms; these trajectories "
+            "have steps that pull fewer (use kind='bernoulli')"
+        )
+    return rewards
+
+
+def decision_log_likelihood(
+    rewards: Array, data: ExpertData, *, temperature, kind: str = "bernoulli", min_probability: float = 1e-10
+) -> Array:
+    """Log-likelihood of every expert decision: the terms `trajectory_log_likelihood` sums.
+
+    rewards: (N, M) -> (J, H, N), one value per (trajectory, step, arm) under ``"bernoulli"`` (log p
+    or log(1 - p) of that arm's action); (J, H), one per step, under ``"exact_k"`` (the observed
+    K-subset has no per-arm terms).  Same arguments, clamping and ``-inf`` (where some arm is not
+    indexable) as `trajectory_log_likelihood`, which equals this summed over every axis but the first.
+    """
+    rewards = _checked(rewards, data, kind)
+    return _decision_log_likelihood(rewards, data, temperature, kind, min_probability)
+
+
 def trajectory_log_likelihood(
     rewards: Array, data: ExpertData, *, temperature, kind: str = "bernoulli", min_probability: float = 1e-10
 ) -> Array:
@@ -215,34 +251,53 @@ def trajectory_log_likelihood(
         the log (Bernoulli model), so one contradicting action cannot send the log-likelihood to -inf.
 
     Where some arm is not indexable (only possible for M > 2) every trajectory's value is ``-inf``.
+    The sum of `decision_log_likelihood` over steps (and arms); the Bernoulli sum has a closed-form
+    gradient.
     """
-    if kind not in KINDS:
-        raise ValueError(f"kind must be one of {KINDS}; got {kind!r}")
-    rewards = jnp.asarray(rewards)
-    if rewards.shape != data.transitions.shape[:2]:
-        raise ValueError(f"rewards must have shape (N, M) = {data.transitions.shape[:2]}; got {rewards.shape}")
-    if kind == "exact_k" and not data.exactly_k:
-        raise ValueError(
-            f"kind='exact_k' needs every step to pull exactly K={data.budget} arms; these trajectories "
-            "have steps that pull fewer (use kind='bernoulli')"
-        )
+    rewards = _checked(rewards, data, kind)
     return _trajectory_log_likelihood(rewards, data, temperature, kind, min_probability)
+
+
+def _bound(min_probability) -> float:
+    """The clamp of the probabilities as a clamp of the logit: log p = log sigmoid(z) is exact for finite z."""
+    return float(np.log((1 - min_probability) / min_probability))
+
+
+@partial(jax.jit, static_argnums=(3, 4))
+def _decision_log_likelihood(rewards, data, temperature, kind, min_probability):
+    indices, indexable = _finite_indices(rewards, data)
+    scores = index_scores(indices, data.states)  # (J, H, N)
+    temperature = jnp.asarray(temperature, scores.dtype)
+    if kind == "exact_k":
+        values = k_subset_log_prob(scores, data.actions, data.budget, temperature=temperature)  # (J, H)
+    elif data.budget == scores.shape[-1]:
+        values = jnp.zeros(scores.shape, scores.dtype)  # every arm pulled: certain
+    else:
+        values = _bernoulli_terms(scores, data.actions, data.budget, _bound(min_probability), temperature)[0]
+    return jnp.where(indexable, values, -jnp.inf)
 
 
 @partial(jax.jit, static_argnums=(3, 4))
 def _trajectory_log_likelihood(rewards, data, temperature, kind, min_probability):
+    if kind == "exact_k" or data.budget == data.states.shape[-1]:
+        values = _decision_log_likelihood(rewards, data, temperature, kind, min_probability)
+        return jnp.sum(values.reshape(values.shape[0], -1), axis=-1)
     indices, indexable = _finite_indices(rewards, data)
     scores = index_scores(indices, data.states)  # (J, H, N)
-    if kind == "exact_k":
-        values = jnp.sum(k_subset_log_prob(scores, data.actions, data.budget, temperature=temperature), axis=-1)
-    elif data.budget == scores.shape[-1]:
-        values = jnp.zeros(scores.shape[0], scores.dtype)
-    else:
-        # log p = log sigmoid(z): exact for any finite z; clamping p is clamping z
-        bound = float(np.log((1 - min_probability) / min_probability))
-        temperature = jnp.asarray(temperature, scores.dtype)
-        values = jnp.sum(_bernoulli_step_log_likelihood(scores, data.actions, data.budget, bound, temperature), axis=-1)
-    return jnp.where(indexable, values, -jnp.inf)
+    temperature = jnp.asarray(temperature, scores.dtype)
+    # the same terms, summed per step by a custom-gradient function (O(N) backward per step)
+    steps = _bernoulli_step_log_likelihood(scores, data.actions, data.budget, _bound(min_probability), temperature)
+    return jnp.where(indexable, jnp.sum(steps, axis=-1), -jnp.inf)
+
+
+def _bernoulli_terms(scores, actions, budget, bound, temperature):
+    """Eq. 7's term of every decision, ``log P(a_i | soft top-k)``, and the logits ``z`` behind it.
+    scores, actions: (..., N) -> (..., N), (..., N)."""
+    lam = topk_threshold(scores, budget, temperature)
+    z = (scores - lam[..., None]) / temperature
+    clipped = jnp.clip(z, -bound, bound)
+    terms = jnp.where(actions > 0, jax.nn.log_sigmoid(clipped), jax.nn.log_sigmoid(-clipped))
+    return terms, z
 
 
 # CPU blocking of the (J*H, N) rows: a block and its gradient stay in cache (2 MiB of L2 per core here)
@@ -281,11 +336,9 @@ def _bernoulli_row(scores, actions, budget, bound, temperature):
     (implicit function theorem on ``sum_i sigmoid(z_i) = K``, ``w = p (1 - p)``), so the gradient of
     ``sum_j f(z_j)`` is ``(g_i - w_i sum g / sum w) / t`` with ``g = f'(z)``: one pass, no transpose.
     """
-    lam = topk_threshold(scores, budget, temperature)
-    z = (scores - lam[..., None]) / temperature
-    clipped = jnp.clip(z, -bound, bound)
+    terms, z = _bernoulli_terms(scores, actions, budget, bound, temperature)
+    values = jnp.sum(terms, axis=-1)
     pulled = actions > 0
-    values = jnp.sum(jnp.where(pulled, jax.nn.log_sigmoid(clipped), jax.nn.log_sigmoid(-clipped)), axis=-1)
     p = jax.nn.sigmoid(z)
     g = jnp.where(jnp.abs(z) < bound, pulled - p, 0)  # d log P / dz; zero where the clamp holds
     w = p * (1 - p)
@@ -317,37 +370,12 @@ def expert_factor(rewards: Array, data: ExpertData, *, temperature, kind: str = 
 
     The factor sits inside ``numpyro.plate("trajectory", J)``, so ArviZ receives a pointwise
     log-likelihood of shape (chain, draw, trajectory) and ``az.loo`` treats trajectories as
-    observations.  With ``data.transition_prior`` set, the transitions are first sampled as the site
-    ``"transitions"`` (N, M, 2, M), each row from its Dirichlet prior, and the indices follow them.
+    observations.  With ``data.transition_prior`` set, the transitions are first sampled from it as
+    the site ``"transitions"`` (N, M, 2, M) (`with_sampled_transitions`), and the indices follow them.
     """
     import numpyro
 
-    if data.transition_prior is not None:
-        data = with_transitions(data, sample_transitions(data.transition_prior))
+    data = with_sampled_transitions(data)
     per_trajectory = trajectory_log_likelihood(rewards, data, temperature=temperature, kind=kind)
     with numpyro.plate("trajectory", data.states.shape[0]):
         numpyro.factor(name, per_trajectory)
-
-
-def sample_transitions(transition_prior: Array, name: str = "transitions") -> Array:
-    """Uncertain transitions in a NumPyro model: every row ``[i, s, a, :]`` Dirichlet.  (N, M, 2, M) -> same.
-
-    The latent site is ``"<name>_unconstrained"`` (N, M, 2, M-1), the stick-breaking coordinates of
-    the rows, with the Dirichlet density and the transform's Jacobian as the factor
-    ``"<name>_prior"``; the rows are the deterministic site ``name``.  NUTS and VI see exactly the
-    density they would for a Dirichlet sample site (they work in these coordinates anyway), and MAP
-    (`AutoDelta`, a mode in the sampled coordinates) finds an interior mode: in stick-breaking
-    coordinates a Dirichlet's mode is its mean, while in the simplex a row with a parameter below 1
-    has its mode on the boundary, where an optimiser never arrives.
-    """
-    import numpyro
-    import numpyro.distributions as dist
-    from numpyro.distributions import constraints
-
-    to_simplex = dist.biject_to(constraints.simplex)
-    shape = transition_prior.shape[:-1] + (transition_prior.shape[-1] - 1,)
-    unconstrained = numpyro.sample(f"{name}_unconstrained", dist.ImproperUniform(constraints.real_vector, (), shape))
-    rows = to_simplex(unconstrained)
-    log_density = dist.Dirichlet(transition_prior).log_prob(rows) + to_simplex.log_abs_det_jacobian(unconstrained, rows)
-    numpyro.factor(f"{name}_prior", jnp.sum(log_density))
-    return numpyro.deterministic(name, rows)

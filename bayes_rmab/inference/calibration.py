@@ -11,10 +11,9 @@ repeat.  If model, likelihood and sampler are right, the truth is a draw from ea
 Only the identified parameters are checked: the increments ``rewards[:, 1:] - rewards[:, :-1]``
 (``R[:, 0] = 0`` is the anchor; the sign of the monotone model's ``z`` is not identified).
 
-Speed: ``MCMC.run`` recompiles for every new dataset and leaks memory over a
-long study, so the whole study is one program: NumPyro's functional API
-(``initialize_model(..., dynamic_args=True)``, ``hmc(potential_fn_gen=...)``) with the data as an
-argument, compiled once and run in equal-sized batches.  Inside a batch the chains of a dataset run
+Speed: the whole study is one program: the NUTS chain `fit` runs (`bayes_rmab.inference.nuts`, on
+NumPyro's functional ``hmc(potential_fn_gen=...)``) with the data as an argument, compiled once and
+run in equal-sized batches.  Inside a batch the chains of a dataset run
 under ``jax.vmap`` and the datasets under ``lax.map`` (``vectorize`` of them at a time under
 ``vmap``): a vmapped NUTS step lasts as long as the largest tree among its lanes, and on CPU, where
 the cost grows with the number of lanes, vmapping 20 datasets made each draw cost the largest of 40
@@ -39,15 +38,19 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from numpyro.infer.hmc import hmc
-from numpyro.infer.util import initialize_model
+from numpyro.infer import init_to_uniform
 
 from bayes_rmab.core.likelihood import ExpertData, expert_data
+from bayes_rmab.inference.methods import NUTS
 from bayes_rmab.inference.modelling import ModelContext, load_model
+from bayes_rmab.inference.nuts import nuts_chain, nuts_start
 from bayes_rmab.core.problem import RMAB
 from bayes_rmab.core.simulate import random_transitions, rollout
 
 __all__ = ["SBCResult", "run_sbc", "simulate_datasets", "coverage_test", "rank_uniformity_test", "binomial_p_value"]
+
+# numpyro's default start, one object (a static argument of the compiled start: its identity is its hash)
+_UNIFORM_START = init_to_uniform(radius=2)
 
 
 class SBCResult(NamedTuple):
@@ -298,39 +301,24 @@ def _sampler(context, data, num_chains, num_warmup, num_samples, max_tree_depth,
     """One compiled function: (keys (B,), data with leading axis B) -> per dataset (B, C, S, ...) arrays.
 
     The data are an argument, not a constant, so every batch of the same shape reuses the compiled
-    program.  Datasets run one after another (``lax.map``), ``vectorize`` at a time under ``vmap``,
-    chains under ``vmap``: a vmapped NUTS step lasts as long as the longest tree among its lanes.
+    program.  Each chain is `bayes_rmab.inference.nuts.nuts_chain`, the sampler `fit` runs, started
+    from NumPyro's default (``init_to_uniform``: the unconstrained ``z`` uniform in [-2, 2]).  Datasets
+    run one after another (``lax.map``), ``vectorize`` at a time under ``vmap``, chains under ``vmap``:
+    a vmapped NUTS step lasts as long as the longest tree among its lanes.
     """
-    spec = load_model("monotone")
+    model = load_model("monotone").model
     monotone = _monotone_module()
-    example = jax.tree_util.tree_map(lambda leaf: leaf[0], data)
-    model_info = initialize_model(
-        jax.random.key(0), spec.model, model_args=(example, context), dynamic_args=True
-    )
-    potential_fn_gen = model_info.potential_fn
-    shape = example.transitions.shape[:1] + (example.transitions.shape[1] - 1,)
+    method = NUTS(num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples, max_tree_depth=max_tree_depth)
 
     def one_chain(key, data):
-        init_key, kernel_key = jax.random.split(key)
-        init_kernel, sample_kernel = hmc(potential_fn_gen=potential_fn_gen, algo="NUTS")
-        # NumPyro's default (init_to_uniform): z is unconstrained, start in [-2, 2]
-        z = {"z": jax.random.uniform(init_key, shape, minval=-2.0, maxval=2.0)}
-        state = init_kernel(
-            z, num_warmup, max_tree_depth=max_tree_depth, model_args=(data, context), rng_key=kernel_key
-        )
-
-        def step(state, _):
-            state = sample_kernel(state, model_args=(data, context))
-            return state, (state.z["z"], state.diverging, state.accept_prob, state.num_steps)
-
-        state, (_, _, _, warmup_steps) = jax.lax.scan(step, state, None, length=num_warmup)
-        _, (draws, diverging, accept, steps) = jax.lax.scan(step, state, None, length=num_samples)
+        start_key, chain_key = jax.random.split(key)
+        start = nuts_start(start_key, data, context, model=model, init_strategy=_UNIFORM_START)
+        draws, info = nuts_chain(chain_key, start, data, context, model=model, method=method)
         return dict(
-            increments=monotone.increments_from_normal(draws, context),
-            diverging=diverging,
-            accept_prob=accept,
-            warmup_steps=warmup_steps,
-            num_steps=steps,
+            increments=monotone.increments_from_normal(draws["z"], context),
+            diverging=info.diverging,
+            accept_prob=info.accept_prob,
+            num_steps=info.num_steps,
         )
 
     def one_dataset(inputs):

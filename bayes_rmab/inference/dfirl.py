@@ -10,6 +10,9 @@ The stopping rule is part of the state: a step at a point where the method's rul
 small, loss no longer changing, ``max_epochs`` reached, or a non-finite loss) records why in
 ``state.stop`` and leaves the state as it is, so a loop may simply run until ``state.stop``.
 
+`run_map` is what ``fit(method=MAP())`` runs: `dfirl_run` in compiled chunks of equal length until
+the state stops, with a progress bar between chunks.
+
 Example: a user-written loop (``dfirl_run`` does the same inside one compiled ``lax.scan``)::
 
     import jax, bayes_rmab as br
@@ -38,16 +41,20 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import numpyro
 import optax
 from jax import Array
 from numpyro.infer import SVI, Trace_ELBO, init_to_median, init_to_value
 from numpyro.infer.autoguide import AutoDelta
 
-from bayes_rmab.inference.methods import MAP
+from bayes_rmab.inference.methods import MAP, settings
+from bayes_rmab.inference.modelling import ModelSpec, trace_model
+from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms
+from bayes_rmab.inference.tracking import Progress, callback_values
 
 __all__ = ["DFIRLState", "DFIRLInfo", "RUNNING", "STOP_REASONS", "dfirl_init", "dfirl_step", "dfirl_run",
-           "dfirl_latents", "dfirl_rewards"]
+           "dfirl_latents", "dfirl_rewards", "run_map"]
 
 # "gradient" and "loss" are convergence (the loss rule catches optima on a kink of the parameterisation,
 # e.g. the monotone model's ``|z|`` at zero, where the gradient never vanishes)
@@ -73,6 +80,7 @@ class DFIRLInfo(NamedTuple):
 
     loss: Array  # (), negative log joint density
     gradient_norm: Array  # (), largest absolute component of its gradient (unconstrained parameters)
+    tracked: Any = None  # `dfirl_run` with a callback: its values *after* the step; else None
 
 
 def _guide(model, init_values):
@@ -194,11 +202,23 @@ def dfirl_step(state: DFIRLState, data, context, *, model, method: MAP = MAP()) 
 
 
 @partial(jax.jit, static_argnames=("model", "method", "num_steps"))
-def dfirl_run(state: DFIRLState, data, context, *, model, method: MAP = MAP(), num_steps: int) -> tuple[DFIRLState, DFIRLInfo]:
+def dfirl_run(state: DFIRLState, data, context, callback=None, *, model, method: MAP = MAP(),
+              num_steps: int) -> tuple[DFIRLState, DFIRLInfo]:
     """``num_steps`` calls of `dfirl_step` in one ``lax.scan``; info fields (num_steps,).  Entries after
-    the stop repeat the stopped point's values: ``state.step`` (+1 when it stopped by a rule) are real."""
-    return jax.lax.scan(lambda s, _: dfirl_step(s, data, context, model=model, method=method), state, None,
-                        length=num_steps)
+    the stop repeat the stopped point's values: ``state.step`` (+1 when it stopped by a rule) are real.
+
+    ``callback``: None, or a jittable function of the reward table (N, M) returning a pytree (a
+    `jax.tree_util.Partial` passes arrays as arguments, so a new one reuses the compiled loop),
+    evaluated after every step into ``info.tracked``.
+    """
+
+    def body(state, _):
+        state, info = dfirl_step(state, data, context, model=model, method=method)
+        if callback is not None:
+            info = info._replace(tracked=callback(dfirl_rewards(state, data, context, model=model)))
+        return state, info
+
+    return jax.lax.scan(body, state, None, length=num_steps)
 
 
 @partial(jax.jit, static_argnames="model")
@@ -211,6 +231,60 @@ def dfirl_latents(state: DFIRLState, data, context, *, model) -> dict:
 @partial(jax.jit, static_argnames="model")
 def dfirl_rewards(state: DFIRLState, data, context, *, model) -> Array:
     """The reward table at the state's point.  -> (N, M)"""
-    latent = dfirl_latents(state, data, context, model=model)
-    trace = numpyro.handlers.trace(numpyro.handlers.substitute(numpyro.handlers.seed(model, 0), data=latent))
-    return trace.get_trace(data, context)["rewards"]["value"]
+    return trace_model(model, dfirl_latents(state, data, context, model=model), data, context)["rewards"]["value"]
+
+
+# --- the driver of fit(method=MAP()) ---------------------------------------------------------------------
+# Chunks of equal length whatever the stopping point (a stopped state stays put), so one compilation
+# serves every fit of same-shaped data; between chunks Python checks the stop and moves the bar.
+_CHUNK = 10
+
+
+def run_map(spec: ModelSpec, data, context, key, method: MAP, *, progress_bar: bool, callback=None, mesh=None):
+    """MAP by DF-IRL to its stopping rule.  Returns (latent sites, name -> (1, 1, ...) arrays; history:
+    ``loss`` and ``gradient_norm`` per epoch, the callback's values at the start and after every
+    update in ``tracked``, the stopping rule's record in ``attrs``)."""
+    init_values = spec.start_values(data, context)
+    data, (context, init_values) = shard_inputs(data, (context, init_values), mesh)
+    state = dfirl_init(data, context, model=spec.model, method=method, init_values=init_values, key=key)
+    state = shard_leading_arms(state, mesh, data.shape[-1])
+    start = _tracked_at(state, data, context, callback, model=spec.model)
+    tracker = None if callback is None else jax.tree_util.Partial(callback_values, callback)  # values as a dict
+    infos = []
+    with Progress(method.max_epochs, progress_bar, "map") as bar:
+        while True:
+            state, info = dfirl_run(state, data, context, tracker, model=spec.model, method=method,
+                                    num_steps=min(_CHUNK, method.max_epochs))
+            infos.append(jax.device_get(info))
+            bar.update(int(state.step) - bar.n)
+            if int(state.stop) != RUNNING:
+                break
+    stop, updates = int(state.stop), int(state.step)
+    # one epoch per update, and the evaluation at the final point when a rule stopped it there
+    epochs = updates + (STOP_REASONS[stop] != "max_epochs")
+    loss = np.concatenate([np.asarray(i.loss) for i in infos])[:epochs]
+    gradient = np.concatenate([np.asarray(i.gradient_norm) for i in infos])[:epochs]
+    history = {"loss": loss, "gradient_norm": gradient, "attrs": _attrs(method, STOP_REASONS[stop], updates, gradient)}
+    if callback is not None:
+        # the values at the start, then after each update (the updates come first; a stopped step repeats)
+        history["tracked"] = {
+            name: np.concatenate([np.asarray(value)[None]] + [np.asarray(i.tracked[name]) for i in infos])[: 1 + updates]
+            for name, value in start.items()
+        }
+    latents = dfirl_latents(state, data, context, model=spec.model)
+    return {name: np.asarray(value)[None, None] for name, value in latents.items()}, history
+
+
+def _attrs(method: MAP, stop, updates, gradient):
+    attrs = dict(stop=stop, updates=updates, max_epochs=method.max_epochs, optimizer=str(settings(method)["optimizer"]),
+                 warmup_epochs=method.warmup)
+    attrs.update({name: getattr(method, name) for name in ("tolerance", "loss_tolerance", "learning_rate")
+                  if getattr(method, name) is not None})
+    if gradient.size:
+        attrs["final_gradient_norm"] = float(gradient[-1])
+    return attrs
+
+
+@partial(jax.jit, static_argnames="model")
+def _tracked_at(state, data, context, callback, *, model):
+    return callback_values(callback, dfirl_rewards(state, data, context, model=model))

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-__all__ = ["MAP", "VI", "NUTS", "Method", "as_method", "settings"]
+__all__ = ["MAP", "VI", "NUTS", "METHODS", "Method", "as_method", "settings"]
 
 _OPTIMIZERS = ("lbfgs", "adam")
 _GUIDES = ("arm_blocks", "normal", "lowrank")
@@ -142,13 +142,16 @@ class VI:
 
 @dataclasses.dataclass(frozen=True)
 class NUTS:
-    """NumPyro's No-U-Turn sampler: ``num_chains`` x (``num_warmup`` + ``num_samples``) draws.
+    """NumPyro's No-U-Turn sampler (`bayes_rmab.inference.nuts`): ``num_chains`` x (``num_warmup`` +
+    ``num_samples``) draws.
 
     Parameters
     ----------
     chain_method : ``"parallel"`` (one chain per device), ``"vectorized"`` or ``"sequential"``;
         None: parallel when there are at least ``num_chains`` devices, else vectorised
     target_accept_prob : the step-size adaptation's target acceptance rate
+    max_tree_depth : NUTS doubles its trajectory at most this many times (at most 2**depth - 1
+        leapfrog steps per draw); numpyro's default
     """
 
     num_chains: int = 4
@@ -158,9 +161,10 @@ class NUTS:
     num_samples: int = 1000
     chain_method: str | None = None
     target_accept_prob: float = 0.8
+    max_tree_depth: int = 10
 
     def __post_init__(self):
-        for name in ("num_chains", "num_warmup", "num_samples"):
+        for name in ("num_chains", "num_warmup", "num_samples", "max_tree_depth"):
             _check_positive_int("NUTS", name, getattr(self, name))
         if self.chain_method not in (None, "parallel", "vectorized", "sequential"):
             raise ValueError(f"NUTS(chain_method=...) must be 'parallel', 'vectorized', 'sequential' or None; "
@@ -174,6 +178,7 @@ class NUTS:
 
 
 Method = MAP | VI | NUTS
+# the one table of methods: name -> settings class (its defaults are the method's defaults)
 METHODS = {"map": MAP, "nuts": NUTS, "vi": VI}
 
 

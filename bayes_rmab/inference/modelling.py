@@ -5,11 +5,11 @@ A model file (see ``models/monotone.py``) is a plain Python module that defines
 * ``model(data, context)``: a NumPyro program.  ``data`` is an `ExpertData`, ``context`` a
   `ModelContext`.  It samples the reward parameters, records the ``(N, M)`` table as
   ``numpyro.deterministic("rewards", ...)`` and adds `expert_factor`.  Uncertain transitions need
-  nothing more: when the fit infers them (``transitions="joint"``), ``data.transition_prior`` holds
-  the call logs' Dirichlet parameters and `expert_factor` itself adds the transition rows as latent
-  variables and computes the indices from them.  A model that uses ``data.transitions`` directly
-  (rather than through `expert_factor`) sees the logs' posterior means; call
-  `bayes_rmab.core.likelihood.sample_transitions` first to see the sampled rows instead.
+  nothing more: when the fit infers them (``transition_mode="joint"``), ``data.transition_prior`` holds
+  their prior (`bayes_rmab.core.transition_priors`) and `expert_factor` itself adds the transition
+  rows as latent variables and computes the indices from them.  A model that uses ``data.transitions``
+  directly (rather than through `expert_factor`) sees the logs' posterior means; call
+  `bayes_rmab.core.likelihood.with_sampled_transitions` first to see the sampled rows instead.
 * ``DIMS``: a dict from site name to ArviZ dimension names (``"arm"``, ``"state"``, ``"group"``,
   ``"feature"``, ``"increment"``), used to label the InferenceData.
 * optionally ``UNIDENTIFIED``: names of sites the data cannot pin down by design (e.g. the sign of
@@ -19,7 +19,8 @@ A model file (see ``models/monotone.py``) is a plain Python module that defines
 
 Helpers for model files: `rewards_from_increments` (the anchored, monotone reward table),
 `spread_prior` (a bounded prior for the spread of arms around a shared level) and `encode_groups`
-(the risk-group codes a model sees in ``context.groups``).
+(the risk-group codes a model sees in ``context.groups``).  For the methods: `trace_model`, the
+model run at given values of its latent sites.
 """
 
 from __future__ import annotations
@@ -35,9 +36,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from bayes_rmab.core.data import group_order
+from bayes_rmab.core.transition_priors import arm_sites as transition_arm_sites
+from bayes_rmab.core.transition_priors import start_values as transition_start_values
 
 __all__ = ["ModelContext", "ModelSpec", "encode_groups", "load_model", "rewards_from_increments", "spread_prior",
-           "BUILTIN_MODELS"]
+           "trace_model", "BUILTIN_MODELS"]
 
 BUILTIN_MODELS = ("monotone", "hierarchical", "features", "unconstrained")
 
@@ -99,6 +102,19 @@ class ModelSpec(NamedTuple):
     source: str  # the file it came from
     unidentified: tuple = ()  # sites the diagnostics skip
 
+    def start_values(self, data, context) -> dict | None:
+        """Where MAP and VI start: the model's ``init_values`` and, with uncertain transitions, their
+        prior's start; None: the prior median."""
+        values = {**(self.init_values(data, context) if self.init_values is not None else {}),
+                  **transition_start_values(data.transition_prior)}
+        return values or None
+
+    def arm_sites(self, data) -> tuple:
+        """The latent sites whose leading axis is the arm axis: from the model's ``DIMS``, and the
+        transition prior's (the blocks of ``VI(guide="arm_blocks")``)."""
+        sites = tuple(name for name, names in self.dims.items() if names and names[0] == "arm")
+        return sites + transition_arm_sites(data.transition_prior)
+
 
 def rewards_from_increments(increments):
     """increments: (..., N, M-1) -> rewards (..., N, M) with a zero first column.
@@ -118,6 +134,14 @@ def spread_prior(max_spread):
 
     scale = dist.transforms.AffineTransform(0.0, float(max_spread), domain=dist.constraints.unit_interval)
     return dist.TransformedDistribution(dist.Beta(2.0, 2.0), scale)
+
+
+def trace_model(model: Callable, latent: dict, data, context) -> dict:
+    """Every site of ``model(data, context)`` with its latent sites at ``latent`` (site -> constrained
+    value): numpyro's trace, an ordered dict of site name -> site (``"value"``, ``"type"``, ``"fn"``, ...)."""
+    from numpyro import handlers
+
+    return handlers.trace(handlers.substitute(handlers.seed(model, 0), data=latent)).get_trace(data, context)
 
 
 def encode_groups(groups, n_arms: int) -> tuple[np.ndarray | None, list[str] | None]:

@@ -43,8 +43,7 @@ from bayes_rmab.core.files import atomic_path
 from bayes_rmab.core.likelihood import KINDS, arm_indices, expert_data, index_scores, with_transitions
 from bayes_rmab.inference.modelling import encode_groups
 from bayes_rmab.core.problem import RMAB, Trajectories
-from bayes_rmab.core.simulate import sample_k_subset
-from bayes_rmab.core.topk import soft_topk
+from bayes_rmab.core.simulate import sample_actions
 
 __all__ = ["PPCResult", "posterior_predictive_check", "CHECKS", "COLUMNS"]
 
@@ -471,14 +470,7 @@ def _simulate_draw(rewards, key, data, segments, temperature, *, kind, n_segment
     """One posterior draw: simulated pull counts per cell (segments,), pulls per step (J, H), finite ()."""
     scores = index_scores(arm_indices(rewards, data), data.states)  # (J, H, N)
     finite = jnp.isfinite(scores).all()
-    if kind == "exact_k":
-        j, h, n = scores.shape
-        step_keys = jax.random.split(key, j * h)
-        logits = (scores / temperature).reshape(j * h, n)
-        actions = jax.vmap(sample_k_subset, in_axes=(0, 0, None))(step_keys, logits, data.budget).reshape(j, h, n)
-    else:
-        probabilities = soft_topk(scores, data.budget, temperature=temperature)
-        actions = jax.random.bernoulli(key, probabilities).astype(jnp.int32)
+    actions = sample_actions(key, scores, data.budget, temperature=temperature, sampling=kind)
     flat = actions.ravel()
     flat = jnp.tile(flat, segments.shape[0] // flat.shape[0])  # one copy per family of cells
     counts = jax.ops.segment_sum(flat, segments, num_segments=n_segments)

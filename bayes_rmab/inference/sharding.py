@@ -20,7 +20,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from bayes_rmab.core.likelihood import ExpertData
 
-__all__ = ["ARM_AXIS", "arm_mesh", "shard_along_arms", "shard_expert_data", "shard_leading_arms"]
+__all__ = ["ARM_AXIS", "arm_mesh", "shard_along_arms", "shard_expert_data", "shard_leading_arms", "shard_inputs"]
 
 ARM_AXIS = "arm"
 
@@ -82,3 +82,9 @@ def shard_leading_arms(tree, mesh: Mesh | None, n_arms: int):
         return jax.device_put(leaf, replicated)
 
     return jax.tree_util.tree_map(place, tree)
+
+
+def shard_inputs(data: ExpertData, tree, mesh: Mesh | None):
+    """A fit's inputs on the mesh: the data (`shard_expert_data`) and a tree of per-arm or shared
+    values such as the context and the start (`shard_leading_arms`); unchanged without a mesh."""
+    return shard_expert_data(data, mesh), shard_leading_arms(tree, mesh, data.shape[-1])

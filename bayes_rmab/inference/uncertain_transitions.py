@@ -2,10 +2,10 @@
 
 A dataset written by ``bayes-rmab ingest`` records, per arm, the Dirichlet posterior of every
 transition row given the logs (``RMABDataset.transition_concentration``).  `bayes_rmab.fit` then
-takes ``transitions=``:
+takes ``transition_mode=``:
 
 * ``"joint"`` (the default for such a dataset): each row is a latent variable with the logs'
-  Dirichlet posterior as its prior, and the Whittle indices are computed from the sampled rows
+  Dirichlet posterior as its prior (`bayes_rmab.core.transition_priors.DirichletRows`), and the Whittle indices are computed from the sampled rows
   inside the likelihood, so NUTS, VI and MAP infer rewards and transitions together.  The experts'
   actions then also inform the transitions.
 * ``CutTransitions(imputations=D)`` or ``"cut"``: ``D`` draws of the transitions from the logs'
@@ -28,10 +28,12 @@ import xarray as xr
 
 from bayes_rmab.core.data import RMABDataset
 from bayes_rmab.core.problem import RMAB
+from bayes_rmab.core.transition_priors import PRIOR_KINDS
 
-__all__ = ["CutTransitions", "TRANSITION_MODES", "resolve_transitions", "fit_cut", "transition_share"]
+__all__ = ["CutTransitions", "TRANSITION_MODES", "resolve_transition_mode", "fit_cut", "transition_share"]
 
-TRANSITION_MODES = ("fixed", "joint", "cut")
+# "fixed", one mode per kind of transition prior the likelihood can sample, and the cut posterior
+TRANSITION_MODES = ("fixed", *PRIOR_KINDS, "cut")
 
 
 class CutTransitions(NamedTuple):
@@ -44,7 +46,7 @@ class CutTransitions(NamedTuple):
         return "cut"
 
 
-def resolve_transitions(option, dataset: RMABDataset) -> str | CutTransitions:
+def resolve_transition_mode(option, dataset: RMABDataset) -> str | CutTransitions:
     """``"fixed"``, ``"joint"`` or a `CutTransitions` for ``option`` (None: joint when the dataset
     records the logs' Dirichlet posterior, else fixed); errors say what is missing."""
     recorded = dataset.transition_concentration is not None
@@ -55,13 +57,16 @@ def resolve_transitions(option, dataset: RMABDataset) -> str | CutTransitions:
     if isinstance(option, CutTransitions):
         if isinstance(option.imputations, bool) or not isinstance(option.imputations, int) or option.imputations < 2:
             raise ValueError(f"CutTransitions(imputations=...) must be an integer >= 2; got {option.imputations!r}")
-    elif option not in ("fixed", "joint"):
-        raise ValueError(f"transitions must be one of {TRANSITION_MODES}, a CutTransitions(...) or None; got {option!r}")
-    if option != "fixed" and not recorded:
+    elif option not in TRANSITION_MODES:
+        raise ValueError(f"transition_mode must be one of {TRANSITION_MODES}, a CutTransitions(...) or None; "
+                         f"got {option!r}")
+    if option in PRIOR_KINDS:
+        PRIOR_KINDS[option].from_dataset(dataset)  # says what the dataset lacks for this prior
+    elif option != "fixed" and not recorded:
         raise ValueError(
-            f"transitions={option!r} needs the Dirichlet posterior of the transitions "
+            "transition_mode='cut' needs the Dirichlet posterior of the transitions "
             "(RMABDataset.transition_concentration, recorded by 'bayes-rmab ingest' and logs_to_dataset); "
-            "this dataset has none, so its transitions can only be taken as known (transitions='fixed')"
+            "this dataset has none, so its transitions can only be taken as known (transition_mode='fixed')"
         )
     return option
 

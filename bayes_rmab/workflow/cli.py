@@ -608,7 +608,7 @@ def _fit(args, dataset, progress):
         warnings.simplefilter("ignore")  # the problems are reported below, in words
         result = fit(
             dataset, model=model, method=method, temperature=args.temperature, seed=args.seed,
-            progress_bar=not args.quiet and sys.stderr.isatty(), transitions=transitions,
+            progress_bar=not args.quiet and sys.stderr.isatty(), transition_mode=transitions,
         )
     progress.done()
     return result

@@ -85,7 +85,7 @@ class Overview(NamedTuple):
     budget: int
     method: str
     model: str
-    transitions: str  # "fixed", "joint" or "cut" (`FitResult.transitions`)
+    transition_mode: str  # "fixed", "joint" or "cut" (`FitResult.transition_mode`)
     n_draws: int
     temperature: float | None  # the fit's temperature (None when the posterior does not record it)
     point_estimate: bool  # MAP, or a single draw: no credible intervals
@@ -162,7 +162,7 @@ def report_numbers(result, dataset, *, ppc=None, plan=None, current_rule_plan=No
         budget=dataset.problem.budget,
         method=str(result.method),
         model=str(result.model),
-        transitions=str(getattr(result, "transitions", "fixed")),
+        transition_mode=str(getattr(result, "transition_mode", "fixed")),
         n_draws=draws,
         temperature=None if temperature is None else float(temperature),
         point_estimate=point,
@@ -268,7 +268,7 @@ def uncertainty_sources(result, dataset) -> pd.DataFrame | None:
     Columns ``risk_group``, ``state``, ``share_from_call_logs`` (the mean over the group's
     beneficiaries of `~bayes_rmab.inference.uncertain_transitions.transition_share`: the part of a
     beneficiary's posterior variance explained by their own transition rows) and ``share_from_experts``
-    (the rest).  Needs a posterior whose ``transitions`` vary across draws (``transitions="joint"`` or
+    (the rest).  Needs a posterior whose ``transitions`` vary across draws (``transition_mode="joint"`` or
     ``"cut"``).
     """
     from bayes_rmab.inference.uncertain_transitions import transition_share

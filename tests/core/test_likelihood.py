@@ -25,7 +25,9 @@ import reference
 from scipy.optimize import brentq
 from scipy.special import expit, logsumexp
 
-from bayes_rmab.core.likelihood import expert_data, expert_factor, log_likelihood, trajectory_log_likelihood
+from bayes_rmab.core.likelihood import (
+    decision_log_likelihood, expert_data, expert_factor, log_likelihood, trajectory_log_likelihood,
+)
 from bayes_rmab.core.problem import RMAB, Trajectories
 from bayes_rmab.core.simulate import random_rewards, random_rmab, rollout
 from bayes_rmab.core.whittle import whittle_indices
@@ -44,34 +46,44 @@ def reference_probabilities(scores: np.ndarray, k: int, temperature: float) -> n
     return expit((scores - lam) / temperature)
 
 
-def brute_force_bernoulli(indices, states, actions, budget, temperature) -> np.ndarray:
-    """Per-trajectory log-likelihood, loops over j, every h, i.  indices: (N, M) -> (J,)."""
+def brute_force_bernoulli_terms(indices, states, actions, budget, temperature) -> np.ndarray:
+    """Every decision's term ``a log p + (1 - a) log(1 - p)``, loops over j, every h, i.  -> (J, H, N)."""
     indices = np.asarray(indices, np.float64)
     n_trajectories, horizon, n_arms = states.shape
-    out = np.zeros(n_trajectories)
+    out = np.zeros(states.shape)
     for j in range(n_trajectories):
         for h in range(horizon):
             scores = np.array([indices[i, states[j, h, i]] for i in range(n_arms)])
             p = np.clip(reference_probabilities(scores, budget, temperature), MIN_PROBABILITY, 1 - MIN_PROBABILITY)
             for i in range(n_arms):
                 a = actions[j, h, i]
-                out[j] += a * np.log(p[i]) + (1 - a) * np.log(1 - p[i])
+                out[j, h, i] = a * np.log(p[i]) + (1 - a) * np.log(1 - p[i])
     return out
 
 
-def brute_force_exact_k(indices, states, actions, budget, temperature) -> np.ndarray:
-    """Per-trajectory log P(observed K-subsets), each step normalised over all K-subsets.  -> (J,)."""
+def brute_force_bernoulli(indices, states, actions, budget, temperature) -> np.ndarray:
+    """Per-trajectory log-likelihood: the sum of the decisions' terms.  indices: (N, M) -> (J,)."""
+    return brute_force_bernoulli_terms(indices, states, actions, budget, temperature).sum(axis=(1, 2))
+
+
+def brute_force_exact_k_steps(indices, states, actions, budget, temperature) -> np.ndarray:
+    """Every step's log P(observed K-subset), normalised over all K-subsets.  -> (J, H)."""
     indices = np.asarray(indices, np.float64)
     n_trajectories, horizon, n_arms = states.shape
     subsets = list(itertools.combinations(range(n_arms), budget))
-    out = np.zeros(n_trajectories)
+    out = np.zeros((n_trajectories, horizon))
     for j in range(n_trajectories):
         for h in range(horizon):
             scores = indices[np.arange(n_arms), states[j, h]] / temperature
             chosen = np.flatnonzero(actions[j, h])
             assert len(chosen) == budget
-            out[j] += scores[chosen].sum() - logsumexp([scores[list(s)].sum() for s in subsets])
+            out[j, h] = scores[chosen].sum() - logsumexp([scores[list(s)].sum() for s in subsets])
     return out
+
+
+def brute_force_exact_k(indices, states, actions, budget, temperature) -> np.ndarray:
+    """Per-trajectory log P(observed K-subsets): the sum of the steps'.  -> (J,)."""
+    return brute_force_exact_k_steps(indices, states, actions, budget, temperature).sum(axis=1)
 
 
 def central_difference(f, x, step=1e-6):
@@ -213,6 +225,47 @@ def test_exact_k_matches_enumeration(request, case_name):
         case.indices, case.trajectories.states, case.trajectories.actions, case.problem.budget, TEMPERATURE
     )
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-9)
+
+
+@pytest.mark.parametrize("case_name", ["two_state", "two_state_bernoulli", "three_state"])
+def test_decision_terms_match_brute_force_and_sum_to_the_trajectory_likelihood(request, case_name):
+    """The pointwise likelihood (`decision_log_likelihood`, what ``fit`` stores for ``az.loo``) against
+    the loop reference term by term, and the summed likelihood against its sum: a test that fails if
+    the two disagree.  Tolerances: 1e-10 relative (float64; the Brent reference is exact to 1e-15)."""
+    case = request.getfixturevalue(case_name)
+    data = expert_data(case.problem, case.trajectories)
+    rewards = jnp.asarray(case.rewards)
+    states, actions, budget = case.trajectories.states, case.trajectories.actions, case.problem.budget
+    kinds = ("bernoulli", "exact_k") if data.exactly_k else ("bernoulli",)
+    for kind in kinds:
+        terms = np.asarray(decision_log_likelihood(rewards, data, temperature=TEMPERATURE, kind=kind))
+        if kind == "bernoulli":
+            assert terms.shape == states.shape
+            want = brute_force_bernoulli_terms(case.indices, states, actions, budget, TEMPERATURE)
+        else:
+            assert terms.shape == states.shape[:2]  # the K-subset of a step has no per-arm terms
+            want = brute_force_exact_k_steps(case.indices, states, actions, budget, TEMPERATURE)
+        np.testing.assert_allclose(terms, want, rtol=1e-10, atol=1e-9)
+        summed = per_trajectory(rewards, data, TEMPERATURE, kind)
+        np.testing.assert_allclose(terms.reshape(terms.shape[0], -1).sum(-1), summed, rtol=1e-12, atol=1e-12)
+
+
+def test_decision_terms_when_every_arm_is_pulled_and_where_an_arm_is_not_indexable(two_state):
+    """K = N: every pull is certain, every term 0; an arm without a Whittle index makes every term -inf
+    (as the summed likelihood), never NaN."""
+    states, actions = two_state.trajectories.states, np.ones_like(two_state.trajectories.actions)
+    full = RMAB(two_state.problem.transitions, 4, two_state.problem.discount)
+    data = expert_data(full, Trajectories(states, actions, 2, 4))
+    terms = decision_log_likelihood(jnp.asarray(two_state.rewards), data, temperature=TEMPERATURE)
+    np.testing.assert_array_equal(terms, 0.0)
+    np.testing.assert_array_equal(trajectory_log_likelihood(jnp.asarray(two_state.rewards), data, temperature=TEMPERATURE), 0.0)
+    # a NaN index (what the solver returns for a non-indexable arm), through the 2-state tables
+    data = expert_data(two_state.problem, two_state.trajectories)
+    broken = dataclasses.replace(data, tables=data.tables.at[1].set(jnp.nan))
+    for kind in ("bernoulli", "exact_k"):
+        terms = np.asarray(decision_log_likelihood(jnp.asarray(two_state.rewards), broken, temperature=TEMPERATURE, kind=kind))
+        assert np.all(terms == -np.inf)
+        assert np.all(np.asarray(per_trajectory(jnp.asarray(two_state.rewards), broken, TEMPERATURE, kind)) == -np.inf)
 
 
 def test_impossible_action_is_clamped_not_infinite(two_state):

@@ -21,7 +21,7 @@ import pytest
 import bayes_rmab as br
 from bayes_rmab.inference import dfirl
 from bayes_rmab.inference._arviz import az
-from bayes_rmab.inference.fitting import diagnose
+from bayes_rmab.inference.diagnose import diagnose
 from bayes_rmab.inference.modelling import BUILTIN_MODELS
 
 

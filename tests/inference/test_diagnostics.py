@@ -14,7 +14,8 @@ from bayes_rmab.workflow.cli import EXIT_OK, EXIT_UNTRUSTED, _diagnostics_lines,
 from bayes_rmab.workflow.cohort import demo_cohort, simulate_current_rule
 from bayes_rmab.core.data import RMABDataset
 from bayes_rmab.inference.diagnostics import Problem, plain_words, ppc_problems, problems_to_json, verdict
-from bayes_rmab.inference.fitting import FitResult, diagnose, load_fit
+from bayes_rmab.inference.diagnose import diagnose
+from bayes_rmab.inference.results import FitResult, load_fit
 from bayes_rmab.baseline.maxent import maxent_irl
 from bayes_rmab.inference.ppc import posterior_predictive_check
 from bayes_rmab.core.problem import RMAB, Trajectories
@@ -210,7 +211,7 @@ def test_cut_problems_keep_their_codes(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result = br.fit(logged, method=br.NUTS(num_chains=1, num_warmup=5, num_samples=20),
-                        transitions=br.CutTransitions(imputations=2), progress_bar=False)
+                        transition_mode=br.CutTransitions(imputations=2), progress_bar=False)
     # one chain is a problem whatever the draws: one per imputation, in order
     assert [p for p in result.problems if p.code == "one_chain"] == [
         f"imputation {d} of 2: only one chain: R-hat cannot detect non-convergence; use num_chains >= 2" for d in (1, 2)]

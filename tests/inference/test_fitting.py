@@ -26,9 +26,9 @@ import pytest
 from bayes_rmab.inference import modelling
 from bayes_rmab.inference._arviz import az
 from bayes_rmab.core.data import RMABDataset
-from bayes_rmab.inference.fitting import METHODS, FitWarning, fit, load_fit
+from bayes_rmab.inference.fitting import FitWarning, fit, load_fit
 from bayes_rmab.core.likelihood import expert_data, trajectory_log_likelihood
-from bayes_rmab.inference.methods import MAP, NUTS, VI
+from bayes_rmab.inference.methods import MAP, METHODS, NUTS, VI
 from bayes_rmab.core.metrics import soft_k_l2_callback, soft_pull_probabilities
 from bayes_rmab.inference.modelling import BUILTIN_MODELS, load_model
 from bayes_rmab.core.problem import Trajectories
@@ -223,18 +223,19 @@ def test_pointwise_log_likelihood_is_the_likelihood_of_each_draw(nuts_fit, probl
 def test_exact_k_pointwise_values_are_per_step(problem, trajectories, true_rewards):
     """``exact_k`` has no per-arm terms: one value per step, summing to the trajectory likelihood;
     its simulated experts pull exactly K arms at every step."""
-    from bayes_rmab.inference.fitting import _pointwise_log_likelihood, _predicted_actions
+    from bayes_rmab.core.likelihood import decision_log_likelihood
+    from bayes_rmab.inference.inference_data import predicted_actions
     from bayes_rmab.inference.modelling import ModelContext
 
     exact = _exactly_k(trajectories)
     data = expert_data(problem, exact)
     context = ModelContext(temperature=TEMPERATURE, kind="exact_k")
-    values = _pointwise_log_likelihood(jax.numpy.asarray(true_rewards), data, context, per_arm=True)
+    values = decision_log_likelihood(true_rewards, data, temperature=TEMPERATURE, kind="exact_k")
     assert values.shape == (J, H)
     want = trajectory_log_likelihood(true_rewards, data, temperature=TEMPERATURE, kind="exact_k")
     np.testing.assert_allclose(np.asarray(values).sum(-1), want, rtol=1e-10)
     table = {"rewards": jax.numpy.asarray(np.stack([true_rewards] * 3))}
-    actions = _predicted_actions(table, jax.random.split(jax.random.key(0), 3), data, context, batch=3)
+    actions = predicted_actions(table, jax.random.split(jax.random.key(0), 3), data, context, batch=3)
     assert actions.shape == (3, J, H, N_ARMS) and (np.asarray(actions).sum(-1) == BUDGET).all()
 
 
@@ -245,7 +246,7 @@ def test_a_model_with_its_own_likelihood_keeps_numpyros_values(problem, trajecto
     import numpyro
 
     from bayes_rmab.core.likelihood import expert_factor
-    from bayes_rmab.inference.fitting import _posterior_extras
+    from bayes_rmab.inference.inference_data import posterior_extras
     from bayes_rmab.inference.modelling import ModelContext, ModelSpec
 
     def hotter(data, context):
@@ -256,7 +257,7 @@ def test_a_model_with_its_own_likelihood_keeps_numpyros_values(problem, trajecto
     spec = ModelSpec("hotter", hotter, {}, None, None, "", ())
     samples = {"free": np.full((1, 2, N_ARMS, 1), 0.3)}
     data = expert_data(problem, trajectories)
-    _, log_lik, _, _, level = _posterior_extras(spec, data, ModelContext(temperature=TEMPERATURE), samples,
+    _, log_lik, _, _, level = posterior_extras(spec, data, ModelContext(temperature=TEMPERATURE), samples,
                                                 jax.random.key(0))
     assert level == "site" and list(log_lik) == ["expert_actions"]
     want = trajectory_log_likelihood(np.concatenate([np.zeros((N_ARMS, 1)), np.full((N_ARMS, 1), 0.3)], 1), data,
@@ -330,7 +331,7 @@ def test_arviz_summary_and_plots_work_as_arviz_users_expect(nuts_fit):
 def test_one_chain_diagnostics_log_nothing(nuts_fit, map_fit, vi_fit):
     """A one-chain NUTS posterior: R-hat is not computed (ArviZ would log "Shape validation failed"
     for every variable), the problem says why; VI's and MAP's summaries log nothing either."""
-    from bayes_rmab.inference.fitting import diagnose
+    from bayes_rmab.inference.diagnose import diagnose
 
     records = []
 
@@ -358,7 +359,7 @@ def test_one_chain_diagnostics_log_nothing(nuts_fit, map_fit, vi_fit):
 def test_logged_weeks_are_the_time_coordinate(named, map_fit, problem, true_rewards, trajectories):
     """Trajectories that are the call logs' own weeks (the experts' edit, 'source_weeks' a..b) keep the
     week numbers: as ``time`` for one trajectory, as a ``week`` (trajectory, time) coordinate for several."""
-    from bayes_rmab.inference.fitting import _coords
+    from bayes_rmab.inference.inference_data import coords
 
     logged = dataclasses.replace(named, attrs={"expert_method": "edit_weeks", "source_weeks": f"40..{40 + J * H - 1}"})
     callback = soft_k_l2_callback(problem, true_rewards, trajectories.states, temperature=TEMPERATURE)
@@ -369,9 +370,9 @@ def test_logged_weeks_are_the_time_coordinate(named, map_fit, problem, true_rewa
     np.testing.assert_array_equal(result.idata.observed_data["week"].values, weeks.values)
     single = RMABDataset(problem, Trajectories(trajectories.states[:1], trajectories.actions[:1], N_STATES, BUDGET),
                          attrs={"expert_method": "edit_weeks", "source_weeks": f"7..{7 + H - 1}"})
-    assert _coords(single, None)["time"] == list(range(7, 7 + H))
+    assert coords(single, None)["time"] == list(range(7, 7 + H))
     other = dataclasses.replace(single, attrs={"expert_method": "ideal_patterns", "source_weeks": "7..11"})
-    assert _coords(other, None)["time"] == list(range(H))  # simulated weeks are steps, not logged weeks
+    assert coords(other, None)["time"] == list(range(H))  # simulated weeks are steps, not logged weeks
 
 
 # --- files --------------------------------------------------------------------------------------------

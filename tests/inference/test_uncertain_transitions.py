@@ -311,7 +311,7 @@ def test_default_is_joint_when_the_dataset_records_the_logs(small_logged):
     """fit(dataset) propagates by default: the transitions are a posterior variable with named dims,
     they move away from the stored means, and a dataset without the record is fitted fixed."""
     result = br.fit(small_logged, method=br.VI(num_steps=200, num_samples=50), progress_bar=False)
-    assert result.transitions == "joint"
+    assert result.transition_mode == "joint"
     posterior = result.idata.posterior["transitions"]
     assert posterior.dims == ("chain", "draw", "arm", "state", "action", "next_state")
     assert posterior.coords["action"].values.tolist() == ["passive", "call"]
@@ -326,18 +326,18 @@ def test_default_is_joint_when_the_dataset_records_the_logs(small_logged):
     np.testing.assert_allclose(got, want, rtol=1e-9)
     bare = br.RMABDataset(small_logged.problem, small_logged.trajectories)
     fixed = br.fit(bare, method=br.VI(num_steps=50, num_samples=10), progress_bar=False)
-    assert fixed.transitions == "fixed" and fixed.transition_draws() is None
+    assert fixed.transition_mode == "fixed" and fixed.transition_draws() is None
     with pytest.raises(ValueError, match="needs the Dirichlet posterior of the transitions"):
-        br.fit(bare, transitions="joint")
-    with pytest.raises(ValueError, match="transitions must be one of"):
-        br.fit(small_logged, transitions="sometimes")
+        br.fit(bare, transition_mode="joint")
+    with pytest.raises(ValueError, match="transition_mode must be one of"):
+        br.fit(small_logged, transition_mode="sometimes")
 
 
 def test_joint_map_starts_and_stays_interior(small_logged):
     """MAP with joint transitions converges to interior rows (the mode in stick-breaking coordinates)."""
     result = br.fit(small_logged, method=br.MAP(), progress_bar=False)
     rows = result.transition_draws()[0]
-    assert result.transitions == "joint" and np.all((rows > 0) & (rows < 1))
+    assert result.transition_mode == "joint" and np.all((rows > 0) & (rows < 1))
     assert not any("converge" in problem for problem in result.problems), result.problems
 
 
@@ -345,9 +345,9 @@ def test_cut_pools_one_fit_per_imputation(small_logged, tmp_path):
     """cut: D imputations, each with its own transitions (drawn from the recorded Dirichlet), the
     draws pooled along 'draw'; the file round-trips; the same seed gives the same posterior."""
     method = br.VI(num_steps=100, num_samples=20)
-    result = br.fit(small_logged, method=method, transitions=br.CutTransitions(imputations=3), seed=4,
+    result = br.fit(small_logged, method=method, transition_mode=br.CutTransitions(imputations=3), seed=4,
                     progress_bar=False)
-    assert result.transitions == "cut"
+    assert result.transition_mode == "cut"
     assert result.idata.posterior.sizes["draw"] == 60
     draws = result.transition_draws()
     assert np.allclose(draws[:20], draws[0]) and not np.allclose(draws[0], draws[20])
@@ -355,13 +355,13 @@ def test_cut_pools_one_fit_per_imputation(small_logged, tmp_path):
     # each imputation's simulated actions keep naming their (pooled) posterior draws
     np.testing.assert_array_equal(result.idata.posterior_predictive["draw"].values, np.arange(60))
     loaded = br.load_fit(result.save(tmp_path / "cut.nc"))
-    assert loaded.transitions == "cut"
+    assert loaded.transition_mode == "cut"
     np.testing.assert_array_equal(loaded.transition_draws(), draws)
-    again = br.fit(small_logged, method=method, transitions="cut", seed=4, progress_bar=False)
+    again = br.fit(small_logged, method=method, transition_mode="cut", seed=4, progress_bar=False)
     assert again.idata.posterior.sizes["draw"] == 8 * 20  # the default imputations
     np.testing.assert_array_equal(again.reward_draws()[:20], result.reward_draws()[:20])
     with pytest.raises(ValueError, match="imputations"):
-        br.fit(small_logged, transitions=br.CutTransitions(imputations=1))
+        br.fit(small_logged, transition_mode=br.CutTransitions(imputations=1))
 
 
 def test_plan_probabilities_use_each_draws_transitions(small_logged):

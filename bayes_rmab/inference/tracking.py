@@ -1,0 +1,80 @@
+"""What a running fit reports: a progress bar, moved from Python or from inside a compiled loop, and
+the user's callback of the reward table.
+
+The drivers of MAP and VI run their kernels in compiled chunks and move the bar between chunks;
+NUTS runs warm-up and sampling in one compiled program and moves the bar from inside it
+(`report_progress`, a host callback compiled in only when a bar is shown).
+"""
+
+from __future__ import annotations
+
+import jax
+
+__all__ = ["Progress", "report_progress", "as_callback", "callback_values"]
+
+# the bars open now, innermost last: `report_progress` moves the innermost
+_OPEN: list = []
+
+
+class Progress:
+    """A tqdm bar on stderr when ``enabled``, else only a counter (``n``); a context manager."""
+
+    def __init__(self, total: int, enabled: bool, description: str):
+        self.bar, self.n = None, 0
+        if enabled:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=total, desc=description, unit="step")
+
+    def __enter__(self):
+        _OPEN.append(self)
+        return self
+
+    def __exit__(self, *exc):
+        if self.bar is not None:
+            jax.effects_barrier()  # the compiled loop's last reports, before the bar closes
+        _OPEN.remove(self)
+        if self.bar is not None:
+            self.bar.close()
+
+    def update(self, n: int):
+        """``n`` more steps done."""
+        self.n += n
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def advance_to(self, done: int):
+        """``done`` steps done in all (reports may arrive out of order: the bar never moves back)."""
+        if done > self.n:
+            self.update(done - self.n)
+
+
+def report_progress(done) -> None:
+    """Inside compiled code: move the innermost open `Progress` to ``done`` steps (a scalar int array)."""
+    jax.debug.callback(_advance_innermost, done)
+
+
+def _advance_innermost(done):
+    if _OPEN:
+        _OPEN[-1].advance_to(int(done))
+
+
+def as_callback(callback):
+    """A user's callback as a pytree (an argument of the compiled loops, so that a new callback with
+    same-shaped arrays reuses them), or None: a plain function becomes a `jax.tree_util.Partial`
+    without arrays; a callable pytree (a Partial, a registered dataclass) stays."""
+    if callback is None:
+        return None
+    if not callable(callback):
+        raise TypeError(f"callback must be a function of the reward table (N, M); got {type(callback).__name__}")
+    if jax.tree_util.treedef_is_leaf(jax.tree_util.tree_structure(callback)):
+        return jax.tree_util.Partial(callback)
+    return callback
+
+
+def callback_values(callback, rewards) -> dict:
+    """The callback's values at a reward table (N, M) as name -> array (``{}`` without a callback)."""
+    if callback is None:
+        return {}
+    values = callback(rewards)
+    return dict(values) if isinstance(values, dict) else {"callback": values}
