@@ -71,10 +71,10 @@ def main() -> dict:
         "loss": relative(fits[True].idata.fit_history["loss"], fits[False].idata.fit_history["loss"]),
         "soft_k_l2": relative(fits[True].idata.fit_history["soft_k_l2"], fits[False].idata.fit_history["soft_k_l2"]),
     }
-    compiles = []
+    compiles = []  # tracings and XLA compilations (a persistent cache serves compilations, never tracings)
 
     def listen(event, duration, **kwargs):
-        compiles.append(event == "/jax/core/compile/backend_compile_duration")
+        compiles.append(event in ("/jax/core/compile/backend_compile_duration", "/jax/core/compile/jaxpr_trace_duration"))
 
     method = br.NUTS(num_chains=2, num_warmup=20, num_samples=20)  # 2 of 4 devices: chains in parallel
     with warnings.catch_warnings():

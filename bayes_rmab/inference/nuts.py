@@ -102,26 +102,30 @@ def nuts_chain(key, position, data, context, *, model, method: NUTS = NUTS(), pr
     progress bar after every transition (`bayes_rmab.inference.tracking.report_progress`).
     """
     state, sample_kernel = _kernels(model, method, position, key, data, context)
+    warm, total = method.num_warmup, method.num_warmup + method.num_samples
 
-    def transition(state, done):
+    def record(state):
+        info = NUTSInfo(state.diverging, state.num_steps, state.accept_prob, state.energy, state.potential_energy,
+                        state.adapt_state.step_size)
+        return constrain_fn(model, (data, context), {}, state.z), info
+
+    # one loop over warm-up and draws (one copy of the sampler in the compiled program, not two: half
+    # the compilation), each transition written into the draws' buffer, warm-up ones to slot 0, which
+    # the first draw overwrites
+    def transition(carry, done):
+        state, draws = carry
         state = sample_kernel(state, model_args=(data, context))
         if progress_offset is not None:
             report_progress(progress_offset + done + 1)
-        return state
+        slot = jnp.maximum(done - warm, 0)
+        draws = jax.tree_util.tree_map(lambda buffer, value: jax.lax.dynamic_update_index_in_dim(buffer, value, slot, 0),
+                                       draws, record(state))
+        return (state, draws), None
 
-    def warmup(state, done):
-        return transition(state, done), None
-
-    def draw(state, done):
-        state = transition(state, done)
-        info = NUTSInfo(state.diverging, state.num_steps, state.accept_prob, state.energy, state.potential_energy,
-                        state.adapt_state.step_size)
-        return state, (constrain_fn(model, (data, context), {}, state.z), info)
-
-    warm, total = method.num_warmup, method.num_warmup + method.num_samples
-    state, _ = jax.lax.scan(warmup, state, jnp.arange(warm))
-    _, (samples, info) = jax.lax.scan(draw, state, jnp.arange(warm, total))
-    return samples, info
+    shapes = jax.eval_shape(record, state)
+    draws = jax.tree_util.tree_map(lambda s: jnp.zeros((method.num_samples,) + s.shape, s.dtype), shapes)
+    (_, draws), _ = jax.lax.scan(transition, (state, draws), jnp.arange(total))
+    return draws
 
 
 # --- the driver of fit(method=NUTS()) --------------------------------------------------------------------
@@ -129,10 +133,10 @@ def nuts_chain(key, position, data, context, *, model, method: NUTS = NUTS(), pr
 
 def chain_method(method: NUTS) -> str:
     """``"parallel"`` (one chain per device), ``"vectorized"`` or ``"sequential"``: the setting, or for
-    None parallel when there are enough devices, else vectorised.  Parallel without enough devices
-    runs sequentially, as numpyro's ``MCMC`` does."""
+    None parallel when there are enough devices for several chains, else vectorised.  Parallel without
+    enough devices runs sequentially, as numpyro's ``MCMC`` does."""
     if method.chain_method is None:
-        return "parallel" if jax.local_device_count() >= method.num_chains else "vectorized"
+        return "parallel" if 1 < method.num_chains <= jax.local_device_count() else "vectorized"
     if method.chain_method == "parallel" and jax.local_device_count() < method.num_chains:
         return "sequential"
     return method.chain_method

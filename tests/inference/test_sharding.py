@@ -54,7 +54,7 @@ def test_sharded_map_fit_equals_single_device(sharded):
 
 
 def test_nuts_runs_its_chains_across_devices(sharded):
-    """Parallel chains (one per device): a second fit of same-shaped data compiles nothing."""
+    """Parallel chains (one per device): a second fit of same-shaped data traces and compiles nothing."""
     assert sharded["nuts_chains"] == 2
     assert sharded["nuts_repeat_compiles"] == 0 and sharded["nuts_seeds_differ"]
 
