@@ -1,12 +1,12 @@
 """VI as a kernel: ``vi_init`` / ``vi_step`` / ``vi_run``, pure and jittable, on NumPyro's SVI.
 
 The objective is a one-particle ELBO (``Trace_ELBO``) of the model under a Gaussian guide in the
-unconstrained space (`VI` names it), optimised by Adam (``b1 = 0.9``).  The state is NumPyro's
+unconstrained space (``guide``: a name of `VI`'s), optimised by Adam (``learning_rate``, ``b1 = 0.9``).  The state is NumPyro's
 ``SVIState``; the guide is rebuilt inside each compiled function (so no tracer outlives its trace),
 and ``svi.init`` there only sets up the guide's sites: the state always comes from the caller.  The
 model, the settings and ``arm_sites`` (the latent sites with a leading arm axis, `ModelSpec.arm_sites`:
-the blocks of ``guide="arm_blocks"``) are static; a second fit of same-shaped data reuses every
-compiled program.
+the blocks of ``guide="arm_blocks"``), the guide and the step size are static, and only they: a second
+fit of same-shaped data reuses every compiled program, whatever its ``num_steps``.
 
 `run_vi` is what ``fit(method=VI())`` runs: `vi_run` in compiled chunks with a progress bar between
 them, then `vi_samples`.
@@ -34,13 +34,14 @@ __all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "run_vi"]
 _GUIDES = {"normal": AutoNormal, "lowrank": AutoLowRankMultivariateNormal}
 
 
-def _svi(model, method: VI, data, arm_sites, init_values=None):
+def _svi(model, options, data, init_values=None):
+    guide_name, learning_rate, arm_sites = options
     init = init_to_value(values=init_values) if init_values is not None else init_to_median
-    if method.guide == "arm_blocks":
+    if guide_name == "arm_blocks":
         guide = AutoArmBlockNormal(model, arm_sites=arm_sites, n_arms=data.shape[-1], init_loc_fn=init)
     else:
-        guide = _GUIDES[method.guide](model, init_loc_fn=init)
-    return SVI(model, guide, _adam(method.learning_rate), Trace_ELBO()), guide
+        guide = _GUIDES[guide_name](model, init_loc_fn=init)
+    return SVI(model, guide, _adam(learning_rate), Trace_ELBO()), guide
 
 
 @functools.lru_cache(maxsize=None)
@@ -49,9 +50,9 @@ def _adam(learning_rate: float):
     return numpyro.optim.Adam(learning_rate, b1=0.9)
 
 
-def _with_sites(model, method, arm_sites, data, context):
+def _with_sites(model, options, data, context):
     """An SVI whose guide knows its sites (``svi.init``'s state is discarded: the caller holds the state)."""
-    svi, guide = _svi(model, method, data, arm_sites)
+    svi, guide = _svi(model, options, data)
     svi.init(jax.random.key(0), data, context)
     return svi, guide
 
@@ -60,48 +61,56 @@ def _median_rewards(model, guide, params, data, context):
     return trace_model(model, guide.median(params), data, context)["rewards"]["value"]
 
 
-@partial(jax.jit, static_argnames=("model", "method", "arm_sites"))
-def vi_init(key, data, context, init_values=None, *, model, method: VI = VI(), arm_sites: tuple = ()):
+_STATIC = ("model", "guide", "learning_rate", "arm_sites")
+
+
+@partial(jax.jit, static_argnames=_STATIC)
+def vi_init(key, data, context, init_values=None, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+            arm_sites: tuple = ()):
     """The SVI state at the guide's start: centred on ``init_values`` (site -> constrained value), else
     on the prior median."""
-    svi, _ = _svi(model, method, data, arm_sites, init_values)
+    svi, _ = _svi(model, (guide, learning_rate, arm_sites), data, init_values)
     return svi.init(key, data, context)
 
 
-@partial(jax.jit, static_argnames=("model", "method", "arm_sites"))
-def vi_step(state, data, context, *, model, method: VI = VI(), arm_sites: tuple = ()):
+@partial(jax.jit, static_argnames=_STATIC)
+def vi_step(state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+            arm_sites: tuple = ()):
     """One Adam step on the ELBO.  -> (state, loss), the loss (negative ELBO) before the step."""
-    svi, _ = _with_sites(model, method, arm_sites, data, context)
+    svi, _ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
     return svi.update(state, data, context)
 
 
-@partial(jax.jit, static_argnames=("model", "method", "arm_sites", "num_steps"))
-def vi_run(state, data, context, callback=None, *, model, method: VI = VI(), arm_sites: tuple = (), num_steps: int):
+@partial(jax.jit, static_argnames=_STATIC + ("num_steps",))
+def vi_run(state, data, context, callback=None, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+           arm_sites: tuple = (), num_steps: int):
     """``num_steps`` steps in one ``lax.scan``.  -> (state, (losses (num_steps,), tracked)): ``tracked``
     holds the callback's values (name -> (num_steps, ...), `callback_values`) at the guide's median
     after every step, ``{}`` without a callback."""
-    svi, guide = _with_sites(model, method, arm_sites, data, context)
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
 
     def body(state, _):
         state, loss = svi.update(state, data, context)
-        rewards = _median_rewards(model, guide, svi.get_params(state), data, context) if callback is not None else None
+        rewards = _median_rewards(model, guide_, svi.get_params(state), data, context) if callback is not None else None
         return state, (loss, callback_values(callback, rewards))
 
     return jax.lax.scan(body, state, None, length=num_steps)
 
 
-@partial(jax.jit, static_argnames=("model", "method", "arm_sites"))
-def vi_rewards(state, data, context, *, model, method: VI = VI(), arm_sites: tuple = ()):
+@partial(jax.jit, static_argnames=_STATIC)
+def vi_rewards(state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+               arm_sites: tuple = ()):
     """The reward table at the guide's median.  -> (N, M)"""
-    svi, guide = _with_sites(model, method, arm_sites, data, context)
-    return _median_rewards(model, guide, svi.get_params(state), data, context)
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
+    return _median_rewards(model, guide_, svi.get_params(state), data, context)
 
 
-@partial(jax.jit, static_argnames=("model", "method", "arm_sites"))
-def vi_samples(key, state, data, context, *, model, method: VI = VI(), arm_sites: tuple = ()) -> dict:
-    """``method.num_samples`` draws of the latent sites from the guide: site -> (num_samples, ...)."""
-    svi, guide = _with_sites(model, method, arm_sites, data, context)
-    return guide.sample_posterior(key, svi.get_params(state), sample_shape=(method.num_samples,))
+@partial(jax.jit, static_argnames=_STATIC + ("num_samples",))
+def vi_samples(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+               arm_sites: tuple = (), num_samples: int) -> dict:
+    """``num_samples`` draws of the latent sites from the guide: site -> (num_samples, ...)."""
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
+    return guide_.sample_posterior(key, svi.get_params(state), sample_shape=(num_samples,))
 
 
 # --- the driver of fit(method=VI()) ----------------------------------------------------------------------
@@ -115,7 +124,7 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
     init_values = spec.start_values(data, context)
     data, (context, init_values) = shard_inputs(data, (context, init_values), mesh)
     init_key, sample_key = jax.random.split(key)
-    static = dict(model=spec.model, method=method, arm_sites=spec.arm_sites(data))
+    static = dict(model=spec.model, guide=method.guide, learning_rate=method.learning_rate, arm_sites=spec.arm_sites(data))
     state = shard_leading_arms(vi_init(init_key, data, context, init_values, **static), mesh, data.shape[-1])
     losses, tracked = [], []
     if callback is not None:
@@ -129,7 +138,7 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
             losses.append(np.asarray(chunk_losses))
             tracked.append(jax.device_get(values))
             bar.update(size)
-    samples = vi_samples(sample_key, state, data, context, **static)
+    samples = vi_samples(sample_key, state, data, context, num_samples=method.num_samples, **static)
     samples = {name: np.asarray(value)[None] for name, value in samples.items()}
     history = {"loss": np.concatenate(losses), "attrs": dict(num_steps=method.num_steps, guide=method.guide)}
     if callback is not None:
