@@ -13,7 +13,7 @@ Problems, at the demo's and the seed's settings (temperature 0.1, Bernoulli like
 
 Each fit is ``fit(dataset, model=..., method="nuts")`` with the demo's 4 chains x (500 + 1000), and
 reports its divergences, the largest R-hat and smallest bulk / tail ESS over every identified site
-(the sites `bayes_rmab.inference.fitting.diagnose` checks), the wall time (compilation included for the
+(the sites `bayes_rmab.inference.diagnose.diagnose` checks), the wall time (compilation included for the
 first fit of a model and shape), and the problems ``fit`` reported.  ``--model-dir`` fits the model
 files of another folder under the same names (e.g. an earlier version, for a before/after table).
 

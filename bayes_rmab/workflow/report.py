@@ -190,7 +190,7 @@ def reward_differences(result, dataset) -> pd.DataFrame:
     """Posterior summaries of reward differences, per cohort, risk group and beneficiary (`CSV_COLUMNS`
     up to ``draws``; `report_table` adds the verdict).
 
-    ``result`` is a `~bayes_rmab.inference.fitting.FitResult` (``reward_draws()`` (D, N, M), ``method``);
+    ``result`` is a `~bayes_rmab.inference.results.FitResult` (``reward_draws()`` (D, N, M), ``method``);
     ``dataset`` an `~bayes_rmab.core.data.RMABDataset` (ids, risk groups, state names).
     """
     draws = np.asarray(result.reward_draws(), dtype=np.float64)  # (D, N, M)

@@ -303,7 +303,10 @@ def test_ctrl_c_exits_130_and_leaves_no_file(files, tmp_path, when):
     # far more draws than can finish before the interrupt
     argv = [sys.executable, "-m", "bayes_rmab.workflow.cli", "fit", str(dataset), "--out", str(out), "--method", "nuts",
             "--chains", "2", "--warmup", "100000", "--samples", "100000"]
-    child = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # SIGINT at its default disposition: a test run started in the background by a shell without job
+    # control ignores SIGINT, the child would inherit that, and the CLI then (rightly) keeps ignoring it
+    child = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         if when == "importing":  # just after the CLI handles Ctrl-C: JAX takes seconds to import after that
             deadline = time.monotonic() + 30
