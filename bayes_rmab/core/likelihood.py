@@ -43,6 +43,7 @@ from bayes_rmab.core.whittle import two_state_indices, two_state_tables, whittle
 
 __all__ = [
     "KINDS",
+    "resolve_kind",
     "ExpertData",
     "expert_data",
     "index_scores",
@@ -59,6 +60,17 @@ __all__ = [
 ]
 
 KINDS = ("bernoulli", "exact_k")
+
+
+def resolve_kind(kind: str | None, data: "ExpertData") -> str:
+    """The observation model a fit uses: ``kind`` itself, or for None ``"exact_k"`` when every step of
+    the trajectories pulls exactly K arms (experts who name K beneficiaries a week: the Bernoulli
+    model would break their budget by design) and ``"bernoulli"`` otherwise."""
+    if kind is None:
+        return "exact_k" if data.exactly_k else "bernoulli"
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS} or None; got {kind!r}")
+    return kind
 
 
 @jax.tree_util.register_dataclass

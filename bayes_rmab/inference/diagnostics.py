@@ -30,6 +30,8 @@ CODES = {
                       "steps.",
     "maxent_unconverged": "The maximum-entropy fit had not settled when it stopped; the numbers may still change "
                           "with more steps.",
+    "calls_hurt": "The fit assumed that a call never lowers a beneficiary's engagement, and the call logs say "
+                  "otherwise for some group: the numbers rest on an assumption the data contradict.",
     "ppc_failed": "The learned values do not reproduce the experts' choices: more of the checked numbers fall "
                   "outside the predicted range than chance explains.",
 }

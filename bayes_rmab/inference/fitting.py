@@ -21,7 +21,7 @@ from typing import Callable
 import jax
 
 from bayes_rmab.core.data import RMABDataset
-from bayes_rmab.core.likelihood import expert_data
+from bayes_rmab.core.likelihood import expert_data, resolve_kind
 from bayes_rmab.core.problem import RMAB, Trajectories
 from bayes_rmab.core.transition_priors import prior_for_mode
 from bayes_rmab.inference.dfirl import run_map
@@ -34,7 +34,8 @@ from bayes_rmab.inference.nuts import run_nuts
 from bayes_rmab.inference.results import FitResult, FitWarning, load_fit
 from bayes_rmab.inference.sharding import arm_mesh
 from bayes_rmab.inference.tracking import as_callback
-from bayes_rmab.inference.uncertain_transitions import CutTransitions, fit_cut, resolve_transition_mode
+from bayes_rmab.inference.uncertain_transitions import (CutTransitions, calls_hurt_problems, fit_cut, resolve_calls_help,
+                                                        resolve_transition_mode)
 from bayes_rmab.inference.vi import run_vi
 
 # FitResult, FitWarning and load_fit live in `results`; here too, beside the `fit` that makes them
@@ -50,7 +51,7 @@ def fit(
     model: str | Path = "monotone",
     method: MAP | VI | NUTS | str = MAP(),
     temperature: float = DEFAULT_TEMPERATURE,
-    kind: str = "bernoulli",
+    kind: str | None = None,
     reward_scale: float = 1.0,
     model_options: dict | None = None,
     seed: int = 0,
@@ -58,6 +59,7 @@ def fit(
     shard_arms: bool | None = None,
     callback: Callable | None = None,
     transition_mode: str | CutTransitions | None = None,
+    calls_help: bool | None = None,
 ) -> FitResult:
     """Infer per-arm rewards from expert trajectories.
 
@@ -71,7 +73,9 @@ def fit(
         of Adam), ``NUTS(...)`` or ``VI(...)`` (see `bayes_rmab.inference.methods`); ``"map"``, ``"nuts"``,
         ``"vi"`` stand for their defaults
     temperature : soft top-k temperature, reward units; fixing it fixes the reward scale
-    kind : ``"bernoulli"`` (seed's Eq. 7) or ``"exact_k"``
+    kind : ``"exact_k"`` (the observed K-subset of every step) or ``"bernoulli"`` (seed's Eq. 7: each
+        arm on its own); None (default): ``"exact_k"`` when every step of the trajectories names
+        exactly K arms, as the experts of a programme do, else ``"bernoulli"``
     reward_scale : prior scale of reward differences
     model_options : model-specific options (hashable values), e.g. ``{"increment_prior": "lognormal"}``
     seed : every random choice (initialisation, sampling, draws) follows from it
@@ -85,18 +89,25 @@ def fit(
         guide's median); its values go to ``fit_history`` along ``epoch_with_start``.  Give a
         ``jax.tree_util.Partial`` to pass arrays as arguments (then a second fit with same-shaped
         arrays reuses the compiled loop), e.g. `bayes_rmab.core.metrics.soft_k_l2_callback`.
-    transition_mode : how to treat transitions estimated from call logs (`bayes_rmab.inference.uncertain_transitions`):
-        ``"joint"`` (rewards and transitions inferred together, each row with the logs' Dirichlet
-        posterior as its prior), ``"cut"`` or ``CutTransitions(imputations=D)`` (a reward posterior
-        per draw of the transitions from the logs alone, pooled), ``"fixed"`` (taken as known).
-        None (default): ``"joint"`` when the dataset records the logs' Dirichlet posterior
-        (``transition_concentration``, as ``bayes-rmab ingest`` writes), else ``"fixed"``.
+    transition_mode : how to treat transitions estimated from call logs (`bayes_rmab.inference.uncertain_transitions`,
+        `bayes_rmab.core.transition_priors`): ``"hierarchical"`` (rewards and transitions inferred
+        together, each arm's rows pooled toward its risk group's, the group rows and the pooling
+        latent, the logs' counts their likelihood), ``"joint"`` (empirical Bayes: each row with the
+        logs' Dirichlet posterior as its prior, the group rows taken as known), ``"cut"`` or
+        ``CutTransitions(imputations=D)`` (a reward posterior per draw of the transitions from the logs
+        alone, pooled), ``"fixed"`` (taken as known).  None (default): ``"hierarchical"`` when the
+        dataset records the logs' counts (as ``bayes-rmab ingest`` writes), else ``"fixed"``.
+    calls_help : the structural prior that a call never lowers the chance of moving to a more engaged
+        state (``"hierarchical"`` and ``"joint"``); None (default): on whenever the transitions are
+        inferred from call logs.  When the logs say otherwise beyond chance, the fit reports a
+        ``calls_hurt`` problem (`bayes_rmab.inference.uncertain_transitions.calls_hurt_problems`).
     """
     method = as_method(method)
     if progress_bar is None:
         progress_bar = sys.stderr.isatty()
     dataset = _dataset(data, trajectories)
     mode = resolve_transition_mode(transition_mode, dataset)
+    calls_help = resolve_calls_help(calls_help, mode)
     if isinstance(mode, CutTransitions):
         if callback is not None:
             raise ValueError("callback does not apply with transition_mode='cut' (one fit per imputation)")
@@ -109,7 +120,8 @@ def fit(
         raise ValueError("callback applies to MAP and VI (it is evaluated after every optimisation step); NUTS has none")
     spec = load_model(model)
     problem = dataset.problem
-    data = expert_data(problem, dataset.trajectories, transition_prior=prior_for_mode(mode, dataset))
+    data = expert_data(problem, dataset.trajectories, transition_prior=prior_for_mode(mode, dataset, calls_help=calls_help))
+    kind = resolve_kind(kind, data)
     group_codes, group_names = encode_groups(dataset.risk_groups, problem.n_arms)
     context = ModelContext(
         temperature=float(temperature),
@@ -132,6 +144,8 @@ def fit(
     idata = to_inference_data(spec, data, context, samples, sample_stats=sample_stats, history=history,
                               dataset=dataset, group_names=group_names, key=key)
     problems = diagnose(idata, method.name, skip=spec.unidentified)
+    if calls_help:
+        problems += calls_hurt_problems(dataset)
     messages, codes = problems_to_json(problems)
     attributes = dict(
         bayes_rmab_method=method.name,
@@ -141,6 +155,7 @@ def fit(
         bayes_rmab_problems=messages,
         bayes_rmab_problem_codes=codes,
         bayes_rmab_transitions=mode,
+        bayes_rmab_calls_help=int(calls_help),
         temperature=float(temperature),
         kind=kind,
         reward_scale=float(reward_scale),

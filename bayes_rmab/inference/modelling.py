@@ -37,6 +37,7 @@ import numpy as np
 
 from bayes_rmab.core.data import group_order
 from bayes_rmab.core.transition_priors import arm_sites as transition_arm_sites
+from bayes_rmab.core.transition_priors import spread_prior
 from bayes_rmab.core.transition_priors import start_values as transition_start_values
 
 __all__ = ["ModelContext", "ModelSpec", "encode_groups", "load_model", "rewards_from_increments", "spread_prior",
@@ -123,17 +124,6 @@ def rewards_from_increments(increments):
     make the rewards monotone in the state.
     """
     return jnp.concatenate([jnp.zeros_like(increments[..., :1]), jnp.cumsum(increments, axis=-1)], axis=-1)
-
-
-def spread_prior(max_spread):
-    """``max_spread * Beta(2, 2)``: mean ``max_spread / 2``, density ``6 x (1 - x) / max_spread``, ``x = spread / max_spread``.
-
-    For a spread of log increments around a shared level (``models/hierarchical.py`` says why bounded,
-    and why a density that vanishes at both bounds)."""
-    import numpyro.distributions as dist
-
-    scale = dist.transforms.AffineTransform(0.0, float(max_spread), domain=dist.constraints.unit_interval)
-    return dist.TransformedDistribution(dist.Beta(2.0, 2.0), scale)
 
 
 def trace_model(model: Callable, latent: dict, data, context) -> dict:

@@ -30,7 +30,8 @@ from bayes_rmab.core.data import RMABDataset
 from bayes_rmab.core.problem import RMAB
 from bayes_rmab.core.transition_priors import PRIOR_KINDS
 
-__all__ = ["CutTransitions", "TRANSITION_MODES", "resolve_transition_mode", "fit_cut", "transition_share"]
+__all__ = ["CutTransitions", "TRANSITION_MODES", "CallsHurt", "calls_hurt_evidence", "calls_hurt_problems",
+           "resolve_calls_help", "resolve_transition_mode", "fit_cut", "transition_share"]
 
 # "fixed", one mode per kind of transition prior the likelihood can sample, and the cut posterior
 TRANSITION_MODES = ("fixed", *PRIOR_KINDS, "cut")
@@ -47,11 +48,11 @@ class CutTransitions(NamedTuple):
 
 
 def resolve_transition_mode(option, dataset: RMABDataset) -> str | CutTransitions:
-    """``"fixed"``, ``"joint"`` or a `CutTransitions` for ``option`` (None: joint when the dataset
-    records the logs' Dirichlet posterior, else fixed); errors say what is missing."""
+    """``"fixed"``, ``"hierarchical"``, ``"joint"`` or a `CutTransitions` for ``option`` (None:
+    hierarchical when the dataset records the logs' counts, else fixed); errors say what is missing."""
     recorded = dataset.transition_concentration is not None
     if option is None:
-        return "joint" if recorded else "fixed"
+        return "hierarchical" if dataset.transition_counts is not None else "fixed"
     if isinstance(option, str) and option == "cut":
         option = CutTransitions()
     if isinstance(option, CutTransitions):
@@ -69,6 +70,94 @@ def resolve_transition_mode(option, dataset: RMABDataset) -> str | CutTransition
             "this dataset has none, so its transitions can only be taken as known (transition_mode='fixed')"
         )
     return option
+
+
+def resolve_calls_help(option: bool | None, mode) -> bool:
+    """Whether the fit assumes that calls help: ``option``, or for None, yes whenever the transitions are
+    inferred from call logs with a prior that can say so (``"hierarchical"``, ``"joint"``)."""
+    supported = isinstance(mode, str) and mode in PRIOR_KINDS
+    if option is None:
+        return supported
+    if not isinstance(option, (bool, np.bool_)):
+        raise TypeError(f"calls_help must be True, False or None; got {option!r}")
+    if option and not supported:
+        raise ValueError(f"calls_help=True applies to transitions inferred from call logs (transition_mode "
+                         f"'hierarchical' or 'joint'); this fit's transition_mode is {getattr(mode, 'name', mode)!r}")
+    return bool(option)
+
+
+class CallsHurt(NamedTuple):
+    """A (risk group, state) whose logs say that a call lowers engagement, beyond chance."""
+
+    group: str
+    state: int
+    threshold: int  # the next state m of the comparison P(next >= m)
+    called: tuple[int, int]  # (weeks reaching >= m, weeks) after a call from ``state``
+    passive: tuple[int, int]  # the same without a call
+    p_value: float  # one-sided Fisher exact, before the correction for the comparisons made
+    comparisons: int  # how many (group, state, threshold) comparisons were made
+
+
+def calls_hurt_evidence(group_counts, group_names, *, level: float = 0.01) -> list[CallsHurt]:
+    """Where the call logs contradict "a call never lowers engagement".
+
+    group_counts: (G, M, 2, M) observed transitions per risk group.  For each risk group, state ``s``
+    and next state ``m = 1..M-1``, a one-sided Fisher exact test of ``P(next >= m | call) <
+    P(next >= m | no call)`` on the 2 x 2 table of weeks; a comparison is reported when its p-value is
+    below ``level`` divided by the number of comparisons that had both called and passive weeks
+    (Bonferroni: when calls never hurt, the chance that anything is reported is at most ``level``).
+    """
+    counts = np.asarray(group_counts, dtype=np.int64)
+    made = []
+    for g, s in np.ndindex(counts.shape[:2]):
+        called, passive = counts[g, s, 1], counts[g, s, 0]
+        if called.sum() == 0 or passive.sum() == 0:
+            continue
+        for m in range(1, counts.shape[1]):
+            up = (int(called[m:].sum()), int(called.sum())), (int(passive[m:].sum()), int(passive.sum()))
+            made.append((g, s, m, *up, _fisher_lower_tail(*up[0], *up[1])))
+    return [CallsHurt(str(group_names[g]), int(s), int(m), called, passive, p, len(made))
+            for g, s, m, called, passive, p in made if p < level / len(made)]
+
+
+def _fisher_lower_tail(up_called: int, called: int, up_passive: int, passive: int) -> float:
+    """P(X <= up_called), X hypergeometric: ``called`` weeks drawn from ``called + passive`` of which
+    ``up_called + up_passive`` went up."""
+    from math import lgamma
+
+    ups, total = up_called + up_passive, called + passive
+    values = np.arange(max(0, ups - passive), up_called + 1)
+    log_choose = np.vectorize(lambda n, k: lgamma(n + 1) - lgamma(k + 1) - lgamma(n - k + 1))
+    log_pmf = log_choose(called, values) + log_choose(passive, ups - values) - log_choose(total, ups)
+    return float(min(1.0, np.exp(log_pmf).sum()))
+
+
+def calls_hurt_problems(dataset: RMABDataset) -> list:
+    """`calls_hurt_evidence` on the dataset's logs (its risk groups, or the whole cohort), as problems
+    with code ``calls_hurt``: the fit assumed that calls help, and the logs say otherwise."""
+    from bayes_rmab.core.data import group_order
+    from bayes_rmab.inference.diagnostics import Problem
+
+    if dataset.transition_counts is None:
+        return []
+    labels = (np.full(dataset.problem.n_arms, "all") if dataset.risk_groups is None
+              else np.asarray(dataset.risk_groups).astype(str))
+    names = group_order(labels)
+    counts = np.stack([np.asarray(dataset.transition_counts)[labels == name].sum(0) for name in names])
+    states = list(dataset.state_names) if dataset.state_names is not None else list(range(counts.shape[1]))
+    problems = []
+    for row in calls_hurt_evidence(counts, names):
+        reach = f"'{states[row.threshold]}'" + (" or higher" if row.threshold < len(states) - 1 else "")
+        cohort = "the whole cohort" if row.group == "all" else f"risk group '{row.group}'"
+        problems.append(Problem(
+            "calls_hurt",
+            f"the call logs say a call lowers engagement in {cohort} from state '{states[row.state]}': "
+            f"{row.called[0]} of {row.called[1]} called weeks reached {reach}, against {row.passive[0]} of "
+            f"{row.passive[1]} without a call (one-sided Fisher p = {row.p_value:.2g}, below 0.01 / "
+            f"{row.comparisons} comparisons); the fit assumed that calls never hurt (calls_help=False drops "
+            "that assumption)",
+            f"transitions[{row.group}, {states[row.state]}]"))
+    return problems
 
 
 def fit_cut(fit_fixed: Callable, dataset: RMABDataset, option: CutTransitions, *, seed: int):

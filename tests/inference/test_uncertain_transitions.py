@@ -202,7 +202,8 @@ def test_expert_factor_samples_transitions_and_follows_them():
     concentration = dataset.transition_concentration
     by_hand = sum(dirichlet(concentration[i, s, a]).logpdf(rows[i, s, a]) + np.log(jacobian[i, s, a])
                   for i in range(rows.shape[0]) for s in range(2) for a in range(2))
-    np.testing.assert_allclose(trace["transitions_prior"]["fn"].log_factor, by_hand, rtol=1e-7)
+    # one term per arm
+    np.testing.assert_allclose(np.sum(trace["transitions_prior"]["fn"].log_factor), by_hand, rtol=1e-7)
 
 
 def test_non_indexable_draw_has_zero_likelihood_not_nan():
