@@ -271,17 +271,20 @@ class HierarchicalRows:
                                       dist.Normal(0.0, _GROUP_LOGIT_SCALE).expand((g, m, free)).to_event(3))
         # per-arm sites keep the arm axis as their batch: one log-density term per arm
         passive_z = numpyro.sample(f"{name}_passive_z", dist.Normal(0.0, 1.0).expand((n_arms, m, free)).to_event(2))
-        passive = _softmax_rows(group_logits[groups] + passive_spread[groups][..., None] * passive_z)
+        # each arm's group values by a one-hot product: XLA's CPU gather (and its scatter-add gradient) is slow
+        member = jax.nn.one_hot(groups, g, dtype=passive_z.dtype)  # (N, G)
+        of_group = lambda values: jnp.tensordot(member, values, axes=1)  # noqa: E731  (G, ...) -> (N, ...)
+        passive = _softmax_rows(of_group(group_logits) + of_group(passive_spread)[..., None] * passive_z)
         if self.calls_help:
             group_share = numpyro.sample(f"{name}_group_share",
                                          dist.Normal(_SHARE_LOCATION, _SHARE_SCALE).expand(group_shape).to_event(2))
             call_z = numpyro.sample(f"{name}_call_z", dist.Normal(0.0, 1.0).expand((n_arms, m)).to_event(1))
-            call = moved_up(passive, jax.nn.sigmoid(group_share[groups] + call_spread[groups] * call_z))
+            call = moved_up(passive, jax.nn.sigmoid(of_group(group_share) + of_group(call_spread) * call_z))
         else:
             call_logits = numpyro.sample(f"{name}_call_group_logits",
                                          dist.Normal(0.0, _GROUP_LOGIT_SCALE).expand((g, m, free)).to_event(3))
             call_z = numpyro.sample(f"{name}_call_z", dist.Normal(0.0, 1.0).expand((n_arms, m, free)).to_event(2))
-            call = _softmax_rows(call_logits[groups] + call_spread[groups][..., None] * call_z)
+            call = _softmax_rows(of_group(call_logits) + of_group(call_spread)[..., None] * call_z)
         rows = jnp.stack([passive, call], axis=2)  # (N, M, 2, M)
         # the logs: every row's counts multinomial (the coefficient does not depend on the rows), one term per arm
         log_rows = jnp.log(jnp.maximum(rows, jnp.finfo(rows.dtype).tiny))

@@ -664,6 +664,12 @@ def logs_to_dataset(
     }
     if estimate.notes:
         provenance["transitions_notes"] = " | ".join(estimate.notes)
+    # the observation model `fit` chooses by default (kind=None): experts who name exactly K a week
+    exactly_k = bool((np.asarray(trajectories.actions).sum(-1) == budget).all())
+    provenance["expert_likelihood"] = "exact_k" if exactly_k else "bernoulli"
+    provenance["expert_likelihood_reason"] = (
+        f"every step of the expert trajectories names exactly K={budget}" if exactly_k
+        else f"some steps of the expert trajectories name fewer than K={budget}")
     return RMABDataset(
         problem,
         trajectories,

@@ -401,3 +401,47 @@ def test_default_intervals_cover_at_nominal_and_fixed_falls_short(tmp_path):
     joint, fixed = summary["joint"], summary["fixed"]
     assert abs(joint["coverage_90"] - 0.90) <= 3 * max(joint["coverage_90_se"], 0.01)
     assert fixed["coverage_90"] < joint["coverage_90"]
+
+
+# --- calls that help -----------------------------------------------------------------------------------
+
+
+def test_calls_hurt_p_values_are_fishers():
+    """The one-sided p-value of every comparison is SciPy's Fisher exact test (alternative 'less')."""
+    from scipy.stats import fisher_exact
+
+    from bayes_rmab.inference.uncertain_transitions import _fisher_lower_tail
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        called, passive = rng.integers(1, 60, size=2)
+        up_called, up_passive = rng.integers(0, called + 1), rng.integers(0, passive + 1)
+        want = fisher_exact([[up_called, called - up_called], [up_passive, passive - up_passive]], alternative="less")[1]
+        np.testing.assert_allclose(_fisher_lower_tail(up_called, called, up_passive, passive), want, rtol=1e-9)
+
+
+def _two_state(p_passive, p_call):
+    """(1, 2, 2, 2) rows from P(s -> 1) without and with a call, per state."""
+    to_one = np.stack([p_passive, p_call], -1)  # (2 states, 2 actions)
+    return np.stack([1 - to_one, to_one], -1)[None]
+
+
+@pytest.mark.parametrize("effect, fires", [(-0.2, True), (0.1, False), (0.0, False)])
+def test_calls_hurt_fires_on_logs_where_a_call_hurts_and_is_silent_otherwise(effect, fires):
+    """60 beneficiaries, 52 weeks, a third called each week (about 1,000 calls).  A call that lowers
+    P(s -> adherent) by 0.2 is found (a difference of about 6 standard errors: missed with probability
+    below 1e-6); with a call that helps or does nothing, the Bonferroni rule reports something with
+    probability at most 1%."""
+    from bayes_rmab.inference.uncertain_transitions import calls_hurt_problems
+
+    passive = np.array([0.5, 0.8])
+    transitions = np.repeat(_two_state(passive, passive + effect), 60, axis=0)
+    logs = simulate_call_logs(jax.random.key(7), transitions, weeks=52, call_rate=1 / 3,
+                              risk_groups=np.repeat(["a", "b"], 30))
+    dataset = logs_to_dataset(logs, estimate_transitions(logs), budget=30, discount=0.9,
+                              trajectories=br.Trajectories(logs.states[None, :10], logs.calls[None, :10], 2, 30))
+    problems = calls_hurt_problems(dataset)
+    assert bool(problems) == fires
+    if fires:
+        assert {p.code for p in problems} == {"calls_hurt"}
+        assert all("lowers engagement" in p and "risk group" in p for p in problems)
