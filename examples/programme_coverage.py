@@ -1,24 +1,33 @@
 """Do the 90% intervals hold in the programme's own situation?
 
 Each dataset is a programme with a known truth, run through what a user runs (`build_dataset` with
-the experts' decisions file, i.e. ``bayes-rmab ingest --expert file``, then `fit` with its defaults):
+the experts' decisions file, i.e. ``bayes-rmab ingest --expert file``, then `fit`):
 
 * three risk groups of ``--per-group`` beneficiaries; each group's passive ``P(s -> engaged)`` drawn
-  at random (non-engaged: 0.05-0.6, engaged: 0.55-0.95), each beneficiary's drawn around its group's
-  (Beta with concentration ``--concentration``), and a call that closes a share of the gap to
-  engagement drawn per group and state (0.1-0.4) and per beneficiary around it: calls help;
-* rewards from the ``hierarchical`` model's prior (group log-increments ``Normal(log 0.5, 1)``,
-  spreads ``0.5 Beta(2, 2)``), so the truth of every beneficiary's and every group's value is known;
-* ``--weeks`` weeks of call logs under the programme's current rule, the soft Whittle policy under
-  one reward for everyone (exactly K calls a week; it calls some states far more than others);
+  at random (from the non-engaged state 0.05-0.6, from the engaged one 0.55-0.95), each
+  beneficiary's drawn around its group's (Beta, concentration ``--concentration``), and a call that
+  closes a share of the gap to engagement, drawn per group and state (0.1-0.4) and per beneficiary
+  around it: calls help.  Not the model's own prior: the arms vary by Beta draws, not logit-normal;
+* rewards from the ``hierarchical`` model's prior (group log-increments ``Normal(log 0.5, 1)``, spreads
+  ``0.5 Beta(2, 2)``), so every beneficiary's and every group's value is known;
+* ``--weeks`` weeks of call logs under the programme's current rule, the soft Whittle policy under one
+  reward for everyone on the *group* transitions (what a programme knows), exactly K calls a week, so
+  some states are called far more than others (a dozen calls or none from the engaged state);
 * the experts' decisions file: on every logged week the experts name exactly K beneficiaries, drawn
-  from the soft Whittle policy (exact-K) of the true rewards and transitions at the fit's temperature.
+  from the soft Whittle policy (exact-K) of the true rewards and the beneficiaries' true transitions,
+  at the fit's temperature.
 
-Coverage is of every beneficiary's reward difference (engaged minus not) and of every group's mean
-difference; standard errors are over datasets (arms of one dataset share data).
+Each configuration is a transition mode (``joint``: empirical Bayes, the group rows plugged in;
+``hierarchical``: the group rows latent), with or without the calls-help prior, and an observation
+model; ``today`` is the defaults before this study (joint, no calls-help prior, Bernoulli).  Coverage is
+of every beneficiary's reward difference (engaged minus not) and of every group's mean difference;
+standard errors are over datasets (arms of one dataset share their data).  Each finished fit appends a
+row to ``coverage_runs.csv`` and a rerun skips the fits already there, so a long study can be stopped
+and resumed, or split over processes (``--worker i --workers n``).
 
-    python examples/programme_coverage.py --datasets 20
-    python examples/programme_coverage.py --datasets 4 --configs hierarchical:help --methods nuts
+    python examples/programme_coverage.py --datasets 20                  # every configuration, NUTS
+    python examples/programme_coverage.py --datasets 20 --methods vi
+    python examples/programme_coverage.py --summarise                    # the table from the runs so far
 """
 
 from __future__ import annotations
@@ -31,104 +40,109 @@ import time
 import warnings
 from pathlib import Path
 
-import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _shared import write_csv  # noqa: E402
 
-# transition mode : calls-help prior
-CONFIGS = ("joint:free", "joint:help", "hierarchical:free", "hierarchical:help")
 GROUPS = ("low", "medium", "high")
 TEMPERATURE = 0.1
+DISCOUNT = 0.95
+# name -> (transition mode, calls help, kind)
+CONFIGS = {
+    "today": ("joint", False, "bernoulli"),
+    "joint": ("joint", False, "exact_k"),
+    "joint+help": ("joint", True, "exact_k"),
+    "hierarchical": ("hierarchical", False, "exact_k"),
+    "hierarchical+help": ("hierarchical", True, "exact_k"),  # the default
+    "hierarchical+help, bernoulli": ("hierarchical", True, "bernoulli"),
+}
+DEFAULT = "hierarchical+help"
+FIELDS = ("dataset", "method", "config", "transitions", "calls_help", "kind", "arm_coverage", "arm_width",
+          "group_coverage", "group_width", "group_values", "divergences", "max_rhat", "problems", "seconds", "calls",
+          "calls_engaged")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--datasets", type=int, default=20)
+    parser.add_argument("--first", type=int, default=0, help="seed of the first dataset")
     parser.add_argument("--per-group", type=int, default=15)
     parser.add_argument("--weeks", type=int, default=26)
     parser.add_argument("--budget", type=int, default=None, help="calls a week (default: a tenth of the cohort)")
     parser.add_argument("--concentration", type=float, default=30.0, help="arms' Beta concentration around the group")
-    parser.add_argument("--configs", nargs="+", choices=CONFIGS, default=list(CONFIGS))
-    parser.add_argument("--methods", nargs="+", choices=("nuts", "vi"), default=["nuts", "vi"])
-    parser.add_argument("--kinds", nargs="+", choices=("exact_k", "bernoulli"), default=["exact_k"])
-    parser.add_argument("--chains", type=int, default=4)
+    parser.add_argument("--configs", nargs="+", choices=tuple(CONFIGS), default=list(CONFIGS))
+    parser.add_argument("--methods", nargs="+", choices=("nuts", "vi"), default=["nuts"])
+    parser.add_argument("--chains", type=int, default=2,
+                        help="NUTS chains of the configurations other than the default (which runs NUTS()'s own)")
     parser.add_argument("--warmup", type=int, default=500)
-    parser.add_argument("--samples", type=int, default=1000)
-    parser.add_argument("--vi-steps", type=int, default=2000)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--samples", type=int, default=500)
+    parser.add_argument("--worker", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--summarise", action="store_true", help="only summarise the runs already written")
     parser.add_argument("--out", type=Path, default=Path("out/programme_coverage"))
     return parser.parse_args(argv)
 
 
-def simulate_programme(seed: int, args):
-    """(logs, path of the experts' decisions file, true rewards (N, 2), true transitions (N, 2, 2, 2))."""
+def simulate_programme(seed: int, *, per_group: int = 15, weeks: int = 26, budget: int | None = None,
+                       concentration: float = 30.0, folder: Path | None = None):
+    """One programme (module docstring).  -> (CallLogs, path of the experts' decisions file, true rewards
+    (N, 2), true transitions (N, 2, 2, 2), budget)."""
+    import jax
+
     from bayes_rmab.core.simulate import sample_k_subset
     from bayes_rmab.core.whittle import whittle_indices
     from bayes_rmab.workflow.ingest import CallLogs
 
     generator = np.random.default_rng([seed, 20])
-    n_groups, per_group = len(GROUPS), args.per_group
+    n_groups = len(GROUPS)
     n = n_groups * per_group
-    budget = args.budget or max(1, round(n / 10))
+    budget = budget or max(1, round(n / 10))
     groups = np.repeat(np.arange(n_groups), per_group)
     group_passive = np.stack([generator.uniform(0.05, 0.6, n_groups), generator.uniform(0.55, 0.95, n_groups)], 1)
     group_share = generator.uniform(0.1, 0.4, (n_groups, 2))
-    c = args.concentration
-    passive = generator.beta(c * group_passive[groups], c * (1 - group_passive[groups]))
-    share = generator.beta(c * group_share[groups], c * (1 - group_share[groups]))
-    passive = np.clip(passive, 0.005, 0.995)
-    called = passive + share * (1 - passive)
-    to_engaged = np.stack([passive, called], axis=-1)  # (N, M, 2)
-    transitions = np.stack([1 - to_engaged, to_engaged], axis=-1)  # (N, M, 2, M)
+
+    def around(mean):
+        return np.clip(generator.beta(concentration * mean, concentration * (1 - mean)), 0.005, 0.995)
+
+    def rows(passive, share):  # P(s -> 1) (..., M) and a share of the gap -> (..., M, 2, M)
+        to_engaged = np.stack([passive, passive + share * (1 - passive)], axis=-1)
+        return np.stack([1 - to_engaged, to_engaged], axis=-1)
+
+    transitions = rows(around(group_passive[groups]), around(group_share[groups]))
+    group_rows = rows(group_passive, group_share)[groups]  # what the programme plans with
 
     location = generator.normal(np.log(0.5), 1.0, n_groups)
     spread = 0.5 * generator.beta(2.0, 2.0, n_groups)
     increments = np.exp(location[groups] + spread[groups] * generator.standard_normal(n))
     rewards = np.stack([np.zeros(n), increments], axis=1)
 
-    key = jax.random.key(seed)
     sample = jax.jit(sample_k_subset, static_argnums=2)
-    rule_indices = np.asarray(whittle_indices(transitions, np.stack([np.zeros(n), np.ones(n)], 1), 0.95))
-    expert_indices = np.asarray(whittle_indices(transitions, rewards, 0.95))
+    rule_indices = np.asarray(whittle_indices(group_rows, np.stack([np.zeros(n), np.ones(n)], 1), DISCOUNT))
+    expert_indices = np.asarray(whittle_indices(transitions, rewards, DISCOUNT))
     arms = np.arange(n)
-    start = np.asarray([0.5] * n)
-    current = (generator.random(n) < start).astype(np.int64)
-    states = np.zeros((args.weeks, n), np.int64)
-    calls = np.zeros((args.weeks, n), np.int64)
-    decisions = np.zeros((args.weeks, n), np.int64)
-    for week, week_key in enumerate(jax.random.split(key, args.weeks)):
+    current = (generator.random(n) < 0.5).astype(np.int64)
+    states, calls, decisions = (np.zeros((weeks, n), np.int64) for _ in range(3))
+    for week, week_key in enumerate(jax.random.split(jax.random.key(seed), weeks)):
         rule_key, expert_key = jax.random.split(week_key)
         states[week] = current
         calls[week] = np.asarray(sample(rule_key, rule_indices[arms, current] / TEMPERATURE, budget))
         decisions[week] = np.asarray(sample(expert_key, expert_indices[arms, current] / TEMPERATURE, budget))
-        p = transitions[arms, current, calls[week], 1]
-        current = (generator.random(n) < p).astype(np.int64)
+        current = (generator.random(n) < transitions[arms, current, calls[week], 1]).astype(np.int64)
     ids = np.array([f"P{i:03d}" for i in range(n)])
-    logs = CallLogs(ids, np.arange(1, args.weeks + 1), states, calls, np.array(GROUPS)[groups], n_states=2,
-                    budget=budget, logs_path="simulated logs", beneficiaries_path="simulated beneficiaries")
-    folder = Path(tempfile.mkdtemp(prefix="programme_"))
-    experts = folder / "experts.csv"
+    logs = CallLogs(ids, np.arange(1, weeks + 1), states, calls, np.array(GROUPS)[groups], n_states=2, budget=budget,
+                    logs_path="simulated logs", beneficiaries_path="simulated beneficiaries")
+    folder = Path(folder or tempfile.mkdtemp(prefix="programme_"))
+    experts = folder / f"experts_{seed}.csv"
     with open(experts, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["id", "week", "called"])
-        for week in range(args.weeks):
-            for i in range(n):
-                writer.writerow([ids[i], week + 1, int(decisions[week, i])])
+        writer.writerows([ids[i], week + 1, int(decisions[week, i])] for week in range(weeks) for i in range(n))
     return logs, experts, rewards, transitions, budget
 
 
-def method_for(name, args):
-    import bayes_rmab as br
-
-    if name == "nuts":
-        return br.NUTS(num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples)
-    return br.VI(num_steps=args.vi_steps)
-
-
-def coverage_row(result, dataset, truth):
-    """Coverage and width of the arms' and groups' 90% intervals of r1 - r0."""
+def coverage_row(result, dataset, truth) -> dict:
+    """Coverage and mean width of the arms' and groups' 90% intervals of r1 - r0."""
     draws = result.reward_draws()
     difference = draws[:, :, 1] - draws[:, :, 0]  # (D, N)
     true = truth[:, 1] - truth[:, 0]
@@ -137,63 +151,109 @@ def coverage_row(result, dataset, truth):
     group_draws = np.stack([difference[:, groups == g].mean(1) for g in GROUPS], 1)  # (D, G)
     group_truth = np.array([true[groups == g].mean() for g in GROUPS])
     group_low, group_high = np.quantile(group_draws, [0.05, 0.95], axis=0)
-    group_covered = (group_low <= group_truth) & (group_truth <= group_high)
+    covered = (group_low <= group_truth) & (group_truth <= group_high)
     return dict(arm_coverage=float(np.mean((low <= true) & (true <= high))), arm_width=float(np.mean(high - low)),
-                group_coverage=float(group_covered.mean()), group_width=float(np.mean(group_high - group_low)),
-                **{f"group_{g}": f"{group_draws[:, k].mean():.3f} [{group_low[k]:.3f}, {group_high[k]:.3f}] "
-                   f"vs {group_truth[k]:.3f}" for k, g in enumerate(GROUPS)})
+                group_coverage=float(covered.mean()), group_width=float(np.mean(group_high - group_low)),
+                group_values="; ".join(f"{g} {group_draws[:, k].mean():.2f} [{group_low[k]:.2f}, {group_high[k]:.2f}] "
+                                       f"vs {group_truth[k]:.2f}" for k, g in enumerate(GROUPS)))
+
+
+def method_for(name, config, args):
+    import bayes_rmab as br
+
+    if name == "vi":
+        return br.VI()
+    if config == DEFAULT:
+        return br.NUTS()
+    return br.NUTS(num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples)
+
+
+def _done(path: Path) -> set:
+    if not path.exists():
+        return set()
+    with open(path, newline="") as handle:
+        return {(int(r["dataset"]), r["method"], r["config"]) for r in csv.DictReader(handle)}
+
+
+def _append(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with open(path, "a", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
 
 
 def main(args: argparse.Namespace) -> dict:
-    import bayes_rmab as br
-
     args.out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for replication in range(args.datasets):
-        seed = args.seed + replication
-        logs, experts, truth, transitions, budget = simulate_programme(seed, args)
-        dataset = br.build_dataset(logs, br.DecisionsFile(experts), budget=budget, discount=0.95)
-        for method_name in args.methods:
-            for config in args.configs:
-                mode, prior = config.split(":")
-                for kind in args.kinds:
-                    start = time.perf_counter()
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore", br.FitWarning)
-                        result = br.fit(dataset, model="hierarchical", method=method_for(method_name, args),
-                                        temperature=TEMPERATURE, kind=kind, transition_mode=mode,
-                                        calls_help=prior == "help", seed=seed, progress_bar=False)
-                    seconds = time.perf_counter() - start
-                    stats = result.idata.get("sample_stats")
-                    row = dict(dataset=replication, method=method_name, transition_mode=mode, calls_help=prior == "help",
-                               kind=kind, **coverage_row(result, dataset, truth),
-                               divergences=int(stats["diverging"].sum()) if stats is not None else 0,
-                               problems="; ".join(p.code for p in result.problems), seconds=round(seconds, 1))
-                    rows.append(row)
-                    print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
-        write_csv(args.out / "coverage_runs.csv", rows)
+    runs = args.out / "coverage_runs.csv"
+    if not args.summarise:
+        run_study(args, runs)
+    with open(runs, newline="") as handle:
+        rows = list(csv.DictReader(handle))
     summary = summarise(rows)
     write_csv(args.out / "coverage.csv", summary)
     for line in summary:
-        print(line)
+        print(", ".join(f"{k}={v}" for k, v in line.items()))
     return {"runs": rows, "summary": summary}
 
 
-def summarise(rows):
-    """Mean coverage per (method, transitions, calls_help, kind); standard errors over datasets."""
-    keys = list(dict.fromkeys((r["method"], r["transitions"], r["calls_help"], r["kind"]) for r in rows))
+def run_study(args, runs: Path) -> None:
+    import arviz as az
+
+    import bayes_rmab as br
+
+    done = _done(runs)
+    for dataset_seed in range(args.first, args.first + args.datasets):
+        if dataset_seed % args.workers != args.worker:
+            continue
+        todo = [(m, c) for m in args.methods for c in args.configs if (dataset_seed, m, c) not in done]
+        if not todo:
+            continue
+        logs, experts, truth, _, budget = simulate_programme(
+            dataset_seed, per_group=args.per_group, weeks=args.weeks, budget=args.budget,
+            concentration=args.concentration, folder=args.out)
+        dataset = br.build_dataset(logs, br.DecisionsFile(experts), budget=budget, discount=DISCOUNT)
+        called = np.asarray(logs.calls[:-1]) == 1
+        for method_name, config in todo:
+            mode, helps, kind = CONFIGS[config]
+            start = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                result = br.fit(dataset, model="hierarchical", method=method_for(method_name, config, args),
+                                temperature=TEMPERATURE, kind=kind, transition_mode=mode, calls_help=helps,
+                                seed=dataset_seed, progress_bar=False)
+            seconds = time.perf_counter() - start
+            stats = result.idata.get("sample_stats")
+            posterior = result.idata.posterior
+            max_rhat = (float(az.rhat(posterior[["rewards"]])["rewards"].max())
+                        if posterior.sizes["chain"] > 1 else float("nan"))
+            row = dict(dataset=dataset_seed, method=method_name, config=config, transitions=mode, calls_help=helps,
+                       kind=kind, **coverage_row(result, dataset, truth),
+                       divergences=int(stats["diverging"].sum()) if stats is not None else 0,
+                       max_rhat=round(max_rhat, 4), problems=";".join(p.code for p in result.problems),
+                       seconds=round(seconds, 1), calls=int(called.sum()),
+                       calls_engaged=int((called & (np.asarray(logs.states[:-1]) == 1)).sum()))
+            _append(runs, row)
+            print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+
+
+def summarise(rows) -> list[dict]:
+    """Mean coverage per (method, configuration); standard errors over datasets."""
+    keys = list(dict.fromkeys((r["method"], r["config"]) for r in rows))
     summary = []
-    for key in keys:
-        group = [r for r in rows if (r["method"], r["transitions"], r["calls_help"], r["kind"]) == key]
-        line = dict(zip(("method", "transitions", "calls_help", "kind"), key), datasets=len(group))
+    for method, config in keys:
+        group = [r for r in rows if (r["method"], r["config"]) == (method, config)]
+        line = dict(method=method, config=config, datasets=len(group))
         for name in ("arm_coverage", "group_coverage", "arm_width", "group_width"):
-            values = np.array([r[name] for r in group])
+            values = np.array([float(r[name]) for r in group])
             line[name] = round(float(values.mean()), 3)
             if name.endswith("coverage"):
                 line[name + "_se"] = round(float(values.std(ddof=1) / np.sqrt(len(values))), 3) if len(values) > 1 else None
-        line["divergences"] = int(sum(r["divergences"] for r in group))
+        line["groups_covered"] = f"{int(round(sum(3 * float(r['group_coverage']) for r in group)))} of {3 * len(group)}"
+        line["divergences"] = int(sum(int(r["divergences"]) for r in group))
         line["flagged"] = sum(bool(r["problems"]) for r in group)
-        line["seconds"] = round(float(np.mean([r["seconds"] for r in group])), 1)
+        line["seconds"] = round(float(np.mean([float(r["seconds"]) for r in group])), 1)
         summary.append(line)
     return summary
 

@@ -5,7 +5,7 @@ A model file (see ``models/monotone.py``) is a plain Python module that defines
 * ``model(data, context)``: a NumPyro program.  ``data`` is an `ExpertData`, ``context`` a
   `ModelContext`.  It samples the reward parameters, records the ``(N, M)`` table as
   ``numpyro.deterministic("rewards", ...)`` and adds `expert_factor`.  Uncertain transitions need
-  nothing more: when the fit infers them (``transition_mode="joint"``), ``data.transition_prior`` holds
+  nothing more: when the fit infers them (``transition_mode="hierarchical"`` or ``"joint"``), ``data.transition_prior`` holds
   their prior (`bayes_rmab.core.transition_priors`) and `expert_factor` itself adds the transition
   rows as latent variables and computes the indices from them.  A model that uses ``data.transitions``
   directly (rather than through `expert_factor`) sees the logs' posterior means; call

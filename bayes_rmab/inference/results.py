@@ -91,9 +91,14 @@ class FitResult:
 
     @property
     def transition_mode(self) -> str:
-        """How the fit treated the transitions: ``"fixed"``, ``"joint"`` or ``"cut"`` (the mode of
-        ``fit(transition_mode=...)``; `transition_draws` holds the transitions themselves)."""
+        """How the fit treated the transitions: ``"fixed"``, ``"hierarchical"``, ``"joint"`` or ``"cut"``
+        (the mode of ``fit(transition_mode=...)``; `transition_draws` holds the transitions themselves)."""
         return str(self.idata.posterior.attrs.get("bayes_rmab_transitions", "fixed"))
+
+    @property
+    def calls_help(self) -> bool:
+        """Whether the fit assumed that a call never lowers engagement (``fit(calls_help=...)``)."""
+        return bool(self.idata.posterior.attrs.get("bayes_rmab_calls_help", 0))
 
     def summary(self, var_names=("rewards",), **kwargs):
         """ArviZ summary table of ``var_names`` and of every parameter a diagnostic flagged.

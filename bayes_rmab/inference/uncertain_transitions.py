@@ -1,19 +1,28 @@
-"""How a fit treats transitions estimated from call logs: fixed, joint or cut.
+"""How a fit treats transitions estimated from call logs: hierarchical, joint, cut or fixed; and
+whether the logs contradict the assumption that calls help.
 
-A dataset written by ``bayes-rmab ingest`` records, per arm, the Dirichlet posterior of every
-transition row given the logs (``RMABDataset.transition_concentration``).  `bayes_rmab.fit` then
-takes ``transition_mode=``:
+A dataset written by ``bayes-rmab ingest`` records, per arm, the observed transition counts
+(``RMABDataset.transition_counts``) and the Dirichlet posterior of every row given the logs
+(``transition_concentration``).  `bayes_rmab.fit` then takes ``transition_mode=``:
 
-* ``"joint"`` (the default for such a dataset): each row is a latent variable with the logs'
-  Dirichlet posterior as its prior (`bayes_rmab.core.transition_priors.DirichletRows`), and the Whittle indices are computed from the sampled rows
-  inside the likelihood, so NUTS, VI and MAP infer rewards and transitions together.  The experts'
-  actions then also inform the transitions.
+* ``"hierarchical"`` (the default for such a dataset): the group rows and how far arms differ from
+  them are latent, every arm's rows partially pooled toward its group's, and the logs' counts enter
+  as their likelihood (`bayes_rmab.core.transition_priors.HierarchicalRows`); the Whittle indices are
+  computed from the sampled rows inside the likelihood, so NUTS, VI and MAP infer rewards and
+  transitions together, and what the logs leave unknown about a whole group is in the intervals.
+* ``"joint"``: empirical Bayes, each row a latent variable with the logs' Dirichlet posterior as its
+  prior (`bayes_rmab.core.transition_priors.DirichletRows`), the group rows and the pooling strength
+  taken as known.  Kept for comparison: with few calls per group it undercovers (the README's study).
 * ``CutTransitions(imputations=D)`` or ``"cut"``: ``D`` draws of the transitions from the logs'
-  posterior alone, a reward posterior for each (transitions fixed at the draw), all draws pooled
-  (multiple imputation).  No feedback from the experts into the transitions: safer when the
-  expert model is doubtful, at ``D`` times the cost.
+  Dirichlet posterior alone, a reward posterior for each (transitions fixed at the draw), all draws
+  pooled (multiple imputation).  No feedback from the experts into the transitions, at ``D`` times
+  the cost.
 * ``"fixed"``: the posterior means taken as known (what the logs cannot tell is ignored, and the
   intervals are too narrow: see the README's coverage table).
+
+``calls_help`` (`resolve_calls_help`; on by default for ``"hierarchical"`` and ``"joint"``) adds the
+structural prior that a call never lowers the chance of moving to a more engaged state;
+`calls_hurt_problems` says, in a fit's problems, when the logs contradict it beyond chance.
 
 Datasets without a record of the logs (synthetic ones, with known transitions) are fitted fixed.
 """

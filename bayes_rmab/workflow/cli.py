@@ -121,11 +121,21 @@ def _add_fitting_arguments(parser: argparse.ArgumentParser, *, auto: bool) -> No
     parser.add_argument("--samples", type=int, default=None,
                         help=f"posterior draws (NUTS: per chain) (default: NUTS {defaults['nuts'].num_samples}, "
                         f"VI {defaults['vi'].num_samples})")
-    parser.add_argument("--transitions", choices=("joint", "cut", "fixed"), default=None,
-                        help="how to treat transitions estimated from call logs: joint (infer them with the rewards), "
+    parser.add_argument("--transitions", choices=("hierarchical", "joint", "cut", "fixed"), default=None,
+                        help="how to treat transitions estimated from call logs: hierarchical (infer them with the "
+                        "rewards, each beneficiary's pooled toward their risk group's, the groups' own uncertain), "
+                        "joint (infer them with the rewards, the groups' rows taken as known: empirical Bayes), "
                         "cut (a fit per draw of the transitions from the logs alone, pooled; --imputations fits), "
-                        "fixed (taken as known: intervals too narrow); default: joint when the dataset records "
-                        "the logs (ingest, demo), else fixed")
+                        "fixed (taken as known: intervals too narrow); default: hierarchical when the dataset "
+                        "records the logs (ingest, demo), else fixed")
+    parser.add_argument("--calls-help", action=argparse.BooleanOptionalAction, default=None,
+                        help="assume that a call never lowers the chance of becoming more engaged (hierarchical "
+                        "and joint); default: assumed whenever the transitions come from call logs, and the fit "
+                        "says so when the logs contradict it")
+    parser.add_argument("--kind", choices=("exact_k", "bernoulli"), default=None,
+                        help="how the experts' choices are modelled: exact_k (the K people named each week, "
+                        "together) or bernoulli (each person on their own, the seed paper's); default: exact_k "
+                        "when every week of the expert trajectories names exactly K, else bernoulli")
     parser.add_argument("--imputations", type=int, default=_IMPUTATIONS,
                         help="cut: draws of the transitions, one fit each")
     parser.add_argument("--strict", action="store_true",
@@ -623,18 +633,23 @@ def _fit(args, dataset, progress):
     detail = _method_words(method)
     transitions = args.transitions
     if transitions is None:
-        transitions = "joint" if dataset.transition_concentration is not None else "fixed"
+        transitions = "hierarchical" if dataset.transition_counts is not None else "fixed"
     if transitions == "cut":
         transitions = CutTransitions(imputations=args.imputations)
         detail += f", {_count(args.imputations, 'imputation')} of the transitions"
     else:
-        detail += f", transitions {transitions}"
+        helps = transitions in ("hierarchical", "joint") if args.calls_help is None else args.calls_help
+        detail += f", transitions {transitions}" + (", calls help" if helps else "")
+    exactly_k = bool((dataset.trajectories.actions.sum(-1) == dataset.problem.budget).all())
+    kind = args.kind or ("exact_k" if exactly_k else "bernoulli")
+    detail += ", the experts' K a week as a set" if kind == "exact_k" else ", each call on its own"
     progress.step(f"fitting model {model!r} ({detail}; the first run compiles, which takes a while)")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the problems are reported below, in words
         result = fit(
             dataset, model=model, method=method, temperature=args.temperature, seed=args.seed,
             progress_bar=not args.quiet and sys.stderr.isatty(), transition_mode=transitions,
+            kind=args.kind, calls_help=args.calls_help,
         )
     progress.done()
     return result

@@ -86,7 +86,9 @@ class Overview(NamedTuple):
     budget: int
     method: str
     model: str
-    transition_mode: str  # "fixed", "joint" or "cut" (`FitResult.transition_mode`)
+    transition_mode: str  # "fixed", "hierarchical", "joint" or "cut" (`FitResult.transition_mode`)
+    calls_help: bool  # the fit assumed that a call never lowers engagement (`FitResult.calls_help`)
+    kind: str  # the experts' observation model: "exact_k" or "bernoulli"
     n_draws: int
     temperature: float | None  # the fit's temperature (None when the posterior does not record it)
     point_estimate: bool  # MAP, or a single draw: no credible intervals
@@ -164,6 +166,8 @@ def report_numbers(result, dataset, *, ppc=None, plan=None, current_rule_plan=No
         method=str(result.method),
         model=str(result.model),
         transition_mode=str(getattr(result, "transition_mode", "fixed")),
+        calls_help=bool(getattr(result, "calls_help", False)),
+        kind=str(result.idata.posterior.attrs.get("kind", "bernoulli")),
         n_draws=draws,
         temperature=None if temperature is None else float(temperature),
         point_estimate=point,

@@ -219,6 +219,7 @@ def render_html(numbers: ReportNumbers, *, title: str | None = None) -> str:
 
     if numbers.uncertainty is not None:
         parts.append("<h2>Where the uncertainty comes from</h2>")
+        parts.append(_transitions_html(numbers))
         parts.append(_sources_html(numbers.uncertainty, lowest))
 
     # 4. posterior predictive check
@@ -282,6 +283,26 @@ def _verdict_html(decided: Verdict, overview: Overview) -> str:
         "wants, or whether the model's assumptions fit the programme; the section below checks the second in part.</p>"
     )
     return "".join(lines)
+
+
+def _transitions_html(numbers) -> str:
+    """How the fit treated what a call does, in words, and where the call logs contradict it."""
+    overview = numbers.overview
+    how = {
+        "hierarchical": "Each beneficiary's response to a call is estimated from their own logged weeks, pooled "
+                        "with the others in their risk group; how each group responds, and how much its "
+                        "beneficiaries differ, are themselves uncertain and included.",
+        "joint": "Each beneficiary's response to a call is estimated from their own logged weeks, pooled with "
+                 "their risk group's, whose own response is taken as known (which makes the intervals narrower "
+                 "than the logs allow when a group has few calls).",
+        "cut": "Each beneficiary's response to a call is drawn from what the call logs alone say, and the values "
+               "are learnt for each draw.",
+    }.get(overview.transition_mode, "")
+    assumption = (" The model assumes that a call never makes a beneficiary less likely to become more engaged."
+                  if overview.calls_help else "")
+    hurt = [p for p in numbers.verdict.problems if p.code == "calls_hurt"]
+    contradicted = "".join(f"<p class='bad'>{_e(str(p))}.</p>" for p in hurt)
+    return f"<p>{_e(how + assumption)}</p>" + contradicted if how or assumption else contradicted
 
 
 def _sources_html(sources: pd.DataFrame, lowest: str) -> str:

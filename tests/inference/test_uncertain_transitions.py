@@ -308,17 +308,21 @@ def small_logged():
     return logged_dataset(seed=3, n_arms=6, weeks=12)[0]
 
 
-def test_default_is_joint_when_the_dataset_records_the_logs(small_logged):
-    """fit(dataset) propagates by default: the transitions are a posterior variable with named dims,
-    they move away from the stored means, and a dataset without the record is fitted fixed."""
+def test_default_is_hierarchical_when_the_dataset_records_the_logs(small_logged):
+    """fit(dataset) propagates by default: the transitions are a posterior variable with named dims
+    (hierarchical rows, calls help), they move away from the stored means, and a dataset without the
+    record is fitted fixed."""
     result = br.fit(small_logged, method=br.VI(num_steps=200, num_samples=50), progress_bar=False)
-    assert result.transition_mode == "joint"
+    assert result.transition_mode == "hierarchical" and result.calls_help
+    assert "transitions_group_share" in result.idata.posterior
+    assert result.idata.posterior["transitions_call_z"].dims == ("chain", "draw", "arm", "state")
     posterior = result.idata.posterior["transitions"]
     assert posterior.dims == ("chain", "draw", "arm", "state", "action", "next_state")
     assert posterior.coords["action"].values.tolist() == ["passive", "call"]
     draws = result.transition_draws()
     assert draws.shape == (50, 6, 2, 2, 2) and np.allclose(draws.sum(-1), 1.0)
     assert draws.std(0).min() > 1e-3  # uncertain: every row varies across draws
+    assert np.all(draws[..., 1, 1] >= draws[..., 0, 1] - 1e-6)  # a call never lowers P(s -> 1)
     # the pointwise log-likelihood of a draw is at that draw's transitions
     data = expert_data(small_logged.problem, small_logged.trajectories)
     want = trajectory_log_likelihood(result.reward_draws()[7], with_transitions(data, jnp.asarray(draws[7])),
@@ -330,16 +334,25 @@ def test_default_is_joint_when_the_dataset_records_the_logs(small_logged):
     assert fixed.transition_mode == "fixed" and fixed.transition_draws() is None
     with pytest.raises(ValueError, match="needs the Dirichlet posterior of the transitions"):
         br.fit(bare, transition_mode="joint")
+    with pytest.raises(ValueError, match="needs the call logs' transition counts"):
+        br.fit(bare, transition_mode="hierarchical")
+    with pytest.raises(ValueError, match="calls_help=True applies to transitions inferred from call logs"):
+        br.fit(bare, calls_help=True)
     with pytest.raises(ValueError, match="transition_mode must be one of"):
         br.fit(small_logged, transition_mode="sometimes")
 
 
-def test_joint_map_starts_and_stays_interior(small_logged):
-    """MAP with joint transitions converges to interior rows (the mode in stick-breaking coordinates)."""
-    result = br.fit(small_logged, method=br.MAP(), progress_bar=False)
+@pytest.mark.parametrize("mode, calls_help", [("joint", False), ("hierarchical", True)])
+def test_map_with_uncertain_transitions_starts_and_stays_interior(small_logged, mode, calls_help):
+    """MAP converges to interior rows (joint: the mode in stick-breaking coordinates; hierarchical: the
+    spreads' densities vanish at their bounds, the call shares are logistic)."""
+    result = br.fit(small_logged, method=br.MAP(), transition_mode=mode, calls_help=calls_help, progress_bar=False)
     rows = result.transition_draws()[0]
-    assert result.transition_mode == "joint" and np.all((rows > 0) & (rows < 1))
+    assert result.transition_mode == mode and np.all((rows > 0) & (rows < 1))
     assert not any("converge" in problem for problem in result.problems), result.problems
+    if mode == "hierarchical":
+        spreads = result.idata.posterior["transitions_passive_spread"].values
+        assert np.all((spreads > 0) & (spreads < 1.0))
 
 
 def test_cut_pools_one_fit_per_imputation(small_logged, tmp_path):

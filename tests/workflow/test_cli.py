@@ -91,7 +91,8 @@ def test_whole_path(path_run):
 
     # the logs' uncertainty about the transitions went through: recorded, fitted jointly, reported
     assert dataset.transition_counts is not None and dataset.transition_concentration is not None
-    assert result.transition_mode == "joint" and result.transition_draws().shape == (200, 13, 2, 2, 2)
+    assert result.transition_mode == "hierarchical" and result.calls_help
+    assert result.transition_draws().shape == (200, 13, 2, 2, 2)
     assert "Where the uncertainty comes from" in page and "from the call logs" in page
 
 

@@ -16,7 +16,7 @@ from bayes_rmab.workflow.cli import EXIT_OK, main
 from bayes_rmab.workflow.cohort import demo_cohort, simulate_current_rule, write_demo_csvs
 from bayes_rmab.workflow.ingest import read_logs
 from bayes_rmab.workflow.pipeline import plan_next_week
-from bayes_rmab.workflow.report import write_report
+from bayes_rmab.workflow.report_html import write_report
 
 # one id per trigger (tab and carriage return too: they survive the program's own files), two plain ones
 IDS = ['=HYPERLINK("http://x")', "+1+2", "-1+2", "@SUM(1)", "\tB5", "\rB6", "B7", "B8"]
