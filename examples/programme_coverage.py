@@ -73,10 +73,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--concentration", type=float, default=30.0, help="arms' Beta concentration around the group")
     parser.add_argument("--configs", nargs="+", choices=tuple(CONFIGS), default=list(CONFIGS))
     parser.add_argument("--methods", nargs="+", choices=("nuts", "vi"), default=["nuts"])
-    parser.add_argument("--chains", type=int, default=2,
-                        help="NUTS chains of the configurations other than the default (which runs NUTS()'s own)")
+    parser.add_argument("--chains", type=int, default=2, help="NUTS chains")
     parser.add_argument("--warmup", type=int, default=500)
-    parser.add_argument("--samples", type=int, default=500)
+    parser.add_argument("--samples", type=int, default=500, help="NUTS draws per chain (NUTS()'s own: 4 x (500 + 1000))")
     parser.add_argument("--worker", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--summarise", action="store_true", help="only summarise the runs already written")
@@ -163,8 +162,6 @@ def method_for(name, config, args):
 
     if name == "vi":
         return br.VI()
-    if config == DEFAULT:
-        return br.NUTS()
     return br.NUTS(num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples)
 
 

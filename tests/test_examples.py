@@ -193,3 +193,29 @@ def test_expert_edit_effect(tmp_path):
     assert all(r["moved"] == 0 for r in rows if r["rate"] == 0.0)
     assert all(r["q05"] <= r["mean"] <= r["q95"] for r in rows)
 
+
+
+def test_programme_coverage(tmp_path):
+    """The programme-situation study with tiny settings: a row per (dataset, method, configuration),
+    exactly K a week in the experts' file, a resumed run fits nothing again, and the summary."""
+    study = load_example("programme_coverage")
+    flags = ["--datasets", "1", "--per-group", "3", "--weeks", "4", "--configs", "today", "--methods", "vi",
+             "--out", str(tmp_path)]
+    # VI: the tiny run's own settings
+    study.method_for = lambda name, config, args: __import__("bayes_rmab").VI(num_steps=20, num_samples=20)
+    results = study.main(study.parse_args(flags))
+    assert [(r["dataset"], r["method"], r["config"]) for r in results["runs"]] == [("0", "vi", "today")]
+    row = results["runs"][0]
+    assert 0 <= float(row["arm_coverage"]) <= 1 and 0 <= float(row["group_coverage"]) <= 1
+    assert row["kind"] == "bernoulli" and row["transitions"] == "joint"
+    again = study.main(study.parse_args(flags))
+    assert len(again["runs"]) == 1  # resumed: nothing fitted twice
+    assert results["summary"][0]["datasets"] == 1
+    logs, experts, truth, transitions, budget = study.simulate_programme(0, per_group=3, weeks=4, folder=tmp_path)
+    import numpy as np
+    import pandas as pd
+
+    decisions = pd.read_csv(experts)
+    assert (decisions.groupby("week")["called"].sum() == budget).all()
+    assert (logs.calls.sum(1) == budget).all() and truth.shape == (9, 2) and np.all(truth[:, 1] > 0)
+    assert np.all(transitions[:, :, 1, 1] >= transitions[:, :, 0, 1])  # calls help
