@@ -19,6 +19,7 @@ import numpyro
 import numpyro.distributions as dist
 
 from bayes_rmab.core.likelihood import expert_factor
+from bayes_rmab.core.simulate import flat_draws
 from bayes_rmab.inference.modelling import rewards_from_increments, spread_prior
 
 MAX_SPREAD = 0.5  # default upper bound of the arm-level spread of log increments
@@ -55,6 +56,6 @@ def predict(posterior, features, rng_key):
     """Rewards of new beneficiaries.  posterior: site -> (draws, ...), features: (N_new, F) -> (draws, N_new, M)."""
     intercept, weights, spread = posterior["intercept"], posterior["weights"], posterior["spread"]
     features = jnp.asarray(features)
-    noise = jax.random.normal(rng_key, (intercept.shape[0], features.shape[0], intercept.shape[-1]))
+    noise = flat_draws(jax.random.normal, rng_key, (intercept.shape[0], features.shape[0], intercept.shape[-1]))
     log_increments = intercept[:, None, :] + jnp.einsum("nf,dfm->dnm", features, weights) + spread[:, None, :] * noise
     return rewards_from_increments(jnp.exp(log_increments))

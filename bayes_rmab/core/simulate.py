@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from functools import partial
 
 import jax
@@ -21,10 +22,32 @@ __all__ = [
     "start_states",
     "sample_actions",
     "sample_k_subset",
+    "flat_draws",
     "SAMPLINGS",
 ]
 
 SAMPLINGS = ("bernoulli", "exact_k", "top_k")
+
+
+def flat_draws(draw, key, shape, *args, **kwargs) -> Array:
+    """``draw(key, shape, *args, **kwargs)`` (a `jax.random` sampler) drawn as one flat vector, then
+    reshaped: the same numbers, bit for bit (threefry's counters are the positions in the flattened
+    array), but compiled in a fraction of the time.  XLA's CPU compiler spends seconds to tens of
+    seconds on the counters of a multi-axis shape (jax 0.10: 24 s for ``bits`` of shape (50, 3, 8, 12),
+    0.5 s for the same 14,400 flat), and every first fit of a new shape paid it."""
+    shape = tuple(shape)
+    return draw(key, (math.prod(shape),), *args, **kwargs).reshape(shape)
+
+
+def _bernoulli(key, p) -> Array:
+    """``jax.random.bernoulli(key, p)``, drawn flat (`flat_draws`).  p: (...) -> bool (...)."""
+    return flat_draws(jax.random.uniform, key, p.shape, p.dtype) < p
+
+
+def _categorical(key, logits) -> Array:
+    """``jax.random.categorical(key, logits, axis=-1)``, drawn flat (`flat_draws`; the Gumbel-max trick
+    it uses).  logits: (..., M) -> (...)."""
+    return jnp.argmax(logits + flat_draws(jax.random.gumbel, key, logits.shape, logits.dtype), axis=-1)
 
 
 def random_transitions(key: Array, n_arms: int, n_states: int) -> np.ndarray:
@@ -35,7 +58,7 @@ def random_transitions(key: Array, n_arms: int, n_states: int) -> np.ndarray:
     cumulative distributions of each row; the elementwise minimum goes to the pull action.  Drawn
     in float32 so that a key gives the same problem with and without ``jax_enable_x64``.
     """
-    cut_points = jnp.sort(jax.random.uniform(key, (2, n_arms, n_states, n_states - 1), jnp.float32), axis=-1)
+    cut_points = jnp.sort(flat_draws(jax.random.uniform, key, (2, n_arms, n_states, n_states - 1), jnp.float32), axis=-1)
     cdf = jnp.stack([jnp.max(cut_points, axis=0), jnp.min(cut_points, axis=0)], axis=2)  # (N, M, 2, M-1)
     cdf = np.asarray(cdf, dtype=np.float64)
     edges = np.concatenate([np.zeros(cdf.shape[:-1] + (1,)), cdf, np.ones(cdf.shape[:-1] + (1,))], axis=-1)
@@ -139,7 +162,7 @@ def _simulate(key, transitions, indices, start, temperature, *, horizon, budget,
         scores = indices[arms, states]
         actions = sample_actions(action_key, scores, budget, temperature=temperature, sampling=sampling)
         next_distribution = transitions[arms, states, actions]  # (J, N, M)
-        next_states = jax.random.categorical(move_key, jnp.log(next_distribution), axis=-1)
+        next_states = _categorical(move_key, jnp.log(next_distribution))
         return next_states.astype(jnp.int32), (states, actions)
 
     _, (states, actions) = jax.lax.scan(step, start, jax.random.split(key, horizon))
@@ -156,7 +179,7 @@ def sample_actions(key, scores: Array, budget: int, *, temperature, sampling: st
     """
     if sampling == "bernoulli":
         p = soft_topk(scores, budget, temperature=temperature)
-        return jax.random.bernoulli(key, p).astype(jnp.int32)
+        return _bernoulli(key, p).astype(jnp.int32)
     rows = scores.reshape(-1, scores.shape[-1])
     keys = jax.random.split(key, rows.shape[0])
     if sampling == "top_k":

@@ -45,7 +45,7 @@ from bayes_rmab.inference.methods import NUTS
 from bayes_rmab.inference.modelling import ModelContext, load_model
 from bayes_rmab.inference.nuts import nuts_chain, nuts_start
 from bayes_rmab.core.problem import RMAB
-from bayes_rmab.core.simulate import random_transitions, rollout
+from bayes_rmab.core.simulate import flat_draws, random_transitions, rollout
 
 __all__ = ["SBCResult", "run_sbc", "simulate_datasets", "coverage_test", "rank_uniformity_test", "binomial_p_value"]
 
@@ -141,7 +141,7 @@ def simulate_datasets(
     context = context or ModelContext(temperature=temperature)
     monotone = _monotone_module()
     z_key, problem_key, rollout_key = jax.random.split(key, 3)
-    z = jax.random.normal(z_key, (n_datasets, n_arms, n_states - 1))
+    z = flat_draws(jax.random.normal, z_key, (n_datasets, n_arms, n_states - 1))
     increments = np.asarray(monotone.increments_from_normal(z, context), dtype=np.float64)
     rewards = np.asarray(monotone.rewards_from_increments(jnp.asarray(increments)))
     datasets = []

@@ -248,7 +248,7 @@ def run_map(spec: ModelSpec, data, context, key, method: MAP, *, progress_bar: b
     data, (context, init_values) = shard_inputs(data, (context, init_values), mesh)
     state = dfirl_init(data, context, model=spec.model, method=method, init_values=init_values, key=key)
     state = shard_leading_arms(state, mesh, data.shape[-1])
-    start = _tracked_at(state, data, context, callback, model=spec.model)
+    start = _tracked_at(state, data, context, callback, model=spec.model) if callback is not None else {}
     tracker = None if callback is None else jax.tree_util.Partial(callback_values, callback)  # values as a dict
     infos = []
     with Progress(method.max_epochs, progress_bar, "map") as bar:

@@ -144,7 +144,9 @@ def chain_method(method: NUTS) -> str:
 
 @partial(jax.jit, static_argnames=("model",))
 def _starts(keys, data, context, *, model):
-    return jax.vmap(lambda key: nuts_start(key, data, context, model=model))(keys)
+    # one chain after another: under vmap the prior draws of init_to_median gain an axis, and XLA's CPU
+    # compiler takes longer on the random numbers of every extra axis (`bayes_rmab.core.simulate.flat_draws`)
+    return jax.lax.map(lambda key: nuts_start(key, data, context, model=model), keys)
 
 
 def _chains(keys, starts, data, context, offsets, model, method, progress):
