@@ -19,7 +19,7 @@ import bayes_rmab as br
 from bayes_rmab.core.data import RMABDataset, load_dataset, save_dataset
 from bayes_rmab.workflow.ingest import estimate_prior_strength, estimate_transitions, logs_to_dataset
 from bayes_rmab.core.likelihood import expert_data, non_indexable_count, trajectory_log_likelihood, with_transitions
-from bayes_rmab.core.simulate import random_transitions
+from bayes_rmab.core.simulate import flat_draws, random_transitions
 from bayes_rmab.workflow.ingest import simulate_call_logs
 from bayes_rmab.core.whittle import two_state_tables, whittle
 
@@ -184,7 +184,8 @@ def test_expert_factor_samples_transitions_and_follows_them():
     def model():
         br.expert_factor(rewards, data, temperature=TEMPERATURE)
 
-    unconstrained = jax.random.normal(jax.random.key(2), dataset.problem.transitions.shape[:-1] + (1,))
+    # flat, then reshaped: the same numbers as a 4-axis draw, compiled in a fraction of the time
+    unconstrained = flat_draws(jax.random.normal, jax.random.key(2), dataset.problem.transitions.shape[:-1] + (1,))
     substituted = numpyro.handlers.substitute(model, data={"transitions_unconstrained": unconstrained})
     trace = numpyro.handlers.trace(numpyro.handlers.seed(substituted, 0)).get_trace()
     rows = np.asarray(trace["transitions"]["value"])
