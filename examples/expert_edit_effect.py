@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
+import time
 import warnings
 from pathlib import Path
 
@@ -62,9 +63,11 @@ def main(args: argparse.Namespace) -> list[dict]:
         for rate in args.rates if args.rates is not None else (0.0, args.rate):
             dataset = br.build_dataset(logs, br.EditWeeks(rate=rate), budget=cohort.problem.budget,
                                        discount=cohort.problem.discount, seed=seed)
+            started = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # the problems are recorded in the table
                 result = br.fit(dataset, model="hierarchical", method=method, seed=seed, progress_bar=False)
+            seconds = time.perf_counter() - started
             draws = result.reward_draws()  # (S, N, 2)
             difference = draws[:, :, 1] - draws[:, :, 0]
             plan = br.plan_next_week(dataset, result, seed=seed)
@@ -80,6 +83,8 @@ def main(args: argparse.Namespace) -> list[dict]:
                     arms_covering_truth=float(np.mean((arm_low[mine] <= 1) & (1 <= arm_high[mine]))) if rate == 0 else "",
                     planned_calls=int(plan.called[groups == group].sum()),
                     problems=";".join(problem.code for problem in result.problems),
+                    kind=str(result.idata.posterior.attrs.get("kind", "")), transition_mode=result.transition_mode,
+                    fit_seconds=round(seconds, 1),
                 ))
                 print(f"seed {seed} rate {rate:.1f} {group:>6}: {per_draw.mean():.3f} [{low:.3f}, {high:.3f}], "
                       f"{rows[-1]['planned_calls']} planned calls {rows[-1]['problems'] or ''}", flush=True)
