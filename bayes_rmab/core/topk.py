@@ -23,6 +23,8 @@ __all__ = [
     "sinkhorn_topk",
     "xie_soft_topk",
     "k_subset_log_prob",
+    "log_count_probability",
+    "EXACT_K_RECURSION_MAX",
     "log_elementary_symmetric",
     "log_elementary_symmetric_prefixes",
     "top_k_mask",
@@ -239,18 +241,59 @@ def _sinkhorn(scores, k, regularisation, n_iterations, normalise):
     return jnp.exp(log_plan_chosen - log_mu)
 
 
-def k_subset_log_prob(scores: Array, chosen: Array, k: int, *, temperature) -> Array:
-    """Exact log-probability of the chosen ``k``-subset among all subsets of size ``k``.
+# Above this many arms times budget in a row, `k_subset_log_prob` computes its normaliser from the
+# Bernoulli form (`log_count_probability`) instead of the O(N k) recursion, whose reverse-mode
+# residuals are (..., N, k + 1) values: 10 GB at N = 100,000, k = 1,000 and 26 steps.
+EXACT_K_RECURSION_MAX = 2**17
+
+
+def k_subset_log_prob(scores: Array, chosen: Array, k: int, *, temperature, method: str | None = None) -> Array:
+    """Log-probability of the chosen ``k``-subset among all subsets of size ``k``.
 
     ``P(A) = exp(sum_{i in A} x_i / t) / e_k(exp(x / t))`` with ``e_k`` the elementary symmetric
     polynomial: the law of independent Bernoulli pulls conditioned on pulling exactly ``k`` arms.
     scores: (..., N), chosen: (..., N) of 0/1, each row summing to ``k`` (the caller checks) -> (...,).
-    The normaliser is a log-space recursion over arms, O(N k) time.
+
+    ``method``: ``"recursion"`` (the normaliser by a log-space recursion over arms, O(N k) time and
+    memory: exact) or ``"bernoulli"`` (O(N): the same law written as independent pulls at the soft
+    top-k probabilities ``p`` conditioned on their count, ``log P(A) = sum_i log p_i^{a_i} (1 -
+    p_i)^{1 - a_i} - log P(sum of pulls = k)``, an identity, with the last term by its Edgeworth
+    expansion, `log_count_probability`: within 1e-5 of the recursion once ``sum p (1 - p) >= 15``,
+    1e-3 at 2).  None (default): the recursion up to ``N k = EXACT_K_RECURSION_MAX``, else ``"bernoulli"``.
     """
     scores = jnp.asarray(scores)
-    k = _check_k(k, scores.shape[-1])
-    logits = scores / temperature
-    return jnp.sum(jnp.where(chosen > 0, logits, 0), axis=-1) - log_elementary_symmetric(logits, k)
+    n = scores.shape[-1]
+    k = _check_k(k, n)
+    if method is None:
+        method = "recursion" if n * k <= EXACT_K_RECURSION_MAX else "bernoulli"
+    if method == "recursion" or k == 0 or k == n:
+        logits = scores / temperature
+        return jnp.sum(jnp.where(chosen > 0, logits, 0), axis=-1) - log_elementary_symmetric(logits, k)
+    if method != "bernoulli":
+        raise ValueError(f"method must be 'recursion', 'bernoulli' or None; got {method!r}")
+    lam = topk_threshold(scores, k, temperature)
+    z = (scores - lam[..., None]) / temperature
+    pulls = jnp.sum(jnp.where(chosen > 0, jax.nn.log_sigmoid(z), jax.nn.log_sigmoid(-z)), axis=-1)
+    return pulls - log_count_probability(jax.nn.sigmoid(z))
+
+
+def log_count_probability(p: Array) -> Array:
+    """``log P(S = sum_i p_i)`` for ``S`` the number of successes of independent Bernoulli(``p_i``)
+    trials whose expected count ``sum_i p_i`` is a whole number (the soft top-k's ``k``).  p: (..., N) -> (...,).
+
+    The local Edgeworth expansion at the mean: with ``v = sum p (1 - p)`` and the third and fourth
+    cumulants ``c3 = sum p (1 - p) (1 - 2 p)``, ``c4 = sum p (1 - p) (1 - 6 p (1 - p))``,
+    ``P(S = k) ~ (2 pi v)^(-1/2) (1 + c4 / (8 v^2) - 5 c3^2 / (24 v^3))``, with an error of order ``v^-2``
+    relative (measured against the exact count distribution: 1e-5 at ``v = 17``, 5e-9 at ``v = 250``).
+    """
+    w = p * (1 - p)
+    tiny = jnp.finfo(p.dtype).tiny
+    v = jnp.maximum(jnp.sum(w, axis=-1), tiny)
+    c3 = jnp.sum(w * (1 - 2 * p), axis=-1)
+    c4 = jnp.sum(w * (1 - 6 * w), axis=-1)
+    correction = c4 / (8 * v**2) - 5 * c3**2 / (24 * v**3)
+    # below v ~ 1 the expansion means little; the clamp only keeps the value finite there
+    return -0.5 * jnp.log(2 * jnp.pi * v) + jnp.log1p(jnp.maximum(correction, -0.5))
 
 
 def log_elementary_symmetric(logits: Array, k: int) -> Array:

@@ -12,6 +12,7 @@ data and settings in, the method's draws through the conversion and the diagnost
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import warnings
@@ -27,12 +28,13 @@ from bayes_rmab.core.transition_priors import prior_for_mode
 from bayes_rmab.inference.dfirl import run_map
 from bayes_rmab.inference.diagnose import diagnose
 from bayes_rmab.inference.diagnostics import problems_to_json
-from bayes_rmab.inference.inference_data import to_inference_data
+from bayes_rmab.inference.inference_data import site_shapes, to_inference_data
 from bayes_rmab.inference.methods import MAP, NUTS, VI, as_method, settings
 from bayes_rmab.inference.modelling import ModelContext, encode_groups, load_model
 from bayes_rmab.inference.nuts import run_nuts
 from bayes_rmab.inference.results import FitResult, FitWarning, load_fit
 from bayes_rmab.inference.sharding import arm_mesh
+from bayes_rmab.inference.storage import Storage, as_storage, storage_plan, vi_draws
 from bayes_rmab.inference.tracking import as_callback
 from bayes_rmab.inference.uncertain_transitions import (CutTransitions, calls_hurt_problems, fit_cut, resolve_calls_help,
                                                         resolve_transition_mode)
@@ -60,6 +62,7 @@ def fit(
     callback: Callable | None = None,
     transition_mode: str | CutTransitions | None = None,
     calls_help: bool | None = None,
+    storage: Storage | None = None,
 ) -> FitResult:
     """Infer per-arm rewards from expert trajectories.
 
@@ -101,6 +104,10 @@ def fit(
         state (``"hierarchical"`` and ``"joint"``); None (default): on whenever the transitions are
         inferred from call logs.  When the logs say otherwise beyond chance, the fit reports a
         ``calls_hurt`` problem (`bayes_rmab.inference.uncertain_transitions.calls_hurt_problems`).
+    storage : what the posterior keeps (`bayes_rmab.inference.storage.Storage`); None (default): every
+        site and draw of a small cohort, and for a large one the rewards and transitions at a bounded
+        number of draws, the pointwise log-likelihood only up to 10,000 beneficiaries; what was left out is
+        said in ``idata.posterior.attrs["bayes_rmab_storage"]`` and by ``summary()``.
     """
     method = as_method(method)
     if progress_bar is None:
@@ -112,7 +119,8 @@ def fit(
         if callback is not None:
             raise ValueError("callback does not apply with transition_mode='cut' (one fit per imputation)")
         settings_ = dict(model=model, method=method, temperature=temperature, kind=kind, reward_scale=reward_scale,
-                         model_options=model_options, progress_bar=progress_bar, shard_arms=shard_arms)
+                         model_options=model_options, progress_bar=progress_bar, shard_arms=shard_arms,
+                         storage=storage)
         return _fit_cut(dataset, mode, seed, settings_)
     if not temperature > 0:
         raise ValueError(f"temperature must be positive; got {temperature!r}")
@@ -134,16 +142,27 @@ def fit(
     )
     mesh = _mesh(problem.n_arms, method, shard_arms)
     key = jax.random.key(seed)
+    storage = as_storage(storage)
+    shapes = site_shapes(spec.model, data, context)
+    run_method = _drawn_as_stored(method, shapes, problem.n_arms, storage)
     history, sample_stats = None, None
     if isinstance(method, NUTS):
         samples, sample_stats = run_nuts(spec, data, context, key, method, progress_bar=progress_bar)
     else:
         run = run_map if isinstance(method, MAP) else run_vi
-        samples, history = run(spec, data, context, key, method, progress_bar=progress_bar,
+        samples, history = run(spec, data, context, key, run_method, progress_bar=progress_bar,
                                callback=as_callback(callback), mesh=mesh)
+    chains, n_draws = next(iter(samples.values())).shape[:2]
+    if isinstance(method, VI):  # the draws VI did not make count as thinned
+        n_draws = method.num_samples
+    plan = storage_plan(shapes, chains=chains, n_draws=n_draws, n_arms=problem.n_arms, kind=kind,
+                        budget=problem.budget, storage=storage, sampled=isinstance(method, VI))
+    # NUTS's diagnostics read every draw, before the thinning (VI's and MAP's read the loss curve)
+    thinned_nuts = isinstance(method, NUTS) and plan.thinned
+    full = _latent_inference_data(samples, sample_stats) if thinned_nuts else None
     idata = to_inference_data(spec, data, context, samples, sample_stats=sample_stats, history=history,
-                              dataset=dataset, group_names=group_names, key=key)
-    problems = diagnose(idata, method.name, skip=spec.unidentified)
+                              dataset=dataset, group_names=group_names, key=key, plan=plan)
+    problems = diagnose(full if thinned_nuts else idata, method.name, skip=spec.unidentified)
     if calls_help:
         problems += calls_hurt_problems(dataset)
     messages, codes = problems_to_json(problems)
@@ -162,6 +181,7 @@ def fit(
         seed=int(seed),
         budget=problem.budget,
         discount=problem.discount,
+        bayes_rmab_storage=json.dumps(list(plan.notes)),
     )
     idata.posterior.attrs.update(attributes)
     for problem_text in problems:
@@ -201,6 +221,24 @@ def _fit_cut(dataset, mode: CutTransitions, seed, settings_) -> FitResult:
     for problem_text in problems:
         warnings.warn(problem_text, FitWarning, stacklevel=3)
     return FitResult(idata, first["bayes_rmab_method"], first["bayes_rmab_model"], problems)
+
+
+def _drawn_as_stored(method, shapes, n_arms, storage):
+    """VI with no more draws than the posterior will keep (they are independent: fewer draws is
+    thinning); other methods as they are."""
+    if not isinstance(method, VI):
+        return method
+    draws = vi_draws(shapes, n_arms=n_arms, requested=method.num_samples, storage=storage)
+    return method if draws == method.num_samples else dataclasses.replace(method, num_samples=draws)
+
+
+def _latent_inference_data(samples, sample_stats):
+    """The sampler's own draws, all of them, for the diagnostics of a thinned NUTS posterior."""
+    from bayes_rmab.inference._arviz import az
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="More chains .* than draws", category=UserWarning)
+        return az.from_dict(posterior=samples, sample_stats=sample_stats)
 
 
 def _mesh(n_arms, method, shard_arms):

@@ -23,8 +23,9 @@ from bayes_rmab.core.simulate import sample_actions
 from bayes_rmab.core.transition_priors import prior_sites, site_dims
 from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.modelling import ModelSpec, trace_model
+from bayes_rmab.inference.storage import StoragePlan
 
-__all__ = ["to_inference_data", "coords", "logged_weeks", "posterior_extras", "predicted_actions"]
+__all__ = ["to_inference_data", "coords", "logged_weeks", "posterior_extras", "predicted_actions", "site_shapes"]
 
 # The pointwise log-likelihood is stored per decision (trajectory, step, arm) when it fits in this many
 # values (float64: 64 MiB), else per step; the posterior predictive group holds at most this many draws,
@@ -79,12 +80,36 @@ def logged_weeks(dataset: RMABDataset) -> np.ndarray | None:
     return first + np.arange(j * h).reshape(j, h)
 
 
-def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, history, dataset, group_names, key):
+def site_shapes(model, data, context) -> dict:
+    """site -> shape of one draw, for every latent and deterministic site of ``model`` (traced
+    abstractly: nothing is computed)."""
+    import numpyro
+
+    def run():
+        traced = numpyro.handlers.trace(numpyro.handlers.seed(model, jax.random.key(0))).get_trace(data, context)
+        return {name: site["value"] for name, site in traced.items()
+                if site["type"] == "deterministic" or (site["type"] == "sample" and not site["is_observed"])}
+
+    return {name: tuple(value.shape) for name, value in jax.eval_shape(run).items()}
+
+
+def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, history, dataset, group_names, key,
+                      plan: StoragePlan | None = None):
     """The InferenceData of a fit: ``samples`` (site -> (chain, draw, ...)) and their extras, NUTS's
-    ``sample_stats`` or MAP's and VI's ``history`` (or None), named by ``dataset`` and ``group_names``."""
-    deterministic, log_lik, predictive, predictive_draws, level = posterior_extras(spec, data, context, samples, key)
+    ``sample_stats`` or MAP's and VI's ``history`` (or None), named by ``dataset`` and ``group_names``.
+
+    ``plan`` (`bayes_rmab.inference.storage.storage_plan`): only its draws and sites are kept, and the
+    pointwise log-likelihood and predictive actions only when it says so; None keeps everything."""
+    if plan is not None:
+        samples = {name: np.asarray(value)[:, plan.draws] for name, value in samples.items()}
+        if sample_stats is not None:
+            sample_stats = {name: np.asarray(value)[:, plan.draws] for name, value in sample_stats.items()}
+    deterministic, log_lik, predictive, predictive_draws, level = posterior_extras(
+        spec, data, context, samples, key, dropped=() if plan is None else plan.dropped,
+        pointwise=plan is None or plan.pointwise, predictive=plan is None or plan.predictive)
     labels = coords(dataset, group_names)
-    posterior = {**samples, **deterministic}
+    posterior = {name: value for name, value in {**samples, **deterministic}.items()
+                 if plan is None or name not in plan.dropped}
     # the anchored reward (state 0, zero in every draw: the per-arm shift the policy cannot see) is a
     # constant of the model, not a quantity with a posterior: constant_data, and the posterior keeps
     # the rewards of the other states (ArviZ's summaries of a constant are NaN and warnings)
@@ -95,7 +120,8 @@ def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, 
     labels["reward_state"] = states[1:] if anchored else states
     dims = {name: list(spec.dims[name]) for name in posterior if name in spec.dims}
     steps = ["trajectory", "time", "arm"]
-    dims.update({name: steps[: np.ndim(value) - 2] if level != "site" else ["trajectory"] for name, value in log_lik.items()})
+    dims.update({name: steps[: np.ndim(value) - 2] if level != "site" else ["trajectory"]
+                 for name, value in (log_lik or {}).items()})
     dims.update(rewards=["arm", "reward_state"], states=steps, actions=steps, true_rewards=["arm", "state"],
                 anchored_rewards=["arm"], **site_dims(data.transition_prior))
     constant = {"states": np.asarray(data.states), "transitions": np.asarray(data.transitions)}
@@ -117,15 +143,22 @@ def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, 
         )
     # the posterior keeps the state labels even where no variable has a state axis (fixed transitions)
     idata.posterior = idata.posterior.assign_coords(state=states)
+    if plan is not None and plan.thinned:  # the draw coordinate names each kept draw by its place in the chain
+        for group in ("posterior", "sample_stats"):
+            if group in idata.groups():
+                setattr(idata, group, idata[group].assign_coords(draw=plan.draws))
     idata.posterior["rewards"].attrs["anchored_state"] = str(states[0]) if anchored else ""
-    idata.log_likelihood.attrs["pointwise"] = {
-        "decision": "one value per decision: (trajectory, time, arm)",
-        "step": "one value per decision step: (trajectory, time), summed over arms",
-        "site": "the model's own likelihood sites, per trajectory",
-    }[level]
-    idata.posterior_predictive = idata.posterior_predictive.assign_coords(draw=predictive_draws)
-    idata.posterior_predictive.attrs["bayes_rmab_predictive"] = (
-        "expert actions simulated at the observed states, at the posterior draws of the draw coordinate")
+    if log_lik is not None:
+        idata.log_likelihood.attrs["pointwise"] = {
+            "decision": "one value per decision: (trajectory, time, arm)",
+            "step": "one value per decision step: (trajectory, time), summed over arms",
+            "site": "the model's own likelihood sites, per trajectory",
+        }[level]
+    if predictive is not None:
+        kept = predictive_draws if plan is None else plan.draws[predictive_draws]
+        idata.posterior_predictive = idata.posterior_predictive.assign_coords(draw=kept)
+        idata.posterior_predictive.attrs["bayes_rmab_predictive"] = (
+            "expert actions simulated at the observed states, at the posterior draws of the draw coordinate")
     if anchored:
         idata.constant_data["anchored_rewards"].attrs["state"] = str(states[0])
     weeks = logged_weeks(dataset)
@@ -142,38 +175,34 @@ def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, 
     return idata
 
 
-def posterior_extras(spec: ModelSpec, data, context, samples, key):
+def posterior_extras(spec: ModelSpec, data, context, samples, key, *, dropped=(), pointwise=True, predictive=True):
     """Deterministic sites, the pointwise log-likelihood and simulated expert actions, compiled.
 
     samples: name -> (chain, draw, ...).  Returns (deterministic, log_likelihood, predictive, draws,
     level): the first two with the samples' leading axes; ``predictive`` holds ``actions`` (chain,
     selected draw, J, H, N) int8 at the posterior draws ``draws`` of each chain (evenly spaced);
-    ``level`` says what one pointwise value is (``"decision"``, ``"step"`` or ``"site"``).
+    ``level`` says what one pointwise value is (``"decision"``, ``"step"`` or ``"site"``).  Deterministic
+    sites in ``dropped`` are not kept; ``pointwise=False`` / ``predictive=False``: None for those.
     """
     chains, n_draws = next(iter(samples.values())).shape[:2]
     flat = {name: jnp.asarray(value).reshape((chains * n_draws,) + value.shape[2:]) for name, value in samples.items()}
     j, h, n = data.shape
     per_arm = context.kind == "bernoulli" and chains * n_draws * j * h * n <= _POINTWISE_PER_ARM_VALUES
     batch = int(max(1, min(64, chains * n_draws, _EXTRAS_BATCH_VALUES // (j * h * n))))
-    (sites, pointwise), factor = _extras(flat, data, context, model=spec.model, per_arm=per_arm, batch=batch)
+    (sites, pointwise_values), factor = _extras(flat, data, context, model=spec.model, per_arm=per_arm, batch=batch,
+                                                dropped=tuple(dropped), pointwise=bool(pointwise))
 
     def unflatten(value, draws=n_draws):
         value = np.asarray(value)
         return value.reshape((chains, draws) + value.shape[1:])
 
     deterministic = {name: unflatten(value) for name, value in sites.items() if name not in samples}
-    # The pointwise values are `expert_factor`'s terms at the fit's temperature and kind; a model whose
-    # likelihood is something else (its own factor, another temperature) differs from them by far more
-    # than rounding (1000 ulps of the data's precision): then numpyro's values of its own sites
-    first = np.asarray(pointwise[0], np.float64).reshape(j, -1).sum(-1)
-    tolerance = 1e3 * float(jnp.finfo(jnp.asarray(pointwise).dtype).eps)
-    if factor is not None and np.allclose(first, np.asarray(factor, np.float64), rtol=tolerance, atol=tolerance):
-        log_lik = {"actions": unflatten(pointwise)}
-        level = "decision" if per_arm else "step"
+    if not pointwise:
+        log_lik, level = None, None
     else:
-        log_lik = {name: unflatten(value) for name, value in numpyro_log_likelihood(spec.model, flat, data, context).items()
-                   if name not in prior_sites(data.transition_prior)}
-        level = "site"
+        log_lik, level = _pointwise(spec, data, context, flat, pointwise_values, factor, per_arm, unflatten)
+    if not predictive:
+        return deterministic, log_lik, None, None, level
     per_chain = int(max(1, min(n_draws, _PREDICTIVE_DRAWS // chains, _PREDICTIVE_VALUES // (chains * j * h * n))))
     draws = np.unique(np.linspace(0, n_draws - 1, per_chain).round().astype(int))
     chosen = (np.arange(chains)[:, None] * n_draws + draws[None, :]).reshape(-1)
@@ -183,22 +212,42 @@ def posterior_extras(spec: ModelSpec, data, context, samples, key):
     return deterministic, log_lik, {"actions": unflatten(actions, draws.size)}, draws, level
 
 
-@partial(jax.jit, static_argnames=("model", "per_arm", "batch"))
-def _extras(flat, data, context, *, model, per_arm, batch):
-    """Every draw's deterministic sites and pointwise log-likelihood (J, H, N) or (J, H), in batches
-    of draws (memory stays O(batch x J x H x N)), and the model's own factor at the first draw."""
+def _pointwise(spec, data, context, flat, pointwise, factor, per_arm, unflatten):
+    """The log-likelihood group's values and their level (`posterior_extras`)."""
+    j = data.shape[0]
+    # The pointwise values are `expert_factor`'s terms at the fit's temperature and kind; a model whose
+    # likelihood is something else (its own factor, another temperature) differs from them by far more
+    # than rounding (1000 ulps of the data's precision): then numpyro's values of its own sites
+    first = np.asarray(pointwise[0], np.float64).reshape(j, -1).sum(-1)
+    tolerance = 1e3 * float(jnp.finfo(jnp.asarray(pointwise).dtype).eps)
+    if factor is not None and np.allclose(first, np.asarray(factor, np.float64), rtol=tolerance, atol=tolerance):
+        return {"actions": unflatten(pointwise)}, "decision" if per_arm else "step"
+    log_lik = {name: unflatten(value) for name, value in numpyro_log_likelihood(spec.model, flat, data, context).items()
+               if name not in prior_sites(data.transition_prior)}
+    return log_lik, "site"
+
+
+@partial(jax.jit, static_argnames=("model", "per_arm", "batch", "dropped", "pointwise"))
+def _extras(flat, data, context, *, model, per_arm, batch, dropped=(), pointwise=True):
+    """Every draw's deterministic sites (but ``dropped``) and pointwise log-likelihood (J, H, N) or (J, H)
+    (None without ``pointwise``), in batches of draws (memory stays O(batch x J x H x N)), and the
+    model's own factor at the first draw."""
 
     def one(latent):
-        sites = {name: site["value"] for name, site in trace_model(model, latent, data, context).items()
-                 if site["type"] == "deterministic"}
-        values = decision_log_likelihood(sites["rewards"], at_drawn_transitions(data, sites),
+        traced = trace_model(model, latent, data, context)
+        sites = {name: site["value"] for name, site in traced.items()
+                 if site["type"] == "deterministic" and name not in dropped}
+        if not pointwise:
+            return sites, None
+        values = decision_log_likelihood(traced["rewards"]["value"], at_drawn_transitions(data, sites),
                                          temperature=context.temperature, kind=context.kind)
         if values.ndim == 3 and not per_arm:
             values = jnp.sum(values, axis=-1)
         return sites, values
 
     first = {name: value[0] for name, value in flat.items()}
-    return jax.lax.map(one, flat, batch_size=batch), _model_factor(first, data, context, model=model)
+    factor = _model_factor(first, data, context, model=model) if pointwise else None
+    return jax.lax.map(one, flat, batch_size=batch), factor
 
 
 def _model_factor(latent, data, context, *, model):

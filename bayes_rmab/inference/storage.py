@@ -1,0 +1,141 @@
+"""What a fit keeps: a posterior whose size is bounded at every N, and that says what it left out.
+
+Kept whole, a fit of N = 100,000 beneficiaries with VI's 500 draws holds 3 GB: every draw of every
+site, most of them per-arm copies (each arm's transition rows, its non-centred coordinates, its
+increments).  What the summary, the report and the plan read is the reward table and, when the fit
+inferred them, the transitions of each draw, paired.  So, by `storage_plan`:
+
+* **Sites.** Up to `Storage.arm_sites_max_arms` beneficiaries (10,000) every site is kept.  Above,
+  the sites with an arm axis other than ``rewards`` and ``transitions`` are left out (their names are
+  recorded): they are the model's coordinates (``z``, ``passive_z``, ...) and quantities that follow
+  from the kept ones and the group-level sites, which are all kept.
+* **Draws.** The draws of every chain are thinned evenly (the same draws for every site, so rewards
+  and transitions stay paired) to the most that keeps the per-arm values of the kept sites under
+  `Storage.max_values` (2**26: 256 MiB in float32), and never fewer than `Storage.min_draws` in all
+  (a smaller file then loses too much: the plan's probabilities and the report's intervals come from
+  these draws).  VI's draws are independent, so VI simply draws that many (`vi_draws`).
+* **Per-decision arrays for ArviZ**: the pointwise log-likelihood (``az.loo``) and the posterior
+  predictive actions (``az.plot_ppc``) are kept up to `Storage.pointwise_max_arms` beneficiaries
+  (10,000), or at any N with ``pointwise=True`` (``bayes-rmab fit --pointwise``).  The predictive
+  actions of an exact-K fit need the K-subset sampler, O(N K) memory, and are left out above
+  `bayes_rmab.core.topk.EXACT_K_RECURSION_MAX` (the report's predictive check simulates its own).
+
+`StoragePlan.notes` says all of it in words; `fit` records them in the posterior's attrs
+(``bayes_rmab_storage``) and `FitResult.summary` prints them.  Diagnostics are computed before
+anything is thinned.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from bayes_rmab.core.topk import EXACT_K_RECURSION_MAX
+
+__all__ = ["Storage", "StoragePlan", "storage_plan", "vi_draws", "KEPT_ARM_SITES", "as_storage"]
+
+# the per-arm sites the summary, report and plan read
+KEPT_ARM_SITES = ("rewards", "transitions")
+
+
+class Storage(NamedTuple):
+    """How much of a fit to keep (`fit(..., storage=...)`; module docstring).
+
+    max_values : per-arm values of the kept sites over all kept draws, at most (float32: 4 bytes each)
+    min_draws : never fewer draws in all (then the bound gives way: the file grows with N)
+    arm_sites_max_arms : up to this N every per-arm site is kept; above, only `KEPT_ARM_SITES`
+    pointwise : the pointwise log-likelihood and predictive actions; None: up to ``pointwise_max_arms``
+    pointwise_max_arms : see ``pointwise``
+    """
+
+    max_values: int = 2**26
+    min_draws: int = 40
+    arm_sites_max_arms: int = 10_000
+    pointwise: bool | None = None
+    pointwise_max_arms: int = 10_000
+
+
+def as_storage(storage) -> Storage:
+    """``None`` -> ``Storage()``; a `Storage` as it is."""
+    if storage is None:
+        return Storage()
+    if not isinstance(storage, Storage):
+        raise TypeError(f"storage must be a bayes_rmab Storage (or None); got {type(storage).__name__}")
+    for name in ("max_values", "min_draws", "arm_sites_max_arms", "pointwise_max_arms"):
+        value = getattr(storage, name)
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"Storage({name}=...) must be a positive integer; got {value!r}")
+    return storage
+
+
+class StoragePlan(NamedTuple):
+    """What `storage_plan` decided for one fit."""
+
+    draws: np.ndarray  # (kept,) indices of the kept draws of each chain, increasing
+    n_draws: int  # draws per chain before thinning
+    dropped: tuple[str, ...]  # sites left out
+    pointwise: bool  # the pointwise log-likelihood is computed and kept
+    predictive: bool  # the posterior predictive actions are simulated and kept
+    notes: tuple[str, ...]  # what was thinned or left out, in words (empty: everything kept)
+
+    @property
+    def thinned(self) -> bool:
+        return self.draws.size < self.n_draws
+
+
+def _per_arm(shape, n_arms) -> bool:
+    return len(shape) >= 1 and shape[0] == n_arms
+
+
+def storage_plan(site_shapes: dict, *, chains: int, n_draws: int, n_arms: int, kind: str, budget: int,
+                 storage: Storage | None = None, sampled: bool = False) -> StoragePlan:
+    """Which sites and draws a fit keeps (module docstring).
+
+    site_shapes : site -> shape of one draw (latent and deterministic sites, ``rewards`` as (N, M))
+    chains, n_draws : the draws the method made (per chain)
+    sampled : the draws are independent (VI): thinning keeps the first ones, `vi_draws` asks for no more
+    """
+    storage = as_storage(storage)
+    dropped = ()
+    if n_arms > storage.arm_sites_max_arms:
+        dropped = tuple(sorted(name for name, shape in site_shapes.items()
+                               if _per_arm(shape, n_arms) and name not in KEPT_ARM_SITES))
+    kept_values = sum(math.prod(shape) for name, shape in site_shapes.items() if name not in dropped)
+    per_chain = _kept_per_chain(storage, kept_values, chains, n_draws)
+    if sampled:
+        draws = np.arange(per_chain)
+    else:
+        draws = np.unique(np.linspace(0, n_draws - 1, per_chain).round().astype(int))
+    pointwise = bool(storage.pointwise) if storage.pointwise is not None else n_arms <= storage.pointwise_max_arms
+    exact_k_sampler = kind != "exact_k" or n_arms * budget <= EXACT_K_RECURSION_MAX
+    notes = []
+    if dropped:
+        notes.append(f"per-arm sites left out above {storage.arm_sites_max_arms:,} beneficiaries (N = {n_arms:,}): "
+                     f"{', '.join(dropped)}; they follow from the kept rewards, transitions and group-level sites")
+    if draws.size < n_draws:
+        how = "the first" if sampled else "evenly spaced"
+        notes.append(f"{draws.size:,} of {n_draws:,} draws per chain kept ({how}), so that the kept per-arm values "
+                     f"stay under {storage.max_values:,} (Storage.max_values); every chain's diagnostics used all draws")
+    if not pointwise:
+        notes.append(f"no pointwise log-likelihood or posterior predictive actions above {storage.pointwise_max_arms:,} "
+                     "beneficiaries (fit with pointwise=True, bayes-rmab fit --pointwise, for az.loo and az.plot_ppc)")
+    elif not exact_k_sampler:
+        notes.append(f"no posterior predictive actions: exact-K sampling of K = {budget:,} among N = {n_arms:,} needs "
+                     "O(N K) memory (the report's predictive check simulates its own)")
+    return StoragePlan(draws=draws, n_draws=int(n_draws), dropped=dropped, pointwise=pointwise,
+                       predictive=pointwise and exact_k_sampler, notes=tuple(notes))
+
+
+def _kept_per_chain(storage: Storage, values_per_draw: int, chains: int, n_draws: int) -> int:
+    affordable = storage.max_values // max(1, values_per_draw * chains)
+    floor = -(-storage.min_draws // chains)
+    return int(min(n_draws, max(affordable, floor, 1)))
+
+
+def vi_draws(site_shapes: dict, *, n_arms: int, requested: int, storage: Storage | None = None) -> int:
+    """How many draws VI needs to make: no more than `storage_plan` would keep of ``requested``."""
+    plan = storage_plan(site_shapes, chains=1, n_draws=requested, n_arms=n_arms, kind="bernoulli", budget=1,
+                        storage=storage, sampled=True)
+    return int(plan.draws.size)
