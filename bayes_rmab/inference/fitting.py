@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 import warnings
 from pathlib import Path
 from typing import Callable
 
 import jax
+import numpy as np
 
 from bayes_rmab.core.data import RMABDataset
 from bayes_rmab.core.likelihood import expert_data, resolve_kind
@@ -35,7 +35,7 @@ from bayes_rmab.inference.nuts import run_nuts
 from bayes_rmab.inference.results import FitResult, FitWarning, load_fit
 from bayes_rmab.inference.sharding import arm_mesh
 from bayes_rmab.inference.storage import Storage, as_storage, storage_plan, vi_draws
-from bayes_rmab.inference.tracking import as_callback
+from bayes_rmab.inference.tracking import as_callback, progress_mode
 from bayes_rmab.inference.uncertain_transitions import (CutTransitions, calls_hurt_problems, fit_cut, resolve_calls_help,
                                                         resolve_transition_mode)
 from bayes_rmab.inference.vi import run_vi
@@ -82,8 +82,9 @@ def fit(
     reward_scale : prior scale of reward differences
     model_options : model-specific options (hashable values), e.g. ``{"increment_prior": "lognormal"}``
     seed : every random choice (initialisation, sampling, draws) follows from it
-    progress_bar : a bar on stderr while optimising or sampling; None (default): only when stderr is a
-        terminal (a redirected stderr gets no bar)
+    progress_bar : a bar on stderr while optimising or sampling; None (default): a bar when stderr is a
+        terminal, else a line every minute or so (percent done, elapsed, time left:
+        `bayes_rmab.inference.heartbeat`); False: nothing
     shard_arms : MAP and VI: split the arm axis of the data and of the per-arm parameters over the
         devices (`bayes_rmab.inference.sharding`); None (default) does so whenever more than one device is
         present, False never.  NUTS instead runs its chains in parallel, one per device.
@@ -110,8 +111,7 @@ def fit(
         said in ``idata.posterior.attrs["bayes_rmab_storage"]`` and by ``summary()``.
     """
     method = as_method(method)
-    if progress_bar is None:
-        progress_bar = sys.stderr.isatty()
+    progress_bar = progress_mode(progress_bar)
     dataset = _dataset(data, trajectories)
     mode = resolve_transition_mode(transition_mode, dataset)
     calls_help = resolve_calls_help(calls_help, mode)
@@ -157,12 +157,19 @@ def fit(
         n_draws = method.num_samples
     plan = storage_plan(shapes, chains=chains, n_draws=n_draws, n_arms=problem.n_arms, kind=kind,
                         budget=problem.budget, storage=storage, sampled=isinstance(method, VI))
-    # NUTS's diagnostics read every draw, before the thinning (VI's and MAP's read the loss curve)
-    thinned_nuts = isinstance(method, NUTS) and plan.thinned
-    full = _latent_inference_data(samples, sample_stats) if thinned_nuts else None
-    idata = to_inference_data(spec, data, context, samples, sample_stats=sample_stats, history=history,
-                              dataset=dataset, group_names=group_names, key=key, plan=plan)
-    problems = diagnose(full if thinned_nuts else idata, method.name, skip=spec.unidentified)
+    # NUTS's diagnostics read every site at every draw, before the thinning (VI's and MAP's read the loss curve)
+    if isinstance(method, NUTS) and (plan.thinned or plan.dropped):
+        every = plan._replace(draws=np.arange(n_draws), dropped=(), pointwise=False, predictive=False)
+        full = to_inference_data(spec, data, context, samples, sample_stats=sample_stats, history=history,
+                                 dataset=dataset, group_names=group_names, key=key, plan=every)
+        problems = diagnose(full, method.name, skip=spec.unidentified)
+        del full
+        idata = to_inference_data(spec, data, context, samples, sample_stats=sample_stats, history=history,
+                                  dataset=dataset, group_names=group_names, key=key, plan=plan)
+    else:
+        idata = to_inference_data(spec, data, context, samples, sample_stats=sample_stats, history=history,
+                                  dataset=dataset, group_names=group_names, key=key, plan=plan)
+        problems = diagnose(idata, method.name, skip=spec.unidentified)
     if calls_help:
         problems += calls_hurt_problems(dataset)
     messages, codes = problems_to_json(problems)
@@ -230,15 +237,6 @@ def _drawn_as_stored(method, shapes, n_arms, storage):
         return method
     draws = vi_draws(shapes, n_arms=n_arms, requested=method.num_samples, storage=storage)
     return method if draws == method.num_samples else dataclasses.replace(method, num_samples=draws)
-
-
-def _latent_inference_data(samples, sample_stats):
-    """The sampler's own draws, all of them, for the diagnostics of a thinned NUTS posterior."""
-    from bayes_rmab.inference._arviz import az
-
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="More chains .* than draws", category=UserWarning)
-        return az.from_dict(posterior=samples, sample_stats=sample_stats)
 
 
 def _mesh(n_arms, method, shard_arms):

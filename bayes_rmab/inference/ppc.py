@@ -42,6 +42,7 @@ from bayes_rmab.core.data import RMABDataset
 from bayes_rmab.core.files import atomic_path
 from bayes_rmab.core.likelihood import KINDS, arm_indices, expert_data, index_scores, with_transitions
 from bayes_rmab.inference.modelling import encode_groups
+from bayes_rmab.inference.tracking import Progress, progress_mode
 from bayes_rmab.core.problem import RMAB, Trajectories
 from bayes_rmab.core.simulate import sample_actions
 
@@ -443,13 +444,15 @@ def _simulate_draws(rewards, transitions, seed, data, segments, temperature, *, 
         transitions = jnp.asarray(np.resize(transitions, (padded,) + transitions.shape[1:]), rewards.dtype)
     keys = jax.random.split(jax.random.key(seed), padded)
     temperature = jnp.asarray(temperature, rewards.dtype)
-    outputs = [
-        _simulate_batch(
-            rewards[start : start + batch], None if transitions is None else transitions[start : start + batch],
-            keys[start : start + batch], data, segments, temperature, kind=kind, n_segments=n_segments,
-        )
-        for start in range(0, padded, batch)
-    ]
+    outputs = []
+    # no bar on a terminal (the command line's own steps show there); off one, a line a minute
+    with Progress(padded, "heartbeat" if progress_mode(None) == "heartbeat" else None, "predictive check") as bar:
+        for start in range(0, padded, batch):
+            outputs.append(jax.device_get(_simulate_batch(
+                rewards[start : start + batch], None if transitions is None else transitions[start : start + batch],
+                keys[start : start + batch], data, segments, temperature, kind=kind, n_segments=n_segments,
+            )))
+            bar.update(batch)
     return tuple(np.concatenate([np.asarray(part[k]) for part in outputs])[:total] for k in range(3))
 
 

@@ -16,6 +16,7 @@ import xarray as xr
 from bayes_rmab.core.files import atomic_path
 from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.diagnostics import Problem, problems_from_json
+from bayes_rmab.inference.storage import storage_notes, write_netcdf
 
 __all__ = ["FitResult", "FitWarning", "load_fit", "identified"]
 
@@ -100,6 +101,12 @@ class FitResult:
         """Whether the fit assumed that a call never lowers engagement (``fit(calls_help=...)``)."""
         return bool(self.idata.posterior.attrs.get("bayes_rmab_calls_help", 0))
 
+    @property
+    def storage_notes(self) -> tuple[str, ...]:
+        """What the posterior left out or thinned to keep its file bounded, in words (empty: everything
+        kept; `bayes_rmab.inference.storage`).  `summary`'s table carries them in ``attrs["storage"]``."""
+        return storage_notes(self.idata.posterior)
+
     def summary(self, var_names=("rewards",), **kwargs):
         """ArviZ summary table of ``var_names`` and of every parameter a diagnostic flagged.
 
@@ -108,7 +115,8 @@ class FitResult:
         quantiles), in place of ArviZ's 94% HDI unless ``hdi_prob`` is passed.  A flagged parameter
         outside ``var_names`` (``Problem.quantity``, e.g. ``group_spread[high]``) adds its own row, so
         the table shows what the diagnostics complain about.  One chain (VI): no ``r_hat``; MAP (one
-        draw): the ``mean`` column only, the point itself.
+        draw): the ``mean`` column only, the point itself.  What the file thinned or left out
+        (`storage_notes`) is in the table's ``attrs["storage"]`` and is printed by ``str(result)``.
         """
         posterior = identified(self.idata.posterior)
         flagged = [p.quantity for p in self.problems if getattr(p, "quantity", None)]
@@ -140,12 +148,15 @@ class FitResult:
             name = label.split("[")[0]
             return name not in extra or label in flagged or name in flagged
 
-        return table[[shown(label) for label in table.index]]
+        table = table[[shown(label) for label in table.index]]
+        table.attrs["storage"] = list(self.storage_notes)
+        return table
 
     def save(self, path: str | Path, *, overwrite: bool = False) -> Path:
-        """Write the InferenceData to NetCDF, atomically; refuses to overwrite unless asked."""
+        """Write the InferenceData to NetCDF, atomically, its draws float32 and compressed without loss
+        (`bayes_rmab.inference.storage.write_netcdf`); refuses to overwrite unless asked."""
         with atomic_path(path, overwrite=overwrite) as temporary:
-            self.idata.to_netcdf(str(temporary), engine="h5netcdf")
+            write_netcdf(self.idata, str(temporary))
         return Path(path)
 
     def __str__(self) -> str:
@@ -155,6 +166,7 @@ class FitResult:
             f"{posterior.sizes['chain']} chain(s) x {posterior.sizes['draw']} draw(s), "
             f"N={posterior.sizes['arm']} arms, M={posterior.sizes['state']} states",
         ]
+        lines += [f"  stored: {note}" for note in self.storage_notes]
         lines += [f"  warning: {problem}" for problem in self.problems] or ["  diagnostics: no problems found"]
         return "\n".join(lines)
 

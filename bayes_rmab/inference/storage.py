@@ -21,12 +21,18 @@ inferred them, the transitions of each draw, paired.  So, by `storage_plan`:
   `bayes_rmab.core.topk.EXACT_K_RECURSION_MAX` (the report's predictive check simulates its own).
 
 `StoragePlan.notes` says all of it in words; `fit` records them in the posterior's attrs
-(``bayes_rmab_storage``) and `FitResult.summary` prints them.  Diagnostics are computed before
-anything is thinned.
+(``bayes_rmab_storage``, `storage_notes` reads them back) and the fit's summary prints them.
+Diagnostics are computed before anything is thinned.
+
+`write_netcdf` writes the file: the draws (posterior, log-likelihood, predictive actions, sampler
+statistics) as float32, JAX's default precision (with ``jax_enable_x64`` the draws are float64, and
+float32 keeps 7 significant digits of them, where the summary, report and plan print 3), and every
+numeric variable of 4 KiB or more through HDF5's byte shuffle and zlib, which lose nothing.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from typing import NamedTuple
 
@@ -34,7 +40,8 @@ import numpy as np
 
 from bayes_rmab.core.topk import EXACT_K_RECURSION_MAX
 
-__all__ = ["Storage", "StoragePlan", "storage_plan", "vi_draws", "KEPT_ARM_SITES", "as_storage"]
+__all__ = ["Storage", "StoragePlan", "storage_plan", "vi_draws", "KEPT_ARM_SITES", "as_storage", "storage_notes",
+           "write_netcdf", "COMPRESSION"]
 
 # the per-arm sites the summary, report and plan read
 KEPT_ARM_SITES = ("rewards", "transitions")
@@ -139,3 +146,43 @@ def vi_draws(site_shapes: dict, *, n_arms: int, requested: int, storage: Storage
     plan = storage_plan(site_shapes, chains=1, n_draws=requested, n_arms=n_arms, kind="bernoulli", budget=1,
                         storage=storage, sampled=True)
     return int(plan.draws.size)
+
+
+def storage_notes(posterior) -> tuple[str, ...]:
+    """What a fit's file left out or thinned, in words (`StoragePlan.notes`), from its posterior's
+    attrs; ``()`` when it kept everything (or was written before the attrs existed)."""
+    recorded = posterior.attrs.get("bayes_rmab_storage")
+    return tuple(json.loads(recorded)) if recorded else ()
+
+
+# the groups holding draws: float32 in the file (the sampler's own precision)
+_FLOAT32_GROUPS = ("posterior", "log_likelihood", "posterior_predictive", "sample_stats", "prior")
+# lossless: HDF5's byte shuffle (floats' exponents side by side) then zlib; 21% smaller than the raw
+# float32 draws of transitions and rewards at N = 10,000, where zlib alone saves 12%
+COMPRESSION = {"zlib": True, "complevel": 4, "shuffle": True}
+# a smaller variable is stored contiguous: HDF5's chunk index would cost more than compression saves
+_COMPRESS_MIN_BYTES = 4096
+
+
+def write_netcdf(idata, path, *, compress: bool = True) -> None:
+    """Write an InferenceData to ``path`` as ArviZ's ``to_netcdf`` lays it out (one NetCDF group per
+    ArviZ group; `arviz.from_netcdf` reads it), the draws as float32 and, with ``compress``, every
+    numeric variable of 4 KiB or more shuffled and zlib-compressed (`COMPRESSION`).  The encodings a
+    variable read from a file carries are not reused: the file is laid out afresh."""
+    import xarray as xr
+
+    mode = "w"
+    if idata.attrs:
+        xr.Dataset(attrs=dict(idata.attrs)).to_netcdf(path, mode=mode, engine="h5netcdf")
+        mode = "a"
+    for group in idata.groups():
+        data = idata[group].copy()
+        if group in _FLOAT32_GROUPS:
+            data = data.assign({name: value.astype(np.float32) for name, value in data.data_vars.items()
+                                if value.dtype == np.float64})
+        for variable in data.variables.values():
+            variable.encoding = {}
+        encoding = {name: dict(COMPRESSION) for name, value in data.variables.items()
+                    if compress and value.ndim > 0 and value.dtype.kind in "biuf" and value.nbytes >= _COMPRESS_MIN_BYTES}
+        data.to_netcdf(path, mode=mode, group=group, engine="h5netcdf", encoding=encoding)
+        mode = "a"

@@ -1,47 +1,60 @@
-"""What a running fit reports: a progress bar, moved from Python or from inside a compiled loop, and
-the user's callback of the reward table.
+"""What a running fit reports: a progress bar on a terminal, a heartbeat line every minute off one
+(`bayes_rmab.inference.heartbeat`), moved from Python or from inside a compiled loop, and the user's
+callback of the reward table.
 
 The drivers of MAP and VI run their kernels in compiled chunks and move the bar between chunks;
 NUTS runs warm-up and sampling in one compiled program and moves the bar from inside it
-(`report_progress`, a host callback compiled in only when a bar is shown).
+(`report_progress`, a host callback compiled in only when progress is shown).
 """
 
 from __future__ import annotations
 
 import jax
 
-__all__ = ["Progress", "report_progress", "as_callback", "callback_values"]
+from bayes_rmab.inference.heartbeat import Heartbeat, progress_mode
+
+__all__ = ["Progress", "report_progress", "as_callback", "callback_values", "progress_mode"]
 
 # the bars open now, innermost last: `report_progress` moves the innermost
 _OPEN: list = []
 
 
 class Progress:
-    """A tqdm bar on stderr when ``enabled``, else only a counter (``n``); a context manager."""
+    """A stage's progress, a context manager: ``enabled`` True or ``"bar"``: a tqdm bar on stderr;
+    ``"heartbeat"``: a line every minute or so (`bayes_rmab.inference.heartbeat.Heartbeat`, every
+    ``every`` seconds if given); False or None: only a counter (``n``).  `progress_mode` picks one."""
 
-    def __init__(self, total: int, enabled: bool, description: str):
-        self.bar, self.n = None, 0
-        if enabled:
-            from tqdm.auto import tqdm
-
-            self.bar = tqdm(total=total, desc=description, unit="step")
+    def __init__(self, total: int, enabled, description: str, *, every: float | None = None):
+        self.bar, self.heartbeat, self.n = None, None, 0
+        self.total, self.description, self.every = total, description, every
+        self.mode = "heartbeat" if enabled == "heartbeat" else ("bar" if enabled else None)
 
     def __enter__(self):
+        if self.mode == "bar":
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=self.total, desc=self.description, unit="step")
+        elif self.mode == "heartbeat":
+            self.heartbeat = Heartbeat(self.total, self.description, every=self.every)
         _OPEN.append(self)
         return self
 
     def __exit__(self, *exc):
-        if self.bar is not None:
+        if self.mode is not None:
             jax.effects_barrier()  # the compiled loop's last reports, before the bar closes
         _OPEN.remove(self)
         if self.bar is not None:
             self.bar.close()
+        if self.heartbeat is not None:
+            self.heartbeat.close()
 
     def update(self, n: int):
         """``n`` more steps done."""
         self.n += n
         if self.bar is not None:
             self.bar.update(n)
+        if self.heartbeat is not None:
+            self.heartbeat.advance_to(self.n)
 
     def advance_to(self, done: int):
         """``done`` steps done in all (reports may arrive out of order: the bar never moves back)."""

@@ -60,6 +60,7 @@ _AUTO_RULE = "{auto_rule}"
 # the library's defaults that live in modules too heavy to import for --help (JAX); a test checks them
 _TEMPERATURE = 0.1  # fit(temperature=...)
 _IMPUTATIONS = 8  # CutTransitions(imputations=...)
+_POINTWISE_MAX_ARMS = 10_000  # Storage().pointwise_max_arms
 
 
 def _filled(text: str) -> str:
@@ -138,6 +139,10 @@ def _add_fitting_arguments(parser: argparse.ArgumentParser, *, auto: bool) -> No
                         "when every week of the expert trajectories names exactly K, else bernoulli")
     parser.add_argument("--imputations", type=int, default=_IMPUTATIONS,
                         help="cut: draws of the transitions, one fit each")
+    parser.add_argument("--pointwise", action="store_true",
+                        help="keep the pointwise log-likelihood and the posterior predictive actions in the posterior "
+                        "file at any cohort size (for az.loo and az.plot_ppc); without it they are kept up to "
+                        f"{_POINTWISE_MAX_ARMS:,} beneficiaries, and the file says what it left out")
     parser.add_argument("--strict", action="store_true",
                         help="exit with code 3 when the fit's diagnostics say it is not trustworthy")
 
@@ -324,7 +329,10 @@ def main(argv: list[str] | None = None, *, exit_on_interrupt: bool | None = None
         _preflight(args)
         if getattr(args, "method", None) == "nuts" and getattr(args, "chains", 1) > 1:
             _set_cpu_devices(args.chains)
-        return _COMMANDS[args.command](args)
+        from bayes_rmab.inference.heartbeat import heartbeats
+
+        with heartbeats(not getattr(args, "quiet", False)):  # off a terminal, a line a minute in long stages
+            return _COMMANDS[args.command](args)
     except _Untrusted as untrusted:
         print(f"bayes-rmab: {untrusted}", file=sys.stderr)
         return EXIT_UNTRUSTED
@@ -623,6 +631,7 @@ def _build_dataset(args, logs, experts, *, budget, state_names, discount, progre
 
 def _fit(args, dataset, progress):
     from bayes_rmab.inference.fitting import fit
+    from bayes_rmab.inference.storage import Storage
     from bayes_rmab.inference.uncertain_transitions import CutTransitions
     from bayes_rmab.workflow.pipeline import default_model
 
@@ -648,11 +657,16 @@ def _fit(args, dataset, progress):
         warnings.simplefilter("ignore")  # the problems are reported below, in words
         result = fit(
             dataset, model=model, method=method, temperature=args.temperature, seed=args.seed,
-            progress_bar=not args.quiet and sys.stderr.isatty(), transition_mode=transitions,
-            kind=args.kind, calls_help=args.calls_help,
+            progress_bar=False if args.quiet else None, transition_mode=transitions,
+            kind=args.kind, calls_help=args.calls_help, storage=Storage(pointwise=True) if args.pointwise else None,
         )
     progress.done()
     return result
+
+
+def _fit_lines(result) -> list[str]:
+    """The fit's one-line description, then what its file thinned or left out (`FitResult.storage_notes`)."""
+    return [str(result).splitlines()[0], *(f"  stored: {note}" for note in result.storage_notes)]
 
 
 def _method(args):
@@ -847,7 +861,7 @@ def _command_fit(args) -> int:
     progress = _Progress(args.quiet)
     result = _fit(args, dataset, progress)
     path = result.save(args.out, overwrite=args.force)
-    _say(args, "\n".join([f"wrote {path}", str(result).splitlines()[0], *_diagnostics_lines(result)]))
+    _say(args, "\n".join([f"wrote {path}", *_fit_lines(result), *_diagnostics_lines(result)]))
     if args.strict and result.problems:
         raise _Untrusted("the fit is not trustworthy (see above); exit code 3 because of --strict")
     return EXIT_OK
@@ -870,7 +884,7 @@ def _command_summary(args) -> int:
     with pd.option_context("display.max_rows", 200, "display.width", 120, "display.max_columns", 20):
         rows = table.to_string()
     # the table first (one row per arm: 100 on the demo) and the verdict last, where the terminal leaves it
-    _say(args, "\n".join([heading, rows, "", str(result).splitlines()[0], f"  settings: {settings}",
+    _say(args, "\n".join([heading, rows, "", *_fit_lines(result), f"  settings: {settings}",
                           *_diagnostics_lines(result)]))
     if args.strict and result.problems:
         raise _Untrusted("the fit is not trustworthy (see above); exit code 3 because of --strict")
