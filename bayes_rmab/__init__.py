@@ -25,6 +25,8 @@ _DEFINED_IN = {
     "bayes_rmab.core.problem": ("RMAB", "Trajectories"),
     "bayes_rmab.core.simulate": ("random_rewards", "random_rmab", "rollout"),
     "bayes_rmab.inference.uncertain_transitions": ("CutTransitions",),
+    "bayes_rmab.inference.storage": ("Storage",),
+    "bayes_rmab.inference.memory": ("MemoryRefusal",),
     "bayes_rmab.core.topk": ("k_subset_log_prob", "soft_topk"),
     "bayes_rmab.core.whittle": ("WhittleResult", "non_indexable_arms", "whittle", "whittle_indices"),
     "bayes_rmab.workflow.ingest": ("read_logs", "simulate_call_logs"),
@@ -72,6 +74,8 @@ __all__ = [
     "expert_factor",
     # inference
     "fit",
+    "Storage",
+    "MemoryRefusal",
     "MAP",
     "VI",
     "NUTS",

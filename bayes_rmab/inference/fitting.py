@@ -29,6 +29,8 @@ from bayes_rmab.inference.dfirl import run_map
 from bayes_rmab.inference.diagnose import diagnose
 from bayes_rmab.inference.diagnostics import problems_to_json
 from bayes_rmab.inference.inference_data import site_shapes, to_inference_data
+from bayes_rmab.inference import memory
+from bayes_rmab.inference.memory import check_memory, estimate_memory
 from bayes_rmab.inference.methods import MAP, NUTS, VI, as_method, settings
 from bayes_rmab.inference.modelling import ModelContext, encode_groups, load_model
 from bayes_rmab.inference.nuts import run_nuts
@@ -109,6 +111,9 @@ def fit(
         site and draw of a small cohort, and for a large one the rewards and transitions at a bounded
         number of draws, the pointwise log-likelihood only up to 10,000 beneficiaries; what was left out is
         said in ``idata.posterior.attrs["bayes_rmab_storage"]`` and by ``summary()``.
+
+    A fit that would hold more memory than the machine has available is refused before it starts:
+    `bayes_rmab.inference.memory.MemoryRefusal` (a ValueError) names the numbers and what would fit.
     """
     method = as_method(method)
     progress_bar = progress_mode(progress_bar)
@@ -145,6 +150,7 @@ def fit(
     storage = as_storage(storage)
     shapes = site_shapes(spec.model, data, context)
     run_method = _drawn_as_stored(method, shapes, problem.n_arms, storage)
+    _check_memory(run_method, shapes, data, problem, kind, storage)
     history, sample_stats = None, None
     if isinstance(method, NUTS):
         samples, sample_stats = run_nuts(spec, data, context, key, method, progress_bar=progress_bar)
@@ -228,6 +234,18 @@ def _fit_cut(dataset, mode: CutTransitions, seed, settings_) -> FitResult:
     for problem_text in problems:
         warnings.warn(problem_text, FitWarning, stacklevel=3)
     return FitResult(idata, first["bayes_rmab_method"], first["bayes_rmab_model"], problems)
+
+
+def _check_memory(method, shapes, data, problem, kind, storage):
+    """Refuse, before it starts, a fit that would hold more than the machine has (`bayes_rmab.inference.memory`)."""
+    chains = method.num_chains if isinstance(method, NUTS) else 1
+    draws = 1 if isinstance(method, MAP) else method.num_samples
+    plan = storage_plan(shapes, chains=chains, n_draws=draws, n_arms=problem.n_arms, kind=kind, budget=problem.budget,
+                        storage=storage, sampled=isinstance(method, VI))
+    itemsize = jax.numpy.zeros(()).dtype.itemsize  # 8 with jax_enable_x64
+    need = estimate_memory(shapes, chains=chains, draws=draws, data_shape=tuple(data.shape), pointwise=plan.pointwise,
+                           predictive=plan.predictive, nuts=isinstance(method, NUTS), kind=kind, itemsize=itemsize)
+    check_memory(need, method=method.name, chains=chains, draws=draws, available=memory.available_bytes())
 
 
 def _drawn_as_stored(method, shapes, n_arms, storage):

@@ -25,7 +25,8 @@ from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.modelling import ModelSpec, trace_model
 from bayes_rmab.inference.storage import StoragePlan
 
-__all__ = ["to_inference_data", "coords", "logged_weeks", "posterior_extras", "predicted_actions", "site_shapes"]
+__all__ = ["to_inference_data", "coords", "logged_weeks", "posterior_extras", "predicted_actions", "site_shapes",
+           "extras_sizes"]
 
 # The pointwise log-likelihood is stored per decision (trajectory, step, arm) when it fits in this many
 # values (float64: 64 MiB), else per step; the posterior predictive group holds at most this many draws,
@@ -80,17 +81,35 @@ def logged_weeks(dataset: RMABDataset) -> np.ndarray | None:
     return first + np.arange(j * h).reshape(j, h)
 
 
+def extras_sizes(*, chains: int, draws: int, data_shape: tuple, kind: str) -> tuple[int, int]:
+    """(pointwise log-likelihood values, predictive actions) that `posterior_extras` stores for
+    ``chains`` x ``draws`` draws on data of shape (J, H, N): for a memory estimate before a fit."""
+    j, h, n = data_shape
+    pointwise = chains * draws * j * h * (n if _per_decision(kind, chains * draws, j * h * n) else 1)
+    return pointwise, chains * _predictive_per_chain(chains, draws, j * h * n) * j * h * n
+
+
+def _per_decision(kind, samples, decisions):
+    return kind == "bernoulli" and samples * decisions <= _POINTWISE_PER_ARM_VALUES
+
+
+def _predictive_per_chain(chains, n_draws, decisions):
+    return int(max(1, min(n_draws, _PREDICTIVE_DRAWS // chains, _PREDICTIVE_VALUES // (chains * decisions))))
+
+
 def site_shapes(model, data, context) -> dict:
     """site -> shape of one draw, for every latent and deterministic site of ``model`` (traced
-    abstractly: nothing is computed)."""
+    abstractly: nothing is computed; a second call with same-shaped data traces nothing)."""
+    return {name: tuple(value.shape) for name, value in _site_values.eval_shape(data, context, model=model).items()}
+
+
+@partial(jax.jit, static_argnames=("model",))
+def _site_values(data, context, *, model):
     import numpyro
 
-    def run():
-        traced = numpyro.handlers.trace(numpyro.handlers.seed(model, jax.random.key(0))).get_trace(data, context)
-        return {name: site["value"] for name, site in traced.items()
-                if site["type"] == "deterministic" or (site["type"] == "sample" and not site["is_observed"])}
-
-    return {name: tuple(value.shape) for name, value in jax.eval_shape(run).items()}
+    traced = numpyro.handlers.trace(numpyro.handlers.seed(model, jax.random.key(0))).get_trace(data, context)
+    return {name: site["value"] for name, site in traced.items()
+            if site["type"] == "deterministic" or (site["type"] == "sample" and not site["is_observed"])}
 
 
 def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, history, dataset, group_names, key,
@@ -187,7 +206,7 @@ def posterior_extras(spec: ModelSpec, data, context, samples, key, *, dropped=()
     chains, n_draws = next(iter(samples.values())).shape[:2]
     flat = {name: jnp.asarray(value).reshape((chains * n_draws,) + value.shape[2:]) for name, value in samples.items()}
     j, h, n = data.shape
-    per_arm = context.kind == "bernoulli" and chains * n_draws * j * h * n <= _POINTWISE_PER_ARM_VALUES
+    per_arm = _per_decision(context.kind, chains * n_draws, j * h * n)
     batch = int(max(1, min(64, chains * n_draws, _EXTRAS_BATCH_VALUES // (j * h * n))))
     (sites, pointwise_values), factor = _extras(flat, data, context, model=spec.model, per_arm=per_arm, batch=batch,
                                                 dropped=tuple(dropped), pointwise=bool(pointwise))
@@ -203,7 +222,7 @@ def posterior_extras(spec: ModelSpec, data, context, samples, key, *, dropped=()
         log_lik, level = _pointwise(spec, data, context, flat, pointwise_values, factor, per_arm, unflatten)
     if not predictive:
         return deterministic, log_lik, None, None, level
-    per_chain = int(max(1, min(n_draws, _PREDICTIVE_DRAWS // chains, _PREDICTIVE_VALUES // (chains * j * h * n))))
+    per_chain = _predictive_per_chain(chains, n_draws, j * h * n)
     draws = np.unique(np.linspace(0, n_draws - 1, per_chain).round().astype(int))
     chosen = (np.arange(chains)[:, None] * n_draws + draws[None, :]).reshape(-1)
     table = {name: jnp.asarray(np.asarray(sites[name])[chosen]) for name in ("rewards", "transitions") if name in sites}

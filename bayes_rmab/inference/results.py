@@ -153,10 +153,11 @@ class FitResult:
         return table
 
     def save(self, path: str | Path, *, overwrite: bool = False) -> Path:
-        """Write the InferenceData to NetCDF, atomically, its draws float32 and compressed without loss
-        (`bayes_rmab.inference.storage.write_netcdf`); refuses to overwrite unless asked."""
+        """Write the InferenceData to NetCDF, atomically, compressed without loss, and the draws as
+        float32 when the posterior was thinned (`bayes_rmab.inference.storage.write_netcdf`); refuses
+        to overwrite unless asked."""
         with atomic_path(path, overwrite=overwrite) as temporary:
-            write_netcdf(self.idata, str(temporary))
+            write_netcdf(self.idata, str(temporary), float32=bool(self.storage_notes))
         return Path(path)
 
     def __str__(self) -> str:

@@ -24,10 +24,12 @@ inferred them, the transitions of each draw, paired.  So, by `storage_plan`:
 (``bayes_rmab_storage``, `storage_notes` reads them back) and the fit's summary prints them.
 Diagnostics are computed before anything is thinned.
 
-`write_netcdf` writes the file: the draws (posterior, log-likelihood, predictive actions, sampler
-statistics) as float32, JAX's default precision (with ``jax_enable_x64`` the draws are float64, and
-float32 keeps 7 significant digits of them, where the summary, report and plan print 3), and every
-numeric variable of 4 KiB or more through HDF5's byte shuffle and zlib, which lose nothing.
+`write_netcdf` writes the file: every numeric variable of 4 KiB or more through HDF5's byte shuffle
+and zlib, which lose nothing, and, for a fit whose plan thinned or left something out (a large
+cohort), the draws (posterior, log-likelihood, predictive actions, sampler statistics) as float32:
+JAX's default precision already; with ``jax_enable_x64`` the draws are float64, and float32 keeps 7
+significant digits of them, where the summary, report and plan print 3.  A small fit's file
+round-trips exactly.
 """
 
 from __future__ import annotations
@@ -164,11 +166,12 @@ COMPRESSION = {"zlib": True, "complevel": 4, "shuffle": True}
 _COMPRESS_MIN_BYTES = 4096
 
 
-def write_netcdf(idata, path, *, compress: bool = True) -> None:
+def write_netcdf(idata, path, *, compress: bool = True, float32: bool = True) -> None:
     """Write an InferenceData to ``path`` as ArviZ's ``to_netcdf`` lays it out (one NetCDF group per
-    ArviZ group; `arviz.from_netcdf` reads it), the draws as float32 and, with ``compress``, every
-    numeric variable of 4 KiB or more shuffled and zlib-compressed (`COMPRESSION`).  The encodings a
-    variable read from a file carries are not reused: the file is laid out afresh."""
+    ArviZ group; `arviz.from_netcdf` reads it), with ``float32`` the float64 draws as float32 and,
+    with ``compress``, every numeric variable of 4 KiB or more shuffled and zlib-compressed
+    (`COMPRESSION`).  The encodings a variable read from a file carries are not reused: the file is
+    laid out afresh."""
     import xarray as xr
 
     mode = "w"
@@ -177,7 +180,7 @@ def write_netcdf(idata, path, *, compress: bool = True) -> None:
         mode = "a"
     for group in idata.groups():
         data = idata[group].copy()
-        if group in _FLOAT32_GROUPS:
+        if float32 and group in _FLOAT32_GROUPS:
             data = data.assign({name: value.astype(np.float32) for name, value in data.data_vars.items()
                                 if value.dtype == np.float64})
         for variable in data.variables.values():

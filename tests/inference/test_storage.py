@@ -155,12 +155,16 @@ def test_compression_shrinks_the_file_and_loses_nothing(tmp_path):
     idata = az.from_dict(posterior={"transitions": np.concatenate([p, 1 - p], -1),
                                     "rewards": rng.normal(size=(2, 50, 200, 1)).astype(np.float32)},
                          constant_data={"states": rng.integers(0, 2, size=(1, 8, 200))})
-    raw, compact, plain = tmp_path / "raw.nc", tmp_path / "compact.nc", tmp_path / "plain.nc"
+    raw, compact, plain, exact = (tmp_path / f"{name}.nc" for name in ("raw", "compact", "plain", "exact"))
     idata.to_netcdf(str(raw), compress=False, engine="h5netcdf")
     write_netcdf(idata, compact)
     write_netcdf(idata, plain, compress=False)
-    sizes = {path.name: path.stat().st_size for path in (raw, compact, plain)}
-    assert sizes["compact.nc"] < sizes["plain.nc"] < sizes["raw.nc"], sizes  # float32, then shuffle + zlib
+    write_netcdf(idata, exact, float32=False)
+    sizes = {path.stem: path.stat().st_size for path in (raw, compact, plain, exact)}
+    assert sizes["compact"] < sizes["plain"] < sizes["raw"], sizes  # float32, then shuffle + zlib
+    assert sizes["exact"] < sizes["raw"], sizes  # shuffle + zlib alone
+    np.testing.assert_array_equal(az.from_netcdf(str(exact), engine="h5netcdf").posterior["transitions"].values,
+                                  idata.posterior["transitions"].values)
     back = az.from_netcdf(str(compact), engine="h5netcdf")
     assert back.posterior["transitions"].dtype == np.float32
     np.testing.assert_array_equal(back.posterior["transitions"].values, idata.posterior["transitions"].values.astype(np.float32))
@@ -169,7 +173,7 @@ def test_compression_shrinks_the_file_and_loses_nothing(tmp_path):
     # written again from the file read back: the same layout (the read encodings are not reused)
     again = tmp_path / "again.nc"
     write_netcdf(back, again)
-    assert abs(again.stat().st_size - sizes["compact.nc"]) < 0.05 * sizes["compact.nc"]
+    assert abs(again.stat().st_size - sizes["compact"]) < 0.05 * sizes["compact"]
 
 
 # --- report and plan on a thinned posterior --------------------------------------------------------------

@@ -1,0 +1,102 @@
+"""What a fit will hold in memory, estimated before it starts, and a refusal in words when that is
+more than the machine has (rather than an out-of-memory kill an hour later, or at once and silent).
+
+`estimate_memory` counts what the method holds: every site (latent and derived) of every draw of every
+chain, twice for NUTS (the compiled loop's buffer and its copy on the host), plus the pointwise
+log-likelihood and the predictive actions that the storage plan keeps.  `check_memory` compares it with
+``MemAvailable`` of ``/proc/meminfo`` (`available_bytes`; no check where that cannot be read) and
+raises `MemoryRefusal` naming the numbers and the settings that would fit.  The sampler's own state
+(one draw's worth per chain and its gradients) is small beside the draws and is not counted.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from bayes_rmab.inference.inference_data import extras_sizes
+
+__all__ = ["MemoryEstimate", "MemoryRefusal", "estimate_memory", "available_bytes", "check_memory"]
+
+_GIB = 2**30
+
+
+class MemoryRefusal(ValueError):
+    """A fit that would hold more memory than the machine has: refused before it starts."""
+
+
+class MemoryEstimate(NamedTuple):
+    """Bytes a fit will hold (`estimate_memory`)."""
+
+    draws: int  # every site of every draw, the method's copies included
+    pointwise: int  # the pointwise log-likelihood
+    predictive: int  # the posterior predictive actions (int8)
+    values_per_draw: int  # values of one draw, all sites
+    copies: int  # copies of the draws the method holds at once (NUTS: 2)
+    itemsize: int  # bytes of one value
+
+    @property
+    def total(self) -> int:
+        return self.draws + self.pointwise + self.predictive
+
+
+def estimate_memory(site_shapes: dict, *, chains: int, draws: int, data_shape: tuple, pointwise: bool,
+                    predictive: bool, nuts: bool, kind: str = "bernoulli", itemsize: int = 4) -> MemoryEstimate:
+    """The bytes of a fit of ``chains`` x ``draws`` (per chain) draws of ``site_shapes`` (site -> shape of
+    one draw) on data of shape (J, H, N), with the storage plan's ``pointwise`` (float64 values, as
+    `bayes_rmab.inference.inference_data.extras_sizes` counts them) and ``predictive`` (int8)."""
+    values = sum(math.prod(shape) for shape in site_shapes.values())
+    copies = 2 if nuts else 1
+    pointwise_values, predictive_values = extras_sizes(chains=chains, draws=draws, data_shape=data_shape, kind=kind)
+    return MemoryEstimate(chains * draws * values * itemsize * copies, pointwise_values * 8 if pointwise else 0,
+                          predictive_values if predictive else 0, values, copies, itemsize)
+
+
+def available_bytes() -> int | None:
+    """``MemAvailable`` of ``/proc/meminfo`` in bytes, or None where it cannot be read (not Linux)."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def check_memory(need: MemoryEstimate, *, method: str, chains: int, draws: int, available: int | None = None) -> None:
+    """Raise `MemoryRefusal` when ``need`` is more than ``available`` bytes (default: `available_bytes`;
+    None: no check), with the numbers and what would fit: fewer stored draws (``--samples``), one chain,
+    VI in place of NUTS."""
+    if available is None:
+        available = available_bytes()
+    if available is None or need.total <= available:
+        return
+    copies = " (held twice while sampling)" if need.copies > 1 else ""
+    parts = [f"{chains:,} chain(s) x {draws:,} draws x {need.values_per_draw:,} values x {need.itemsize} bytes"
+             f"{copies} = {_gib(need.draws)}"]
+    if need.pointwise:
+        parts.append(f"pointwise log-likelihood {_gib(need.pointwise)}")
+    if need.predictive:
+        parts.append(f"predictive actions {_gib(need.predictive)}")
+    per_draw = chains * need.values_per_draw * need.itemsize * need.copies
+    room = available - need.pointwise - need.predictive
+    fits = []
+    if room >= per_draw:
+        fits.append(f"--samples {room // per_draw:,} (fewer stored draws)")
+    if method == "nuts":
+        if chains > 1 and need.draws // chains + need.pointwise + need.predictive <= available:
+            fits.append("--chains 1")
+        fits.append("--method vi (its draws are bounded by what the file keeps)")
+    advice = "; what would fit: " + ", ".join(fits) if fits else "; nothing would fit on this machine"
+    raise MemoryRefusal(
+        f"this {method.upper()} fit would hold about {_gib(need.total)} ({'; '.join(parts)}), more than the "
+        f"{_gib(available)} this machine has available (MemAvailable){advice}")
+
+
+def _gib(count: int) -> str:
+    """Bytes in words: GiB from a tenth of one, then MiB, then KiB."""
+    for unit, size in (("GiB", _GIB), ("MiB", 2**20)):
+        if count >= size / 10:
+            return f"{count / size:.2f} {unit}"
+    return f"{count / 1024:.1f} KiB"
