@@ -417,3 +417,30 @@ def test_top_k_mask_without_tie_break_prefers_the_lower_arm(k):
 def test_top_k_mask_tie_break_needs_integer_ranks():
     with pytest.raises(TypeError, match="unsigned integer ranks"):
         top_k_mask(jnp.zeros((2, 4)), 1, tie_break=jnp.zeros((2, 4), jnp.uint32))
+
+
+def test_k_subset_log_prob_bernoulli_form_is_close_to_the_recursion():
+    """The O(N) form used above `EXACT_K_RECURSION_MAX` (`log_count_probability`'s Edgeworth
+    expansion): the same law, within 1e-5 once the count's variance passes 15, and an exact
+    identity otherwise but for that one term."""
+    from bayes_rmab.core.topk import EXACT_K_RECURSION_MAX, log_count_probability
+
+    rng = np.random.default_rng(3)
+    scores = jnp.asarray(rng.normal(size=400))
+    k, t = 60, 1.0
+    chosen = np.zeros(400)
+    chosen[rng.choice(400, k, replace=False)] = 1
+    exact = k_subset_log_prob(scores, jnp.asarray(chosen), k, temperature=t, method="recursion")
+    fast = k_subset_log_prob(scores, jnp.asarray(chosen), k, temperature=t, method="bernoulli")
+    np.testing.assert_allclose(fast, exact, rtol=0, atol=1e-5)
+    # the default switches at N k = EXACT_K_RECURSION_MAX
+    assert 400 * k <= EXACT_K_RECURSION_MAX
+    np.testing.assert_array_equal(k_subset_log_prob(scores, jnp.asarray(chosen), k, temperature=t), exact)
+    # the count term against the exact count distribution of a few Bernoulli trials
+    p = np.array([0.2, 0.5, 0.7, 0.6])  # sums to 2
+    pmf = np.array([1.0])
+    for q in p:
+        pmf = np.convolve(pmf, [1 - q, q])
+    np.testing.assert_allclose(log_count_probability(jnp.asarray(p)), np.log(pmf[2]), atol=0.05)
+    with pytest.raises(ValueError, match="method"):
+        k_subset_log_prob(scores, jnp.asarray(chosen), k, temperature=t, method="other")
