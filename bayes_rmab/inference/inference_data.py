@@ -107,7 +107,13 @@ def site_shapes(model, data, context) -> dict:
 def _site_values(data, context, *, model):
     import numpyro
 
-    traced = numpyro.handlers.trace(numpyro.handlers.seed(model, jax.random.key(0))).get_trace(data, context)
+    def zeros(site):  # no draw from the prior (an improper site has none): only the shapes matter here
+        if site["type"] != "sample" or site["is_observed"]:
+            return None
+        return jnp.zeros(site["fn"].shape(site["kwargs"].get("sample_shape", ())))
+
+    seeded = numpyro.handlers.seed(numpyro.handlers.substitute(model, substitute_fn=zeros), jax.random.key(0))
+    traced = numpyro.handlers.trace(seeded).get_trace(data, context)
     return {name: site["value"] for name, site in traced.items()
             if site["type"] == "deterministic" or (site["type"] == "sample" and not site["is_observed"])}
 
