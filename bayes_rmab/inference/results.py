@@ -201,19 +201,30 @@ def identified(posterior):
 @contextlib.contextmanager
 def _quiet_shape_checks(enabled: bool = True):
     """Silence ArviZ's "Shape validation failed" log lines (one per variable: the R-hat of one chain).
-    ArviZ logs through its own ``Logger("arviz")``, not one from `logging.getLogger`."""
+    ArviZ logs through its own ``Logger("arviz")``, not one from `logging.getLogger`; a filter, not
+    its level: such a logger's cache of enabled levels is not cleared by ``setLevel``, so a level
+    set after its first warning would not take."""
     import logging
 
     logger = getattr(az, "_log", None) or logging.getLogger("arviz")
     if not enabled:
         yield
         return
-    level = logger.level
-    logger.setLevel(logging.ERROR)
+    quiet = _BelowError()
+    logger.addFilter(quiet)
     try:
         yield
     finally:
-        logger.setLevel(level)
+        logger.removeFilter(quiet)
+
+
+class _BelowError:
+    """A logging filter that drops the records below ERROR."""
+
+    def filter(self, record) -> bool:
+        import logging
+
+        return record.levelno >= logging.ERROR
 
 
 def load_fit(path: str | Path) -> FitResult:

@@ -124,9 +124,10 @@ def storage_plan(site_shapes: dict, *, chains: int, n_draws: int, n_arms: int, k
         notes.append(f"per-arm sites left out above {storage.arm_sites_max_arms:,} beneficiaries (N = {n_arms:,}): "
                      f"{', '.join(dropped)}; they follow from the kept rewards, transitions and group-level sites")
     if draws.size < n_draws:
-        how = "the first" if sampled else "evenly spaced"
-        notes.append(f"{draws.size:,} of {n_draws:,} draws per chain kept ({how}), so that the kept per-arm values "
-                     f"stay under {storage.max_values:,} (Storage.max_values); every chain's diagnostics used all draws")
+        how = ("the first: VI's draws are independent, so it made no more" if sampled
+               else "evenly spaced; the diagnostics read every draw")
+        notes.append(f"{draws.size:,} of {n_draws:,} draws per chain kept ({how}), so that the kept values "
+                     f"stay under {storage.max_values:,} (Storage.max_values)")
     if not pointwise:
         notes.append(f"no pointwise log-likelihood or posterior predictive actions above {storage.pointwise_max_arms:,} "
                      "beneficiaries (fit with pointwise=True, bayes-rmab fit --pointwise, for az.loo and az.plot_ppc)")

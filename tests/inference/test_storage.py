@@ -47,7 +47,7 @@ def test_draws_are_thinned_evenly_within_the_bound():
     assert decided.draws.size * 2 * per_draw <= SMALL.max_values
     steps = np.diff(decided.draws)
     assert decided.draws[0] == 0 and decided.draws[-1] == 99 and steps.max() - steps.min() <= 1
-    assert any("draws per chain kept (evenly spaced)" in note for note in decided.notes)
+    assert any("draws per chain kept (evenly spaced; the diagnostics read every draw)" in note for note in decided.notes)
     # VI's draws are independent: the first ones
     assert np.array_equal(plan(sampled=True).draws, np.arange(decided.draws.size))
     # never fewer than min_draws in all (2 chains: 5 each), then the bound gives way
@@ -127,7 +127,7 @@ def test_thinned_nuts_keeps_paired_draws_of_the_same_run(nuts_pair):
     notes = storage_notes(posterior)
     assert notes == thinned.storage_notes and len(notes) == 3
     assert all(name in notes[0] for name in dropped)
-    assert f"{kept} of 20 draws per chain kept (evenly spaced)" in notes[1] and "--pointwise" in notes[2]
+    assert f"{kept} of 20 draws per chain kept (evenly spaced; the diagnostics read every draw)" in notes[1] and "--pointwise" in notes[2]
     assert "log_likelihood" in whole.idata.groups() and "log_likelihood" not in thinned.idata.groups()
     assert "posterior_predictive" not in thinned.idata.groups()
     assert whole.storage_notes == () and "stored:" not in str(whole)
@@ -203,7 +203,7 @@ def test_vi_draws_no_more_than_it_keeps(demo):
     _, _, thinned, asked = demo
     posterior = thinned.idata.posterior
     assert 4 <= posterior.sizes["draw"] < 200 and "transitions" in posterior and "z" not in posterior
-    assert any("of 200 draws per chain kept (the first)" in note for note in thinned.storage_notes)
+    assert any("of 200 draws per chain kept (the first: VI" in note for note in thinned.storage_notes)
     assert "log_likelihood" not in thinned.idata.groups()
     # pointwise=True: the log-likelihood and the predictive actions above the threshold too
     assert "log_likelihood" in asked.idata.groups() and "posterior_predictive" in asked.idata.groups()
