@@ -12,13 +12,14 @@ data and settings in, the method's draws through the conversion and the diagnost
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import sys
 import warnings
 from pathlib import Path
 from typing import Callable
 
 import jax
+import numpy as np
 
 from bayes_rmab.core.data import RMABDataset
 from bayes_rmab.core.likelihood import expert_data, resolve_kind
@@ -27,13 +28,16 @@ from bayes_rmab.core.transition_priors import prior_for_mode
 from bayes_rmab.inference.dfirl import run_map
 from bayes_rmab.inference.diagnose import diagnose
 from bayes_rmab.inference.diagnostics import problems_to_json
-from bayes_rmab.inference.inference_data import to_inference_data
+from bayes_rmab.inference.inference_data import site_shapes, to_inference_data
+from bayes_rmab.inference import memory
+from bayes_rmab.inference.memory import check_memory, estimate_memory
 from bayes_rmab.inference.methods import MAP, NUTS, VI, as_method, settings
 from bayes_rmab.inference.modelling import ModelContext, encode_groups, load_model
 from bayes_rmab.inference.nuts import run_nuts
 from bayes_rmab.inference.results import FitResult, FitWarning, load_fit
 from bayes_rmab.inference.sharding import arm_mesh
-from bayes_rmab.inference.tracking import as_callback
+from bayes_rmab.inference.storage import Storage, as_storage, storage_plan, vi_draws
+from bayes_rmab.inference.tracking import as_callback, progress_mode
 from bayes_rmab.inference.uncertain_transitions import (CutTransitions, calls_hurt_problems, fit_cut, resolve_calls_help,
                                                         resolve_transition_mode)
 from bayes_rmab.inference.vi import run_vi
@@ -60,6 +64,7 @@ def fit(
     callback: Callable | None = None,
     transition_mode: str | CutTransitions | None = None,
     calls_help: bool | None = None,
+    storage: Storage | None = None,
 ) -> FitResult:
     """Infer per-arm rewards from expert trajectories.
 
@@ -79,8 +84,9 @@ def fit(
     reward_scale : prior scale of reward differences
     model_options : model-specific options (hashable values), e.g. ``{"increment_prior": "lognormal"}``
     seed : every random choice (initialisation, sampling, draws) follows from it
-    progress_bar : a bar on stderr while optimising or sampling; None (default): only when stderr is a
-        terminal (a redirected stderr gets no bar)
+    progress_bar : a bar on stderr while optimising or sampling; None (default): a bar when stderr is a
+        terminal, else a line every minute or so (percent done, elapsed, time left:
+        `bayes_rmab.inference.heartbeat`); False: nothing
     shard_arms : MAP and VI: split the arm axis of the data and of the per-arm parameters over the
         devices (`bayes_rmab.inference.sharding`); None (default) does so whenever more than one device is
         present, False never.  NUTS instead runs its chains in parallel, one per device.
@@ -101,10 +107,16 @@ def fit(
         state (``"hierarchical"`` and ``"joint"``); None (default): on whenever the transitions are
         inferred from call logs.  When the logs say otherwise beyond chance, the fit reports a
         ``calls_hurt`` problem (`bayes_rmab.inference.uncertain_transitions.calls_hurt_problems`).
+    storage : what the posterior keeps (`bayes_rmab.inference.storage.Storage`); None (default): every
+        site and draw of a small cohort, and for a large one the rewards and transitions at a bounded
+        number of draws, the pointwise log-likelihood only up to 10,000 beneficiaries; what was left out is
+        said in ``idata.posterior.attrs["bayes_rmab_storage"]`` and by ``summary()``.
+
+    A fit that would hold more memory than the machine has available is refused before it starts:
+    `bayes_rmab.inference.memory.MemoryRefusal` (a ValueError) names the numbers and what would fit.
     """
     method = as_method(method)
-    if progress_bar is None:
-        progress_bar = sys.stderr.isatty()
+    progress_bar = progress_mode(progress_bar)
     dataset = _dataset(data, trajectories)
     mode = resolve_transition_mode(transition_mode, dataset)
     calls_help = resolve_calls_help(calls_help, mode)
@@ -112,7 +124,8 @@ def fit(
         if callback is not None:
             raise ValueError("callback does not apply with transition_mode='cut' (one fit per imputation)")
         settings_ = dict(model=model, method=method, temperature=temperature, kind=kind, reward_scale=reward_scale,
-                         model_options=model_options, progress_bar=progress_bar, shard_arms=shard_arms)
+                         model_options=model_options, progress_bar=progress_bar, shard_arms=shard_arms,
+                         storage=storage)
         return _fit_cut(dataset, mode, seed, settings_)
     if not temperature > 0:
         raise ValueError(f"temperature must be positive; got {temperature!r}")
@@ -134,16 +147,35 @@ def fit(
     )
     mesh = _mesh(problem.n_arms, method, shard_arms)
     key = jax.random.key(seed)
+    storage = as_storage(storage)
+    shapes = site_shapes(spec.model, data, context)
+    run_method = _drawn_as_stored(method, shapes, problem.n_arms, storage)
+    _check_memory(run_method, shapes, data, problem, kind, storage)
     history, sample_stats = None, None
     if isinstance(method, NUTS):
         samples, sample_stats = run_nuts(spec, data, context, key, method, progress_bar=progress_bar)
     else:
         run = run_map if isinstance(method, MAP) else run_vi
-        samples, history = run(spec, data, context, key, method, progress_bar=progress_bar,
+        samples, history = run(spec, data, context, key, run_method, progress_bar=progress_bar,
                                callback=as_callback(callback), mesh=mesh)
-    idata = to_inference_data(spec, data, context, samples, sample_stats=sample_stats, history=history,
-                              dataset=dataset, group_names=group_names, key=key)
-    problems = diagnose(idata, method.name, skip=spec.unidentified)
+    chains, n_draws = next(iter(samples.values())).shape[:2]
+    if isinstance(method, VI):  # the draws VI did not make count as thinned
+        n_draws = method.num_samples
+    plan = storage_plan(shapes, chains=chains, n_draws=n_draws, n_arms=problem.n_arms, kind=kind,
+                        budget=problem.budget, storage=storage, sampled=isinstance(method, VI))
+    # NUTS's diagnostics read every site at every draw, before the thinning (VI's and MAP's read the loss curve)
+    if isinstance(method, NUTS) and (plan.thinned or plan.dropped):
+        every = plan._replace(draws=np.arange(n_draws), dropped=(), pointwise=False, predictive=False)
+        full = to_inference_data(spec, data, context, samples, sample_stats=sample_stats, history=history,
+                                 dataset=dataset, group_names=group_names, key=key, plan=every)
+        problems = diagnose(full, method.name, skip=spec.unidentified)
+        del full
+        idata = to_inference_data(spec, data, context, samples, sample_stats=sample_stats, history=history,
+                                  dataset=dataset, group_names=group_names, key=key, plan=plan)
+    else:
+        idata = to_inference_data(spec, data, context, samples, sample_stats=sample_stats, history=history,
+                                  dataset=dataset, group_names=group_names, key=key, plan=plan)
+        problems = diagnose(idata, method.name, skip=spec.unidentified)
     if calls_help:
         problems += calls_hurt_problems(dataset)
     messages, codes = problems_to_json(problems)
@@ -162,6 +194,7 @@ def fit(
         seed=int(seed),
         budget=problem.budget,
         discount=problem.discount,
+        bayes_rmab_storage=json.dumps(list(plan.notes)),
     )
     idata.posterior.attrs.update(attributes)
     for problem_text in problems:
@@ -201,6 +234,27 @@ def _fit_cut(dataset, mode: CutTransitions, seed, settings_) -> FitResult:
     for problem_text in problems:
         warnings.warn(problem_text, FitWarning, stacklevel=3)
     return FitResult(idata, first["bayes_rmab_method"], first["bayes_rmab_model"], problems)
+
+
+def _check_memory(method, shapes, data, problem, kind, storage):
+    """Refuse, before it starts, a fit that would hold more than the machine has (`bayes_rmab.inference.memory`)."""
+    chains = method.num_chains if isinstance(method, NUTS) else 1
+    draws = 1 if isinstance(method, MAP) else method.num_samples
+    plan = storage_plan(shapes, chains=chains, n_draws=draws, n_arms=problem.n_arms, kind=kind, budget=problem.budget,
+                        storage=storage, sampled=isinstance(method, VI))
+    itemsize = jax.numpy.zeros(()).dtype.itemsize  # 8 with jax_enable_x64
+    need = estimate_memory(shapes, chains=chains, draws=draws, data_shape=tuple(data.shape), pointwise=plan.pointwise,
+                           predictive=plan.predictive, nuts=isinstance(method, NUTS), kind=kind, itemsize=itemsize)
+    check_memory(need, method=method.name, chains=chains, draws=draws, available=memory.available_bytes())
+
+
+def _drawn_as_stored(method, shapes, n_arms, storage):
+    """VI with no more draws than the posterior will keep (they are independent: fewer draws is
+    thinning); other methods as they are."""
+    if not isinstance(method, VI):
+        return method
+    draws = vi_draws(shapes, n_arms=n_arms, requested=method.num_samples, storage=storage)
+    return method if draws == method.num_samples else dataclasses.replace(method, num_samples=draws)
 
 
 def _mesh(n_arms, method, shard_arms):
