@@ -135,6 +135,10 @@ def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, 
                 setattr(idata, group, idata[group].assign_coords(week=(("trajectory", "time"), weeks)))
     if history is not None:
         variables = {name: ("epoch", history[name]) for name in ("loss", "gradient_norm") if name in history}
+        if "pareto_k" in history:  # VI's per-arm diagnostic (`bayes_rmab.inference.importance`)
+            variables["pareto_k"] = xr.DataArray(np.asarray(history["pareto_k"]), dims=["arm"], coords={"arm": labels["arm"]})
+        if "group_log_weights" in history:
+            variables["group_log_weights"] = ("draw", np.asarray(history["group_log_weights"]))
         for name, values in history.get("tracked", {}).items():
             values = np.asarray(values)
             variables[name] = (("epoch_with_start",) + tuple(f"{name}_dim_{i}" for i in range(values.ndim - 1)), values)

@@ -19,7 +19,7 @@ from typing import Any
 __all__ = ["MAP", "VI", "NUTS", "METHODS", "Method", "as_method", "settings"]
 
 _OPTIMIZERS = ("lbfgs", "adam")
-_GUIDES = ("arm_blocks", "normal", "lowrank")
+_GUIDES = ("arm_blocks", "structured", "normal", "lowrank")
 
 
 def _check_positive_int(owner, name, value):
@@ -127,6 +127,10 @@ class VI:
     learning_rate: float = 0.02
     num_samples: int = 500
     guide: str = "arm_blocks"
+    num_candidates: int = 1
+    importance: str = "none"
+    importance_candidates: int = 16
+    proposal_scale: float = 1.0
 
     def __post_init__(self):
         _check_positive_int("VI", "num_steps", self.num_steps)

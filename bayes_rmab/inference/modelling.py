@@ -37,6 +37,7 @@ import numpy as np
 
 from bayes_rmab.core.data import group_order
 from bayes_rmab.core.transition_priors import arm_sites as transition_arm_sites
+from bayes_rmab.core.transition_priors import prior_sites as transition_prior_sites
 from bayes_rmab.core.transition_priors import spread_prior
 from bayes_rmab.core.transition_priors import start_values as transition_start_values
 
@@ -115,6 +116,10 @@ class ModelSpec(NamedTuple):
         transition prior's (the blocks of ``VI(guide="arm_blocks")``)."""
         sites = tuple(name for name, names in self.dims.items() if names and names[0] == "arm")
         return sites + transition_arm_sites(data.transition_prior)
+
+    def arm_factors(self, data) -> tuple:
+        """The factor sites with one term per arm: the transition prior's (the call logs' counts)."""
+        return transition_prior_sites(data.transition_prior)
 
 
 def rewards_from_increments(increments):

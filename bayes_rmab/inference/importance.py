@@ -1,0 +1,128 @@
+"""Importance ratios of a per-arm guide against the posterior, arm by arm: VI's own diagnostic.
+
+Yao, Vehtari, Simpson and Gelman (2018, "Yes, but did it work?") judge a variational fit by the
+Pareto shape k of the importance ratios ``p(theta, y) / q(theta)`` at the guide's draws: below 0.5
+the guide is close, above 0.7 importance sampling cannot repair it and its intervals are not to be
+trusted.  Over all parameters of a cohort (hundreds of arms) that ratio is a product of hundreds of
+factors and always heavy-tailed, so here it is taken arm by arm.  The arms are independent given
+the group-level values and the steps' thresholds (`bayes_rmab.inference.arm_terms`), so at a guide
+draw ``s`` with group-level values ``g_s``
+
+    log w[s, i] = arms_i(theta_s)  -  log q(theta_s,i | g_s)
+
+is arm i's own factor of the joint ratio: its log joint terms (prior, logs, decisions at the
+draw's thresholds) over its block's density in the guide given ``g_s``, both in the unconstrained
+space.  `pareto_k` smooths each arm's ``S`` ratios (``arviz.psislw``) and returns its shape ``k``.
+
+For an exact guide the ratio is ``p(y_i | g_s)``, which varies only with the group-level values
+(little, when groups hold many arms), so k is small; a block too narrow for its arm's posterior (a
+Gaussian where the reward x call-effect posterior is curved) gives heavy tails and a large k.
+
+The arm guides (`bayes_rmab.inference.guides`) provide ``split``, ``join``, ``arm_conditionals`` and
+``global_log_density`` on flat latent vectors; `arm_log_weights` needs nothing else.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from bayes_rmab.inference._arviz import az
+from bayes_rmab.inference.arm_terms import arm_terms
+
+__all__ = ["ArmWeights", "Candidates", "arm_log_weights", "block_log_density", "candidate_log_weights", "pareto_k",
+           "unpack"]
+
+
+class ArmWeights(NamedTuple):
+    """The per-arm importance ratios of ``S`` guide draws."""
+
+    log_weights: Array  # (S, N): arm i's log p-terms minus its block's log q given the draw's group-level values
+    shared: Array  # (S,): the group-level log density minus the guide's, log p(g) - log q(g)
+    rest: Array  # (S,): the joint's remaining terms (exact-K's -log P(sum = K)), `arm_terms`
+
+
+def block_log_density(blocks: Array, loc: Array, scale_tril: Array) -> Array:
+    """Gaussian log density of every arm block.  blocks, loc: (..., N, d), scale_tril: (..., N, d, d) -> (..., N)."""
+    centred = (blocks - loc)[..., None]
+    tril = jnp.broadcast_to(scale_tril, centred.shape[:-1] + centred.shape[-2:-1])
+    standard = jax.scipy.linalg.solve_triangular(tril, centred, lower=True)[..., 0]
+    log_det = jnp.sum(jnp.log(jnp.abs(jnp.diagonal(scale_tril, axis1=-2, axis2=-1))), axis=-1)
+    d = blocks.shape[-1]
+    return -0.5 * jnp.sum(standard**2, axis=-1) - log_det - 0.5 * d * jnp.log(2 * jnp.pi)
+
+
+def unpack(guide, flat: Array) -> dict:
+    """A flat latent vector (L,) -> site -> unconstrained value (the guide's own unpacking)."""
+    return guide._unpack_latent(flat)
+
+
+def arm_log_weights(flat: Array, guide, params, model, data, context, *, arm_sites: tuple, arm_factors: tuple,
+                    batch: int = 16) -> ArmWeights:
+    """The ratios at guide draws ``flat`` (S, L) (unconstrained latent vectors in the model's order)."""
+    blocks, globals_ = guide.split(flat)
+    loc, scale_tril = guide.arm_conditionals(params, globals_)
+    log_q_arms = block_log_density(blocks, loc, scale_tril)  # (S, N)
+    log_q_shared = guide.global_log_density(params, globals_)  # (S,)
+
+    def one(latent):
+        terms = arm_terms(model, unpack(guide, latent), data, context, arm_sites=arm_sites, arm_factors=arm_factors)
+        return terms.arms, terms.shared, terms.rest
+
+    arms, shared, rest = jax.lax.map(one, flat, batch_size=batch)
+    return ArmWeights(arms - log_q_arms, shared - log_q_shared, rest)
+
+
+class Candidates(NamedTuple):
+    """``L`` candidate values of every arm's block at one group-level draw, and their ratios."""
+
+    log_weights: Array  # (L, N): arm i's log p-terms at candidate l minus the candidate's log q given the group level
+    blocks: Array  # (L, N, d) the candidates (unconstrained)
+    shared: Array  # (): the group-level log density (Jacobians included)
+    rest: Array  # (): the joint's remaining terms at the first candidate set
+    thresholds: Array  # (J, H): the steps' thresholds at the first candidate set, used for every candidate
+
+
+def candidate_log_weights(guide, params, model, data, context, globals_: Array, standard: Array, *, arm_sites: tuple,
+                          arm_factors: tuple, proposal_scale: float = 1.0) -> Candidates:
+    """Candidates ``loc_i(g) + proposal_scale L_i e`` of every arm's block given group-level values
+    ``globals_`` (G,), from standard normals ``standard`` (L, N, d), with their per-arm ratios.
+
+    Every candidate's Bernoulli terms are taken at the thresholds of the first candidate set (all
+    arms at their first candidate): given them the arms are independent, so candidate l of arm i is
+    judged with the other arms wherever they are (module docstring).
+    """
+    loc, scale_tril = guide.arm_conditionals(params, globals_)  # (N, d), (N, d, d) at one group-level draw
+    scale_tril = proposal_scale * scale_tril
+    blocks = loc + jnp.einsum("nij,lnj->lni", scale_tril, standard)
+    log_det = jnp.sum(jnp.log(jnp.abs(jnp.diagonal(scale_tril, axis1=-2, axis2=-1))), axis=-1)  # (N,)
+    log_q = -0.5 * jnp.sum(standard**2, axis=-1) - log_det - 0.5 * standard.shape[-1] * jnp.log(2 * jnp.pi)
+    flat = guide.join(blocks, jnp.broadcast_to(globals_, blocks.shape[:1] + globals_.shape))
+    first = arm_terms(model, unpack(guide, flat[0]), data, context, arm_sites=arm_sites, arm_factors=arm_factors)
+    thresholds = jax.lax.stop_gradient(first.thresholds)
+
+    def arms_at(latent):
+        return arm_terms(model, unpack(guide, latent), data, context, arm_sites=arm_sites, arm_factors=arm_factors,
+                         thresholds=thresholds).arms
+
+    return Candidates(jax.vmap(arms_at)(flat) - log_q, blocks, first.shared, first.rest, thresholds)
+
+
+def pareto_k(log_weights) -> np.ndarray:
+    """Pareto shape k of each arm's importance ratios.  log_weights: (S, N) -> (N,).
+
+    A ratio of zero (``-inf``: the guide proposed a draw where some arm is not indexable, outside the
+    posterior's support) is a weight of zero; a NaN ratio counts as an infinitely heavy tail: k = inf.
+    """
+    log_weights = np.asarray(log_weights, dtype=np.float64).T  # (N, S)
+    floor = np.min(np.where(np.isfinite(log_weights), log_weights, np.inf), axis=1, keepdims=True) - 1e3
+    log_weights = np.where(log_weights == -np.inf, floor, log_weights)
+    finite = np.isfinite(log_weights).all(axis=1)
+    k = np.full(log_weights.shape[0], np.inf)
+    if finite.any():
+        _, k[finite] = az.psislw(log_weights[finite])
+    return k
