@@ -34,7 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 from numpyro import handlers
+import numpyro.distributions as dist
 from numpyro.distributions import biject_to
+from numpyro.distributions.transforms import IndependentTransform
 
 from bayes_rmab.core.likelihood import arm_indices, at_drawn_transitions, index_scores
 from bayes_rmab.core.topk import topk_threshold
@@ -78,11 +80,13 @@ def arm_terms(model, unconstrained: dict, data, context, *, arm_sites: tuple, ar
     for name, site in trace.items():
         if site["type"] != "sample":
             continue
-        log_prob = site["fn"].log_prob(site["value"])
+        log_prob = _log_prob(site["fn"], site["value"], name in arm_sites)
         if site.get("scale") is not None:
             log_prob = site["scale"] * log_prob
         if not site["is_observed"]:
             transform = biject_to(site["fn"].support)
+            while name in arm_sites and isinstance(transform, IndependentTransform):
+                transform = transform.base_transform  # keep the arm axis of the Jacobian's terms
             jacobian = transform.log_abs_det_jacobian(unconstrained[name], site["value"])
             if name in arm_sites:
                 arms = arms + _per_arm(log_prob, n_arms, name) + _per_arm(jacobian, n_arms, name)
@@ -121,6 +125,17 @@ def bernoulli_terms(rewards: Array, data, *, temperature, thresholds: Array | No
     if budget == n_arms:
         terms = jnp.zeros_like(terms)  # every arm pulled: certain
     return jnp.where(indexable, terms, -jnp.inf), thresholds
+
+
+def _log_prob(fn, value, per_arm: bool):
+    """A site's log density; for an arm site, before any ``to_event`` sums the arm axis away (an
+    improper flat site: zero)."""
+    if per_arm:
+        while isinstance(fn, dist.Independent):
+            fn = fn.base_dist
+        if isinstance(fn, dist.ImproperUniform):
+            return jnp.zeros(jnp.shape(value)[: max(jnp.ndim(value) - len(fn.event_shape), 1)])
+    return fn.log_prob(value)
 
 
 def _per_arm(values: Array, n_arms: int, name: str) -> Array:

@@ -34,8 +34,8 @@ from jax import Array
 from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.arm_terms import arm_terms
 
-__all__ = ["ArmWeights", "Candidates", "arm_log_weights", "block_log_density", "candidate_log_weights", "pareto_k",
-           "unpack"]
+__all__ = ["ArmWeights", "arm_log_weights", "block_log_density", "pareto_k", "unpack", "KHAT_BAD", "KHAT_SHARE",
+           "khat_problems"]
 
 
 class ArmWeights(NamedTuple):
@@ -75,41 +75,6 @@ def arm_log_weights(flat: Array, guide, params, model, data, context, *, arm_sit
 
     arms, shared, rest = jax.lax.map(one, flat, batch_size=batch)
     return ArmWeights(arms - log_q_arms, shared - log_q_shared, rest)
-
-
-class Candidates(NamedTuple):
-    """``L`` candidate values of every arm's block at one group-level draw, and their ratios."""
-
-    log_weights: Array  # (L, N): arm i's log p-terms at candidate l minus the candidate's log q given the group level
-    blocks: Array  # (L, N, d) the candidates (unconstrained)
-    shared: Array  # (): the group-level log density (Jacobians included)
-    rest: Array  # (): the joint's remaining terms at the first candidate set
-    thresholds: Array  # (J, H): the steps' thresholds at the first candidate set, used for every candidate
-
-
-def candidate_log_weights(guide, params, model, data, context, globals_: Array, standard: Array, *, arm_sites: tuple,
-                          arm_factors: tuple, proposal_scale: float = 1.0) -> Candidates:
-    """Candidates ``loc_i(g) + proposal_scale L_i e`` of every arm's block given group-level values
-    ``globals_`` (G,), from standard normals ``standard`` (L, N, d), with their per-arm ratios.
-
-    Every candidate's Bernoulli terms are taken at the thresholds of the first candidate set (all
-    arms at their first candidate): given them the arms are independent, so candidate l of arm i is
-    judged with the other arms wherever they are (module docstring).
-    """
-    loc, scale_tril = guide.arm_conditionals(params, globals_)  # (N, d), (N, d, d) at one group-level draw
-    scale_tril = proposal_scale * scale_tril
-    blocks = loc + jnp.einsum("nij,lnj->lni", scale_tril, standard)
-    log_det = jnp.sum(jnp.log(jnp.abs(jnp.diagonal(scale_tril, axis1=-2, axis2=-1))), axis=-1)  # (N,)
-    log_q = -0.5 * jnp.sum(standard**2, axis=-1) - log_det - 0.5 * standard.shape[-1] * jnp.log(2 * jnp.pi)
-    flat = guide.join(blocks, jnp.broadcast_to(globals_, blocks.shape[:1] + globals_.shape))
-    first = arm_terms(model, unpack(guide, flat[0]), data, context, arm_sites=arm_sites, arm_factors=arm_factors)
-    thresholds = jax.lax.stop_gradient(first.thresholds)
-
-    def arms_at(latent):
-        return arm_terms(model, unpack(guide, latent), data, context, arm_sites=arm_sites, arm_factors=arm_factors,
-                         thresholds=thresholds).arms
-
-    return Candidates(jax.vmap(arms_at)(flat) - log_q, blocks, first.shared, first.rest, thresholds)
 
 
 def pareto_k(log_weights) -> np.ndarray:

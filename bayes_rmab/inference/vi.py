@@ -1,15 +1,17 @@
 """VI as a kernel: ``vi_init`` / ``vi_step`` / ``vi_run``, pure and jittable, on NumPyro's SVI.
 
 The objective is a one-particle ELBO (``Trace_ELBO``) of the model under a Gaussian guide in the
-unconstrained space (`VI` names it), optimised by Adam (``b1 = 0.9``).  The state is NumPyro's
+unconstrained space (``guide``: a name of `VI`'s), optimised by Adam (``learning_rate``, ``b1 = 0.9``).  The state is NumPyro's
 ``SVIState``; the guide is rebuilt inside each compiled function (so no tracer outlives its trace),
 and ``svi.init`` there only sets up the guide's sites: the state always comes from the caller.  The
 model, the settings and ``arm_sites`` (the latent sites with a leading arm axis, `ModelSpec.arm_sites`:
-the blocks of ``guide="arm_blocks"``) are static; a second fit of same-shaped data reuses every
-compiled program.
+the blocks of ``guide="arm_blocks"``), the guide and the step size are static, and only they: a second
+fit of same-shaped data reuses every compiled program, whatever its ``num_steps``.
 
 `run_vi` is what ``fit(method=VI())`` runs: `vi_run` in compiled chunks with a progress bar between
-them, then `vi_samples`.
+them, then `vi_samples`, then (``guide="arm_blocks"``) VI's own diagnostic: the per-arm Pareto k of
+`vi_arm_log_weights` at `DIAGNOSTIC_DRAWS` guide draws (`bayes_rmab.inference.importance`), kept in the
+history as ``pareto_k`` (one per arm) and judged by `bayes_rmab.inference.diagnose`.
 """
 
 from __future__ import annotations
@@ -23,32 +25,32 @@ import numpyro
 from numpyro.infer import SVI, Trace_ELBO, init_to_median, init_to_value
 from numpyro.infer.autoguide import AutoLowRankMultivariateNormal, AutoNormal
 
-from bayes_rmab.inference.guides import AutoArmBlockNormal, AutoArmStructuredNormal
 from bayes_rmab.inference.arm_terms import ArmSplitError
-from bayes_rmab.inference.arm_elbo import ArmImportanceELBO
-from bayes_rmab.inference.arm_sampling import arm_resample, group_log_weights, resample_indices
-from bayes_rmab.inference.importance import pareto_k
+from bayes_rmab.inference.guides import AutoArmBlockNormal
+from bayes_rmab.inference.importance import arm_log_weights, pareto_k
 from bayes_rmab.inference.methods import VI
 from bayes_rmab.inference.modelling import ModelSpec, trace_model
 from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms
 from bayes_rmab.inference.tracking import Progress, callback_values
 
-__all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_group_weights", "vi_arm_draws", "run_vi"]
+__all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_arm_log_weights", "run_vi",
+           "DIAGNOSTIC_DRAWS"]
+
+# guide draws behind the per-arm Pareto k: forward passes only, about a tenth of a default fit's work;
+# the k of one arm is then known to about 0.13 (its tail: the largest 3 sqrt(S) = 95 ratios)
+DIAGNOSTIC_DRAWS = 1000
 
 _GUIDES = {"normal": AutoNormal, "lowrank": AutoLowRankMultivariateNormal}
-_ARM_GUIDES = {"arm_blocks": AutoArmBlockNormal, "structured": AutoArmStructuredNormal}
 
 
-def _svi(model, method: VI, data, arm_sites, init_values=None, arm_factors=()):
+def _svi(model, options, data, init_values=None):
+    guide_name, learning_rate, arm_sites = options
     init = init_to_value(values=init_values) if init_values is not None else init_to_median
-    if method.guide in _ARM_GUIDES:
-        guide = _ARM_GUIDES[method.guide](model, arm_sites=arm_sites, n_arms=data.shape[-1], init_loc_fn=init)
+    if guide_name == "arm_blocks":
+        guide = AutoArmBlockNormal(model, arm_sites=arm_sites, n_arms=data.shape[-1], init_loc_fn=init)
     else:
-        guide = _GUIDES[method.guide](model, init_loc_fn=init)
-    loss = Trace_ELBO()
-    if method.num_candidates > 1:
-        loss = ArmImportanceELBO(method.num_candidates, arm_sites=arm_sites, arm_factors=arm_factors)
-    return SVI(model, guide, _adam(method.learning_rate), loss), guide
+        guide = _GUIDES[guide_name](model, init_loc_fn=init)
+    return SVI(model, guide, _adam(learning_rate), Trace_ELBO()), guide
 
 
 @functools.lru_cache(maxsize=None)
@@ -57,9 +59,9 @@ def _adam(learning_rate: float):
     return numpyro.optim.Adam(learning_rate, b1=0.9)
 
 
-def _with_sites(model, method, arm_sites, data, context, arm_factors=()):
+def _with_sites(model, options, data, context):
     """An SVI whose guide knows its sites (``svi.init``'s state is discarded: the caller holds the state)."""
-    svi, guide = _svi(model, method, data, arm_sites, arm_factors=arm_factors)
+    svi, guide = _svi(model, options, data)
     svi.init(jax.random.key(0), data, context)
     return svi, guide
 
@@ -68,92 +70,68 @@ def _median_rewards(model, guide, params, data, context):
     return trace_model(model, guide.median(params), data, context)["rewards"]["value"]
 
 
-@partial(jax.jit, static_argnames=("model", "method", "arm_sites", "arm_factors"))
-def vi_init(key, data, context, init_values=None, *, model, method: VI = VI(), arm_sites: tuple = (),
-            arm_factors: tuple = ()):
+_STATIC = ("model", "guide", "learning_rate", "arm_sites")
+
+
+@partial(jax.jit, static_argnames=_STATIC)
+def vi_init(key, data, context, init_values=None, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+            arm_sites: tuple = ()):
     """The SVI state at the guide's start: centred on ``init_values`` (site -> constrained value), else
     on the prior median."""
-    svi, _ = _svi(model, method, data, arm_sites, init_values, arm_factors)
+    svi, _ = _svi(model, (guide, learning_rate, arm_sites), data, init_values)
     return svi.init(key, data, context)
 
 
-@partial(jax.jit, static_argnames=("model", "method", "arm_sites", "arm_factors"))
-def vi_step(state, data, context, *, model, method: VI = VI(), arm_sites: tuple = (), arm_factors: tuple = ()):
+@partial(jax.jit, static_argnames=_STATIC)
+def vi_step(state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+            arm_sites: tuple = ()):
     """One Adam step on the ELBO.  -> (state, loss), the loss (negative ELBO) before the step."""
-    svi, _ = _with_sites(model, method, arm_sites, data, context, arm_factors)
+    svi, _ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
     return svi.update(state, data, context)
 
 
-@partial(jax.jit, static_argnames=("model", "method", "arm_sites", "arm_factors", "num_steps"))
-def vi_run(state, data, context, callback=None, *, model, method: VI = VI(), arm_sites: tuple = (),
-           arm_factors: tuple = (), num_steps: int):
+@partial(jax.jit, static_argnames=_STATIC + ("num_steps",))
+def vi_run(state, data, context, callback=None, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+           arm_sites: tuple = (), num_steps: int):
     """``num_steps`` steps in one ``lax.scan``.  -> (state, (losses (num_steps,), tracked)): ``tracked``
     holds the callback's values (name -> (num_steps, ...), `callback_values`) at the guide's median
     after every step, ``{}`` without a callback."""
-    svi, guide = _with_sites(model, method, arm_sites, data, context, arm_factors)
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
 
     def body(state, _):
         state, loss = svi.update(state, data, context)
-        rewards = _median_rewards(model, guide, svi.get_params(state), data, context) if callback is not None else None
+        rewards = _median_rewards(model, guide_, svi.get_params(state), data, context) if callback is not None else None
         return state, (loss, callback_values(callback, rewards))
 
     return jax.lax.scan(body, state, None, length=num_steps)
 
 
-@partial(jax.jit, static_argnames=("model", "method", "arm_sites", "arm_factors"))
-def vi_rewards(state, data, context, *, model, method: VI = VI(), arm_sites: tuple = (), arm_factors: tuple = ()):
+@partial(jax.jit, static_argnames=_STATIC)
+def vi_rewards(state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+               arm_sites: tuple = ()):
     """The reward table at the guide's median.  -> (N, M)"""
-    svi, guide = _with_sites(model, method, arm_sites, data, context)
-    return _median_rewards(model, guide, svi.get_params(state), data, context)
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
+    return _median_rewards(model, guide_, svi.get_params(state), data, context)
 
 
-@partial(jax.jit, static_argnames=("model", "method", "arm_sites", "arm_factors"))
-def vi_samples(key, state, data, context, *, model, method: VI = VI(), arm_sites: tuple = (),
-               arm_factors: tuple = ()) -> dict:
-    """``method.num_samples`` draws of the latent sites from the guide: site -> (num_samples, ...)."""
-    svi, guide = _with_sites(model, method, arm_sites, data, context)
-    return guide.sample_posterior(key, svi.get_params(state), sample_shape=(method.num_samples,))
+@partial(jax.jit, static_argnames=_STATIC + ("num_samples",))
+def vi_samples(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+               arm_sites: tuple = (), num_samples: int) -> dict:
+    """``num_samples`` draws of the latent sites from the guide: site -> (num_samples, ...)."""
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
+    return guide_.sample_posterior(key, svi.get_params(state), sample_shape=(num_samples,))
 
 
-@partial(jax.jit, static_argnames=("model", "method", "arm_sites", "arm_factors"))
-def vi_group_weights(key, state, data, context, standard_globals, *, model, method: VI = VI(), arm_sites: tuple = (),
-                     arm_factors: tuple = ()):
-    """The log ratios (S,) of an arm guide's group-level draws from ``standard_globals`` (S, G), the
-    arms integrated out (`bayes_rmab.inference.arm_sampling.group_log_weights`)."""
-    svi, guide = _with_sites(model, method, arm_sites, data, context, arm_factors)
-    return group_log_weights(key, guide, svi.get_params(state), model, data, context, standard_globals,
-                             num_candidates=method.importance_candidates, arm_sites=arm_sites, arm_factors=arm_factors,
-                             proposal_scale=method.proposal_scale)
-
-
-@partial(jax.jit, static_argnames=("model", "method", "arm_sites", "arm_factors"))
-def vi_arm_draws(key, state, data, context, standard_globals, *, model, method: VI = VI(), arm_sites: tuple = (),
-                 arm_factors: tuple = ()):
-    """Draws (site -> (S, ...)) at the group-level draws ``standard_globals`` (S, G), every arm's block
-    importance-resampled given them (``method.importance == "resample"``) or a plain guide draw, and the
-    plain draws' per-arm log ratios (S, N) (`bayes_rmab.inference.arm_sampling.arm_resample`)."""
-    svi, guide = _with_sites(model, method, arm_sites, data, context, arm_factors)
+@partial(jax.jit, static_argnames=_STATIC + ("arm_factors", "num_draws"))
+def vi_arm_log_weights(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+                       arm_sites: tuple = (), arm_factors: tuple = (), num_draws: int):
+    """Per-arm log importance ratios (num_draws, N) of an ``"arm_blocks"`` guide's draws against the
+    posterior, given each draw's group-level values (`bayes_rmab.inference.importance.arm_log_weights`)."""
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
     params = svi.get_params(state)
-    flat, log_weights = arm_resample(key, guide, params, model, data, context, standard_globals,
-                                     num_candidates=method.importance_candidates, arm_sites=arm_sites,
-                                     arm_factors=arm_factors, proposal_scale=method.proposal_scale,
-                                     resample=method.importance == "resample")
-    return guide._unpack_and_constrain(flat, params), log_weights
-
-
-def _importance_draws(key, state, data, context, method, static):
-    """The draws of an arm guide and its diagnostics (`bayes_rmab.inference.arm_sampling`)."""
-    group_key, arm_key, standard_key = jax.random.split(key, 3)
-    svi, guide = _with_sites(static["model"], method, static["arm_sites"], data, context)
-    n_global = int(guide.split(guide._init_latent)[1].shape[-1])
-    standard_globals = jax.random.normal(standard_key, (method.num_samples, n_global))
-    log_ratios = np.asarray(vi_group_weights(group_key, state, data, context, standard_globals, **static))
-    indices, group_k = resample_indices(int(jax.random.randint(group_key, (), 0, 2**31 - 1)), log_ratios)
-    if method.importance != "resample":
-        indices = np.arange(method.num_samples)
-    samples, arm_log_ratios = vi_arm_draws(arm_key, state, data, context, standard_globals[indices], **static)
-    diagnostics = dict(pareto_k=pareto_k(arm_log_ratios), group_pareto_k=group_k, group_log_weights=log_ratios)
-    return samples, diagnostics
+    flat = guide_.get_posterior(params).sample(key, (num_draws,))
+    return arm_log_weights(flat, guide_, params, model, data, context, arm_sites=arm_sites,
+                           arm_factors=arm_factors).log_weights
 
 
 # --- the driver of fit(method=VI()) ----------------------------------------------------------------------
@@ -166,8 +144,8 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
     after every step in ``tracked``, the settings in ``attrs``)."""
     init_values = spec.start_values(data, context)
     data, (context, init_values) = shard_inputs(data, (context, init_values), mesh)
-    init_key, sample_key = jax.random.split(key)
-    static = dict(model=spec.model, method=method, arm_sites=spec.arm_sites(data), arm_factors=spec.arm_factors(data))
+    init_key, sample_key, check_key = jax.random.split(key, 3)
+    static = dict(model=spec.model, guide=method.guide, learning_rate=method.learning_rate, arm_sites=spec.arm_sites(data))
     state = shard_leading_arms(vi_init(init_key, data, context, init_values, **static), mesh, data.shape[-1])
     losses, tracked = [], []
     if callback is not None:
@@ -181,19 +159,18 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
             losses.append(np.asarray(chunk_losses))
             tracked.append(jax.device_get(values))
             bar.update(size)
-    history = {"loss": np.concatenate(losses), "attrs": dict(num_steps=method.num_steps, guide=method.guide)}
-    samples = None
-    if method.guide in _ARM_GUIDES:
-        try:
-            samples, diagnostics = _importance_draws(sample_key, state, data, context, method, static)
-        except ArmSplitError as error:  # a model of its own likelihood: no per-arm diagnostic
-            history["attrs"]["pareto_k"] = f"not computed: {error}"
-        else:
-            history.update(pareto_k=diagnostics["pareto_k"], group_log_weights=diagnostics["group_log_weights"])
-            history["attrs"]["group_pareto_k"] = diagnostics["group_pareto_k"]
-    if samples is None:
-        samples = vi_samples(sample_key, state, data, context, **static)
+    samples = vi_samples(sample_key, state, data, context, num_samples=method.num_samples, **static)
     samples = {name: np.asarray(value)[None] for name, value in samples.items()}
+    history = {"loss": np.concatenate(losses), "attrs": dict(num_steps=method.num_steps, guide=method.guide)}
+    if method.guide == "arm_blocks":
+        try:
+            log_weights = vi_arm_log_weights(check_key, state, data, context, arm_factors=spec.arm_factors(data),
+                                             num_draws=DIAGNOSTIC_DRAWS, **static)
+        except ArmSplitError:  # a model whose density does not split by arm: no per-arm diagnostic
+            log_weights = None
+        if log_weights is not None:
+            history["pareto_k"] = pareto_k(log_weights)
+            history["attrs"]["pareto_draws"] = DIAGNOSTIC_DRAWS
     if callback is not None:
         history["tracked"] = {name: np.concatenate([np.asarray(t[name]) for t in tracked]) for name in tracked[0]}
     return samples, history

@@ -29,7 +29,8 @@ diagnostics and the posterior predictive check, `bayes_rmab.inference.diagnostic
 (the codes behind a "not yet", ``;``-separated, e.g. ``"rhat;ppc_failed"``; empty when trusted).  A
 group's (or the cohort's) value in each draw is the mean over its beneficiaries of their
 differences in that draw; its quantiles are taken over draws.  Numbers are written with 7
-significant digits (the posterior is single precision).
+significant digits (the posterior is single precision).  A text cell a spreadsheet would run as a
+formula (an id ``=HYPERLINK(...)``) is written with a leading ``'`` (`bayes_rmab.core.csv_files`).
 """
 
 from __future__ import annotations
@@ -85,7 +86,9 @@ class Overview(NamedTuple):
     budget: int
     method: str
     model: str
-    transition_mode: str  # "fixed", "joint" or "cut" (`FitResult.transition_mode`)
+    transition_mode: str  # "fixed", "hierarchical", "joint" or "cut" (`FitResult.transition_mode`)
+    calls_help: bool  # the fit assumed that a call never lowers engagement (`FitResult.calls_help`)
+    kind: str  # the experts' observation model: "exact_k" or "bernoulli"
     n_draws: int
     temperature: float | None  # the fit's temperature (None when the posterior does not record it)
     point_estimate: bool  # MAP, or a single draw: no credible intervals
@@ -163,6 +166,8 @@ def report_numbers(result, dataset, *, ppc=None, plan=None, current_rule_plan=No
         method=str(result.method),
         model=str(result.model),
         transition_mode=str(getattr(result, "transition_mode", "fixed")),
+        calls_help=bool(getattr(result, "calls_help", False)),
+        kind=str(result.idata.posterior.attrs.get("kind", "bernoulli")),
         n_draws=draws,
         temperature=None if temperature is None else float(temperature),
         point_estimate=point,
@@ -190,7 +195,7 @@ def reward_differences(result, dataset) -> pd.DataFrame:
     """Posterior summaries of reward differences, per cohort, risk group and beneficiary (`CSV_COLUMNS`
     up to ``draws``; `report_table` adds the verdict).
 
-    ``result`` is a `~bayes_rmab.inference.fitting.FitResult` (``reward_draws()`` (D, N, M), ``method``);
+    ``result`` is a `~bayes_rmab.inference.results.FitResult` (``reward_draws()`` (D, N, M), ``method``);
     ``dataset`` an `~bayes_rmab.core.data.RMABDataset` (ids, risk groups, state names).
     """
     draws = np.asarray(result.reward_draws(), dtype=np.float64)  # (D, N, M)

@@ -19,7 +19,7 @@ import bayes_rmab as br
 from bayes_rmab.core.data import RMABDataset, load_dataset, save_dataset
 from bayes_rmab.workflow.ingest import estimate_prior_strength, estimate_transitions, logs_to_dataset
 from bayes_rmab.core.likelihood import expert_data, non_indexable_count, trajectory_log_likelihood, with_transitions
-from bayes_rmab.core.simulate import random_transitions
+from bayes_rmab.core.simulate import flat_draws, random_transitions
 from bayes_rmab.workflow.ingest import simulate_call_logs
 from bayes_rmab.core.whittle import two_state_tables, whittle
 
@@ -184,7 +184,8 @@ def test_expert_factor_samples_transitions_and_follows_them():
     def model():
         br.expert_factor(rewards, data, temperature=TEMPERATURE)
 
-    unconstrained = jax.random.normal(jax.random.key(2), dataset.problem.transitions.shape[:-1] + (1,))
+    # flat, then reshaped: the same numbers as a 4-axis draw, compiled in a fraction of the time
+    unconstrained = flat_draws(jax.random.normal, jax.random.key(2), dataset.problem.transitions.shape[:-1] + (1,))
     substituted = numpyro.handlers.substitute(model, data={"transitions_unconstrained": unconstrained})
     trace = numpyro.handlers.trace(numpyro.handlers.seed(substituted, 0)).get_trace()
     rows = np.asarray(trace["transitions"]["value"])
@@ -308,17 +309,21 @@ def small_logged():
     return logged_dataset(seed=3, n_arms=6, weeks=12)[0]
 
 
-def test_default_is_joint_when_the_dataset_records_the_logs(small_logged):
-    """fit(dataset) propagates by default: the transitions are a posterior variable with named dims,
-    they move away from the stored means, and a dataset without the record is fitted fixed."""
+def test_default_is_hierarchical_when_the_dataset_records_the_logs(small_logged):
+    """fit(dataset) propagates by default: the transitions are a posterior variable with named dims
+    (hierarchical rows, calls help), they move away from the stored means, and a dataset without the
+    record is fitted fixed."""
     result = br.fit(small_logged, method=br.VI(num_steps=200, num_samples=50), progress_bar=False)
-    assert result.transition_mode == "joint"
+    assert result.transition_mode == "hierarchical" and result.calls_help
+    assert "transitions_group_share" in result.idata.posterior
+    assert result.idata.posterior["transitions_call_z"].dims == ("chain", "draw", "arm", "state")
     posterior = result.idata.posterior["transitions"]
     assert posterior.dims == ("chain", "draw", "arm", "state", "action", "next_state")
     assert posterior.coords["action"].values.tolist() == ["passive", "call"]
     draws = result.transition_draws()
     assert draws.shape == (50, 6, 2, 2, 2) and np.allclose(draws.sum(-1), 1.0)
     assert draws.std(0).min() > 1e-3  # uncertain: every row varies across draws
+    assert np.all(draws[..., 1, 1] >= draws[..., 0, 1] - 1e-6)  # a call never lowers P(s -> 1)
     # the pointwise log-likelihood of a draw is at that draw's transitions
     data = expert_data(small_logged.problem, small_logged.trajectories)
     want = trajectory_log_likelihood(result.reward_draws()[7], with_transitions(data, jnp.asarray(draws[7])),
@@ -330,16 +335,25 @@ def test_default_is_joint_when_the_dataset_records_the_logs(small_logged):
     assert fixed.transition_mode == "fixed" and fixed.transition_draws() is None
     with pytest.raises(ValueError, match="needs the Dirichlet posterior of the transitions"):
         br.fit(bare, transition_mode="joint")
+    with pytest.raises(ValueError, match="needs the call logs' transition counts"):
+        br.fit(bare, transition_mode="hierarchical")
+    with pytest.raises(ValueError, match="calls_help=True applies to transitions inferred from call logs"):
+        br.fit(bare, calls_help=True)
     with pytest.raises(ValueError, match="transition_mode must be one of"):
         br.fit(small_logged, transition_mode="sometimes")
 
 
-def test_joint_map_starts_and_stays_interior(small_logged):
-    """MAP with joint transitions converges to interior rows (the mode in stick-breaking coordinates)."""
-    result = br.fit(small_logged, method=br.MAP(), progress_bar=False)
+@pytest.mark.parametrize("mode, calls_help", [("joint", False), ("hierarchical", True)])
+def test_map_with_uncertain_transitions_starts_and_stays_interior(small_logged, mode, calls_help):
+    """MAP converges to interior rows (joint: the mode in stick-breaking coordinates; hierarchical: the
+    spreads' densities vanish at their bounds, the call shares are logistic)."""
+    result = br.fit(small_logged, method=br.MAP(), transition_mode=mode, calls_help=calls_help, progress_bar=False)
     rows = result.transition_draws()[0]
-    assert result.transition_mode == "joint" and np.all((rows > 0) & (rows < 1))
+    assert result.transition_mode == mode and np.all((rows > 0) & (rows < 1))
     assert not any("converge" in problem for problem in result.problems), result.problems
+    if mode == "hierarchical":
+        spreads = result.idata.posterior["transitions_passive_spread"].values
+        assert np.all((spreads > 0) & (spreads < 1.0))
 
 
 def test_cut_pools_one_fit_per_imputation(small_logged, tmp_path):
@@ -401,3 +415,47 @@ def test_default_intervals_cover_at_nominal_and_fixed_falls_short(tmp_path):
     joint, fixed = summary["joint"], summary["fixed"]
     assert abs(joint["coverage_90"] - 0.90) <= 3 * max(joint["coverage_90_se"], 0.01)
     assert fixed["coverage_90"] < joint["coverage_90"]
+
+
+# --- calls that help -----------------------------------------------------------------------------------
+
+
+def test_calls_hurt_p_values_are_fishers():
+    """The one-sided p-value of every comparison is SciPy's Fisher exact test (alternative 'less')."""
+    from scipy.stats import fisher_exact
+
+    from bayes_rmab.inference.uncertain_transitions import _fisher_lower_tail
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        called, passive = rng.integers(1, 60, size=2)
+        up_called, up_passive = rng.integers(0, called + 1), rng.integers(0, passive + 1)
+        want = fisher_exact([[up_called, called - up_called], [up_passive, passive - up_passive]], alternative="less")[1]
+        np.testing.assert_allclose(_fisher_lower_tail(up_called, called, up_passive, passive), want, rtol=1e-9)
+
+
+def _two_state(p_passive, p_call):
+    """(1, 2, 2, 2) rows from P(s -> 1) without and with a call, per state."""
+    to_one = np.stack([p_passive, p_call], -1)  # (2 states, 2 actions)
+    return np.stack([1 - to_one, to_one], -1)[None]
+
+
+@pytest.mark.parametrize("effect, fires", [(-0.2, True), (0.1, False), (0.0, False)])
+def test_calls_hurt_fires_on_logs_where_a_call_hurts_and_is_silent_otherwise(effect, fires):
+    """60 beneficiaries, 52 weeks, a third called each week (about 1,000 calls).  A call that lowers
+    P(s -> adherent) by 0.2 is found (a difference of about 6 standard errors: missed with probability
+    below 1e-6); with a call that helps or does nothing, the Bonferroni rule reports something with
+    probability at most 1%."""
+    from bayes_rmab.inference.uncertain_transitions import calls_hurt_problems
+
+    passive = np.array([0.5, 0.8])
+    transitions = np.repeat(_two_state(passive, passive + effect), 60, axis=0)
+    logs = simulate_call_logs(jax.random.key(7), transitions, weeks=52, call_rate=1 / 3,
+                              risk_groups=np.repeat(["a", "b"], 30))
+    dataset = logs_to_dataset(logs, estimate_transitions(logs), budget=30, discount=0.9,
+                              trajectories=br.Trajectories(logs.states[None, :10], logs.calls[None, :10], 2, 30))
+    problems = calls_hurt_problems(dataset)
+    assert bool(problems) == fires
+    if fires:
+        assert {p.code for p in problems} == {"calls_hurt"}
+        assert all("lowers engagement" in p and "risk group" in p for p in problems)

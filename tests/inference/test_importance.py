@@ -1,0 +1,168 @@
+"""VI's own diagnostic: the log joint split by arm, the per-arm Pareto k, and the problem it raises.
+
+References: (a) NumPyro's log joint (``-potential_energy``) at random unconstrained points, which the
+split must add up to; (b) importance weights whose tail is known in closed form (exact generalised
+Pareto weights of shape k; a Gaussian proposal against a wider or narrower Gaussian target); (c) the
+guide's own density, which its per-arm pieces must add up to; (d) a fitted guide against the same
+guide with its arm scales shrunk to a fifth (far too narrow: its k must be large and fire the code).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import pytest
+from numpyro.infer import SVI, Trace_ELBO, init_to_median
+from numpyro.infer.util import initialize_model, potential_energy
+
+import bayes_rmab as br
+from bayes_rmab.core.likelihood import expert_data
+from bayes_rmab.core.simulate import random_transitions
+from bayes_rmab.core.transition_priors import prior_for_mode
+from bayes_rmab.inference.arm_terms import arm_terms
+from bayes_rmab.inference.diagnose import KHAT_BAD, khat_problems
+from bayes_rmab.inference.diagnostics import verdict
+from bayes_rmab.inference.guides import AutoArmBlockNormal
+from bayes_rmab.inference.importance import arm_log_weights, block_log_density, pareto_k
+from bayes_rmab.inference.modelling import ModelContext, encode_groups, load_model
+from bayes_rmab.workflow.ingest import estimate_transitions, logs_to_dataset, simulate_call_logs
+
+N_ARMS = 12
+
+
+@pytest.fixture(scope="module")
+def logged():
+    """12 arms in two risk groups, 12 weeks of call logs, 2 expert trajectories of 4 steps naming
+    exactly K = 2 arms (so both kinds of likelihood apply)."""
+    key = jax.random.key(3)
+    transitions = random_transitions(key, N_ARMS, 2)
+    groups = np.array(["high", "low", "high"] * (N_ARMS // 3))
+    logs = simulate_call_logs(jax.random.fold_in(key, 1), transitions, weeks=12, call_rate=0.3, risk_groups=groups)
+    estimate = estimate_transitions(logs)
+    problem = br.RMAB(estimate.transitions, 2, 0.9)
+    experts = br.rollout(jax.random.fold_in(key, 2), problem, np.tile([0.0, 1.0], (N_ARMS, 1)), n_trajectories=2,
+                         horizon=4, temperature=0.1, sampling="exact_k")
+    return logs_to_dataset(logs, estimate, budget=2, discount=0.9, trajectories=experts)
+
+
+def setup(dataset, model, mode, kind):
+    spec = load_model(model)
+    prior = prior_for_mode(mode, dataset, calls_help=mode == "hierarchical")
+    data = expert_data(dataset.problem, dataset.trajectories, transition_prior=prior)
+    groups, names = encode_groups(dataset.risk_groups, dataset.problem.n_arms)
+    return spec, data, ModelContext(temperature=0.1, kind=kind, groups=groups, n_groups=len(names))
+
+
+@pytest.mark.parametrize("model, mode, kind", [
+    ("monotone", "fixed", "bernoulli"),
+    ("monotone", "fixed", "exact_k"),
+    ("hierarchical", "fixed", "bernoulli"),
+    ("hierarchical", "hierarchical", "bernoulli"),
+    ("hierarchical", "hierarchical", "exact_k"),
+    ("monotone", "joint", "exact_k"),
+])
+def test_arm_terms_add_up_to_the_log_joint(logged, model, mode, kind):
+    """arms.sum() + shared + rest = -potential_energy at random unconstrained points (3 points, each
+    site moved by N(0, 0.7) from the model's initial point); relative tolerance 1e-6 in float64."""
+    spec, data, context = setup(logged, model, mode, kind)
+    arm_sites, arm_factors = spec.arm_sites(data), spec.arm_factors(data)
+    start = initialize_model(jax.random.key(0), spec.model, model_args=(data, context)).param_info.z
+    for seed in range(3):
+        keys = iter(jax.random.split(jax.random.key(seed + 1), len(start)))
+        point = {name: value + 0.7 * jax.random.normal(next(keys), jnp.shape(value), jnp.result_type(value))
+                 for name, value in start.items()}
+        want = -float(potential_energy(spec.model, (data, context), {}, point))
+        terms = arm_terms(spec.model, point, data, context, arm_sites=arm_sites, arm_factors=arm_factors)
+        assert terms.arms.shape == (N_ARMS,) and np.all(np.isfinite(terms.arms))
+        got = float(terms.arms.sum() + terms.shared + terms.rest)
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-8)
+        if kind == "bernoulli":  # at the draw's own thresholds the arms' decision terms are the whole factor
+            np.testing.assert_allclose(float(terms.rest), 0.0, atol=1e-8)
+        else:
+            assert float(terms.rest) > 0  # -log P(sum of Bernoullis = K) > 0
+
+
+@pytest.mark.parametrize("k", [0.3, 0.6, 0.9])
+def test_pareto_k_recovers_the_shape_of_generalised_pareto_weights(k):
+    """Weights U^-k, U uniform, are exactly Pareto with shape k.  Over 50 columns of 4000 draws the
+    estimates average within 0.08 of k (one column's own error is about 0.1: its tail holds 190
+    draws) and none is further than 0.45."""
+    u = np.random.default_rng(int(10 * k)).uniform(size=(4000, 50))
+    estimated = pareto_k(-k * np.log(u))
+    assert estimated.shape == (50,)
+    assert abs(np.mean(estimated) - k) < 0.08 and np.max(np.abs(estimated - k)) < 0.45, estimated
+
+
+def test_pareto_k_of_gaussian_proposals():
+    """q = N(0, 1) against p = N(0, s^2): bounded weights for s < 1 (every k < 0.5); for s = 3 a tail
+    of shape 1 - 1/s^2 = 0.89, read lower from 4000 draws (the tail is Pareto only up to a log
+    factor): their mean over 20 columns above 0.7.  A weight of zero (-inf) is fine, a NaN one is an
+    infinite k."""
+    x = np.random.default_rng(0).normal(size=(4000, 20))
+    narrow_target = -0.5 * (x / 0.7) ** 2 + 0.5 * x**2
+    wide_target = -0.5 * (x / 3.0) ** 2 + 0.5 * x**2
+    assert np.all(pareto_k(narrow_target) < 0.5)
+    assert np.mean(pareto_k(wide_target)) > KHAT_BAD
+    weights = narrow_target.copy()
+    weights[0, 0], weights[0, 1] = -np.inf, np.nan
+    k = pareto_k(weights)
+    assert np.isfinite(k[0]) and k[0] < 0.5 and k[1] == np.inf
+
+
+def test_khat_rule_and_its_verdict():
+    """More than 20% of the arms above 0.7 (or not finite) is a 'vi_khat' problem naming the worst arm,
+    and the verdict is 'not yet'; 20% or fewer is silent."""
+    arms = [f"a{i}" for i in range(20)]
+    assert khat_problems(np.r_[np.full(16, 0.3), 0.9, 1.5, 0.71, 0.8], arms) == []  # 4 of 20: 20%
+    (problem,) = khat_problems(np.r_[np.full(15, 0.3), 0.9, np.inf, 0.8, 0.75, 0.71], arms)
+    assert problem.code == "vi_khat" and problem.quantity == "pareto_k[a16]" and "NUTS" in problem
+    assert verdict([problem]).label == "not yet"
+
+
+@pytest.fixture(scope="module")
+def fitted(logged):
+    """The default guide fitted to the hierarchical model with fixed transitions (2000 Adam steps)."""
+    spec, data, context = setup(logged, "hierarchical", "fixed", "bernoulli")
+    guide = AutoArmBlockNormal(spec.model, arm_sites=spec.arm_sites(data), n_arms=N_ARMS, init_loc_fn=init_to_median)
+    svi = SVI(spec.model, guide, numpyro.optim.Adam(0.02, b1=0.9), Trace_ELBO())
+    params = svi.run(jax.random.key(0), 2000, data, context, progress_bar=False).params
+    return spec, data, context, guide, params
+
+
+def test_guide_pieces_add_up_to_its_density(fitted):
+    spec, data, context, guide, params = fitted
+    flat = guide.get_posterior(params).sample(jax.random.key(1), (5,))
+    blocks, globals_ = guide.split(flat)
+    np.testing.assert_array_equal(guide.join(blocks, globals_), flat)
+    loc, scale_tril = guide.arm_conditionals(params, globals_)
+    pieces = block_log_density(blocks, loc, scale_tril).sum(-1) + guide.global_log_density(params, globals_)
+    np.testing.assert_allclose(pieces, guide.get_posterior(params).log_prob(flat), rtol=1e-9)
+
+
+def test_fitted_guide_passes_and_a_too_narrow_one_fails(fitted):
+    """1000 draws: the fitted guide's k stays below 0.7 for all but at most one arm (the rule silent);
+    with every arm's scale shrunk to a fifth most arms' k exceed 0.7 and the rule fires."""
+    spec, data, context, guide, params = fitted
+    narrow = {**params, "auto_block_scale_tril": 0.2 * params["auto_block_scale_tril"]}
+
+    def khat(params):
+        flat = guide.get_posterior(params).sample(jax.random.key(1), (1000,))
+        weights = arm_log_weights(flat, guide, params, spec.model, data, context, arm_sites=spec.arm_sites(data),
+                                  arm_factors=spec.arm_factors(data))
+        return pareto_k(weights.log_weights)
+
+    good, bad = khat(params), khat(narrow)
+    assert np.sum(good > KHAT_BAD) <= 1 and khat_problems(good) == [], good
+    assert np.mean(bad > KHAT_BAD) >= 0.5 and np.median(bad) > np.median(good) + 0.3, bad
+    assert [p.code for p in khat_problems(bad)] == ["vi_khat"]
+
+
+def test_vi_fit_records_pareto_k_per_arm(logged):
+    """fit(method=VI()) keeps one k per arm in fit_history (dims arm) and judges it (`khat_problems`)."""
+    result = br.fit(logged, method=br.VI(num_steps=300, num_samples=20), progress_bar=False)
+    khat = result.idata.fit_history["pareto_k"]
+    assert khat.dims == ("arm",) and khat.sizes["arm"] == N_ARMS
+    assert list(khat["arm"].values) == list(result.idata.posterior["arm"].values)
+    assert ("vi_khat" in [p.code for p in result.problems]) == bool(khat_problems(khat.values))
