@@ -22,11 +22,13 @@ from bayes_rmab.core.likelihood import expert_data
 from bayes_rmab.core.simulate import random_transitions
 from bayes_rmab.core.transition_priors import prior_for_mode
 from bayes_rmab.inference.arm_terms import arm_terms
-from bayes_rmab.inference.diagnose import KHAT_BAD, khat_problems
+from bayes_rmab.inference.diagnose import KHAT_BAD, diagnose, khat_problems
 from bayes_rmab.inference.diagnostics import verdict
 from bayes_rmab.inference.guides import AutoArmBlockNormal
 from bayes_rmab.inference.importance import arm_log_weights, block_log_density, pareto_k
+from bayes_rmab.inference.results import FitResult
 from bayes_rmab.inference.modelling import ModelContext, encode_groups, load_model
+from bayes_rmab.workflow.cli import _diagnostics_lines
 from bayes_rmab.workflow.ingest import estimate_transitions, logs_to_dataset, simulate_call_logs
 
 N_ARMS = 12
@@ -159,10 +161,17 @@ def test_fitted_guide_passes_and_a_too_narrow_one_fails(fitted):
     assert [p.code for p in khat_problems(bad)] == ["vi_khat"]
 
 
-def test_vi_fit_records_pareto_k_per_arm(logged):
-    """fit(method=VI()) keeps one k per arm in fit_history (dims arm) and judges it (`khat_problems`)."""
+def test_vi_fit_records_pareto_k_per_arm_and_a_bad_one_is_not_yet(logged):
+    """fit(method=VI()) keeps one k per arm in fit_history (dims arm) and judges it (`khat_problems`);
+    the same fit with every k at 0.9 is 'vi_khat', and the CLI's verdict says 'not yet'."""
     result = br.fit(logged, method=br.VI(num_steps=300, num_samples=20), progress_bar=False)
     khat = result.idata.fit_history["pareto_k"]
-    assert khat.dims == ("arm",) and khat.sizes["arm"] == N_ARMS
+    assert khat.dims == ("arm",) and khat.sizes["arm"] == N_ARMS and np.all(~np.isnan(khat.values))
     assert list(khat["arm"].values) == list(result.idata.posterior["arm"].values)
     assert ("vi_khat" in [p.code for p in result.problems]) == bool(khat_problems(khat.values))
+    idata = result.idata.copy()
+    idata.fit_history["pareto_k"] = khat * 0 + 0.9
+    problems = [p for p in diagnose(idata, "vi") if p.code == "vi_khat"]
+    assert len(problems) == 1 and problems[0].quantity == f"pareto_k[{khat['arm'].values[0]}]"
+    lines = _diagnostics_lines(FitResult(idata, "vi", result.model, problems))
+    assert lines[0].startswith("verdict: not yet") and "vi_khat" in lines[0] and "NUTS" in lines[1]
