@@ -23,7 +23,8 @@ model; ``today`` is the defaults before this study (joint, no calls-help prior, 
 of every beneficiary's reward difference (engaged minus not) and of every group's mean difference;
 standard errors are over datasets (arms of one dataset share their data).  Each finished fit appends a
 row to ``coverage_runs.csv`` and a rerun skips the fits already there, so a long study can be stopped
-and resumed, or split over processes (``--worker i --workers n``).
+and resumed, or split over processes (``--worker i --workers n``).  VI rows also hold VI's own
+diagnostic: ``khat_share`` (the share of arms whose Pareto k is above 0.7) and ``khat_max``.
 
     python examples/programme_coverage.py --datasets 20                  # every configuration, NUTS
     python examples/programme_coverage.py --datasets 20 --methods vi
@@ -60,7 +61,7 @@ CONFIGS = {
 DEFAULT = "hierarchical+help"
 FIELDS = ("dataset", "method", "config", "transitions", "calls_help", "kind", "arm_coverage", "arm_width",
           "group_coverage", "group_width", "group_values", "divergences", "max_rhat", "problems", "seconds", "calls",
-          "calls_engaged")
+          "calls_engaged", "khat_share", "khat_max")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -157,6 +158,16 @@ def coverage_row(result, dataset, truth) -> dict:
                                        f"vs {group_truth[k]:.2f}" for k, g in enumerate(GROUPS)))
 
 
+def khat_columns(result) -> dict:
+    """VI's own diagnostic (`bayes_rmab.inference.importance`): the share of arms whose Pareto k exceeds
+    0.7 and the largest k; empty for NUTS."""
+    history = result.idata.get("fit_history")
+    if history is None or "pareto_k" not in history:
+        return dict(khat_share="", khat_max="")
+    khat = np.asarray(history["pareto_k"], dtype=float)
+    return dict(khat_share=round(float(np.mean(~(khat <= 0.7))), 3), khat_max=round(float(np.max(khat)), 3))
+
+
 def method_for(name, config, args):
     import bayes_rmab as br
 
@@ -231,6 +242,7 @@ def run_study(args, runs: Path) -> None:
                        max_rhat=round(max_rhat, 4), problems=";".join(p.code for p in result.problems),
                        seconds=round(seconds, 1), calls=int(called.sum()),
                        calls_engaged=int((called & (np.asarray(logs.states[:-1]) == 1)).sum()))
+            row.update(khat_columns(result))
             _append(runs, row)
             print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
 
@@ -250,6 +262,8 @@ def summarise(rows) -> list[dict]:
         line["groups_covered"] = f"{int(round(sum(3 * float(r['group_coverage']) for r in group)))} of {3 * len(group)}"
         line["divergences"] = int(sum(int(r["divergences"]) for r in group))
         line["flagged"] = sum(bool(r["problems"]) for r in group)
+        shares = [float(r["khat_share"]) for r in group if r.get("khat_share") not in (None, "")]
+        line["khat_share"] = round(float(np.mean(shares)), 3) if shares else None
         line["seconds"] = round(float(np.mean([float(r["seconds"]) for r in group])), 1)
         summary.append(line)
     return summary

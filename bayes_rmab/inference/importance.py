@@ -62,8 +62,12 @@ def unpack(guide, flat: Array) -> dict:
 
 
 def arm_log_weights(flat: Array, guide, params, model, data, context, *, arm_sites: tuple, arm_factors: tuple,
-                    batch: int = 16) -> ArmWeights:
-    """The ratios at guide draws ``flat`` (S, L) (unconstrained latent vectors in the model's order)."""
+                    batch: int | None = None) -> ArmWeights:
+    """The ratios at guide draws ``flat`` (S, L) (unconstrained latent vectors in the model's order),
+    ``batch`` draws at a time (None: 16, fewer above N = 6,000 so that memory stays that of a few
+    model evaluations)."""
+    if batch is None:
+        batch = max(1, min(16, 100_000 // data.shape[-1]))
     blocks, globals_ = guide.split(flat)
     loc, scale_tril = guide.arm_conditionals(params, globals_)
     log_q_arms = block_log_density(blocks, loc, scale_tril)  # (S, N)

@@ -10,7 +10,7 @@ fit of same-shaped data reuses every compiled program, whatever its ``num_steps`
 
 `run_vi` is what ``fit(method=VI())`` runs: `vi_run` in compiled chunks with a progress bar between
 them, then `vi_samples`, then (``guide="arm_blocks"``) VI's own diagnostic: the per-arm Pareto k of
-`vi_arm_log_weights` at `DIAGNOSTIC_DRAWS` guide draws (`bayes_rmab.inference.importance`), kept in the
+`vi_arm_log_weights` at `diagnostic_draws` guide draws (`bayes_rmab.inference.importance`), kept in the
 history as ``pareto_k`` (one per arm) and judged by `bayes_rmab.inference.diagnose`.
 """
 
@@ -34,11 +34,20 @@ from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms
 from bayes_rmab.inference.tracking import Progress, callback_values
 
 __all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_arm_log_weights", "run_vi",
-           "DIAGNOSTIC_DRAWS"]
+           "diagnostic_draws", "DIAGNOSTIC_DRAWS"]
 
 # guide draws behind the per-arm Pareto k: forward passes only, about a tenth of a default fit's work;
 # the k of one arm is then known to about 0.13 (its tail: the largest 3 sqrt(S) = 95 ratios)
 DIAGNOSTIC_DRAWS = 1000
+_MIN_DIAGNOSTIC_DRAWS = 100
+
+
+def diagnostic_draws(method: VI) -> int:
+    """The guide draws behind VI's per-arm Pareto k: `DIAGNOSTIC_DRAWS`, at most half the steps (the
+    check stays a fraction of the fit's own work), none below 100 (too few for a tail: a fit of fewer
+    than 200 steps is not checked)."""
+    draws = min(DIAGNOSTIC_DRAWS, method.num_steps // 2)
+    return draws if draws >= _MIN_DIAGNOSTIC_DRAWS else 0
 
 _GUIDES = {"normal": AutoNormal, "lowrank": AutoLowRankMultivariateNormal}
 
@@ -162,15 +171,16 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
     samples = vi_samples(sample_key, state, data, context, num_samples=method.num_samples, **static)
     samples = {name: np.asarray(value)[None] for name, value in samples.items()}
     history = {"loss": np.concatenate(losses), "attrs": dict(num_steps=method.num_steps, guide=method.guide)}
-    if method.guide == "arm_blocks":
+    num_draws = diagnostic_draws(method)
+    if method.guide == "arm_blocks" and num_draws:
         try:
             log_weights = vi_arm_log_weights(check_key, state, data, context, arm_factors=spec.arm_factors(data),
-                                             num_draws=DIAGNOSTIC_DRAWS, **static)
+                                             num_draws=num_draws, **static)
         except ArmSplitError:  # a model whose density does not split by arm: no per-arm diagnostic
             log_weights = None
         if log_weights is not None:
             history["pareto_k"] = pareto_k(log_weights)
-            history["attrs"]["pareto_draws"] = DIAGNOSTIC_DRAWS
+            history["attrs"]["pareto_draws"] = num_draws
     if callback is not None:
         history["tracked"] = {name: np.concatenate([np.asarray(t[name]) for t in tracked]) for name in tracked[0]}
     return samples, history
