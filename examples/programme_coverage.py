@@ -24,7 +24,8 @@ of every beneficiary's reward difference (engaged minus not) and of every group'
 standard errors are over datasets (arms of one dataset share their data).  Each finished fit appends a
 row to ``coverage_runs.csv`` and a rerun skips the fits already there, so a long study can be stopped
 and resumed, or split over processes (``--worker i --workers n``).  VI rows also hold VI's own
-diagnostic: ``khat_share`` (the share of arms whose Pareto k is above 0.7) and ``khat_max``.
+diagnostic: ``khat_share`` (the share of arms whose Pareto k is above 0.7), ``khat_max`` and
+``group_khat`` (the group level's k).
 
     python examples/programme_coverage.py --datasets 20                  # every configuration, NUTS
     python examples/programme_coverage.py --datasets 20 --methods vi
@@ -61,7 +62,7 @@ CONFIGS = {
 DEFAULT = "hierarchical+help"
 FIELDS = ("dataset", "method", "config", "transitions", "calls_help", "kind", "arm_coverage", "arm_width",
           "group_coverage", "group_width", "group_values", "divergences", "max_rhat", "problems", "seconds", "calls",
-          "calls_engaged", "khat_share", "khat_max")
+          "calls_engaged", "khat_share", "khat_max", "group_khat")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -163,9 +164,11 @@ def khat_columns(result) -> dict:
     0.7 and the largest k; empty for NUTS."""
     history = result.idata.get("fit_history")
     if history is None or "pareto_k" not in history:
-        return dict(khat_share="", khat_max="")
+        return dict(khat_share="", khat_max="", group_khat="")
     khat = np.asarray(history["pareto_k"], dtype=float)
-    return dict(khat_share=round(float(np.mean(~(khat <= 0.7))), 3), khat_max=round(float(np.max(khat)), 3))
+    group = float(history["group_pareto_k"]) if "group_pareto_k" in history else float("nan")
+    return dict(khat_share=round(float(np.mean(~(khat <= 0.7))), 3), khat_max=round(float(np.max(khat)), 3),
+                group_khat=round(group, 3))
 
 
 def method_for(name, config, args):
@@ -264,6 +267,8 @@ def summarise(rows) -> list[dict]:
         line["flagged"] = sum(bool(r["problems"]) for r in group)
         shares = [float(r["khat_share"]) for r in group if r.get("khat_share") not in (None, "")]
         line["khat_share"] = round(float(np.mean(shares)), 3) if shares else None
+        groups = [float(r["group_khat"]) for r in group if r.get("group_khat") not in (None, "")]
+        line["group_khat"] = round(float(np.median(groups)), 3) if groups else None
         line["seconds"] = round(float(np.mean([float(r["seconds"]) for r in group])), 1)
         summary.append(line)
     return summary

@@ -36,7 +36,8 @@ def diagnose(idata, method: str, *, skip=()) -> list[Problem]:
     rose, oscillated or still fell by more than 1% over the last tenth of the epochs.  VI: a loss that
     is not finite, or an ELBO whose mean over the last tenth of the steps differs from the tenth
     before by more than its Monte Carlo noise allows (3 standard errors) and by more than 0.1%; or a
-    per-arm Pareto k (``fit_history["pareto_k"]``) above 0.7 for more than 20% of the arms.
+    per-arm Pareto k (``fit_history["pareto_k"]``) above 0.7 for more than 20% of the arms, or a
+    group-level one (``group_pareto_k``) above 0.7.
     """
     if method == "nuts":
         return _diagnose_nuts(idata, skip)
@@ -50,26 +51,34 @@ def diagnose(idata, method: str, *, skip=()) -> list[Problem]:
         return _diagnose_map(loss, history.attrs)
     problems = _diagnose_vi(loss)
     if "pareto_k" in history:
-        problems += khat_problems(np.asarray(history["pareto_k"]), [str(a) for a in history["pareto_k"]["arm"].values]
-                                  if "arm" in history["pareto_k"].coords else None)
+        arms = [str(a) for a in history["pareto_k"]["arm"].values] if "arm" in history["pareto_k"].coords else None
+        group = float(history["group_pareto_k"]) if "group_pareto_k" in history else None
+        problems += khat_problems(np.asarray(history["pareto_k"]), arms, group)
     return problems
 
 
-def khat_problems(khat, arms=None) -> list[Problem]:
+def khat_problems(khat, arms=None, group_khat=None) -> list[Problem]:
     """A ``"vi_khat"`` problem when more than `KHAT_SHARE` of the arms' Pareto k (VI's per-arm
-    importance ratios, `bayes_rmab.inference.importance.pareto_k`) exceed `KHAT_BAD` (a k that is
-    not finite counts as above); quantity: the worst arm.  khat: (N,)."""
+    importance ratios given the group level, `bayes_rmab.inference.importance`) exceed `KHAT_BAD`
+    (quantity: the worst arm), or when the group level's does (quantity ``"group_pareto_k"``); a k that
+    is not finite counts as above.  khat: (N,); group_khat: a number or None (not checked)."""
     khat = np.asarray(khat, dtype=float)
     bad = ~(khat <= KHAT_BAD)
-    if khat.size == 0 or bad.mean() <= KHAT_SHARE:
-        return []
-    worst = int(np.argmax(np.where(np.isnan(khat), np.inf, khat)))
-    label = f"pareto_k[{arms[worst] if arms is not None else worst}]"
-    return [Problem(
-        "vi_khat",
-        f"VI's approximation fails its own check for {int(bad.sum())} of {khat.size} arms (Pareto k above {KHAT_BAD} "
-        f"in {100 * bad.mean():.0f}% of them, > {100 * KHAT_SHARE:.0f}% allowed; up to {np.max(khat):.2f}): its "
-        "intervals are not to be trusted; fit with NUTS", label)]
+    problems = []
+    if group_khat is not None and not group_khat <= KHAT_BAD:
+        problems.append(Problem(
+            "vi_khat",
+            f"VI's approximation of the group-level values fails its own check (Pareto k {group_khat:.2f} > {KHAT_BAD}): "
+            "its intervals are not to be trusted; fit with NUTS", "group_pareto_k"))
+    if khat.size and bad.mean() > KHAT_SHARE:
+        worst = int(np.argmax(np.where(np.isnan(khat), np.inf, khat)))
+        label = f"pareto_k[{arms[worst] if arms is not None else worst}]"
+        problems.append(Problem(
+            "vi_khat",
+            f"VI's approximation fails its own check for {int(bad.sum())} of {khat.size} arms (Pareto k above "
+            f"{KHAT_BAD} in {100 * bad.mean():.0f}% of them, > {100 * KHAT_SHARE:.0f}% allowed; up to "
+            f"{np.max(khat):.2f}): its intervals are not to be trusted; fit with NUTS", label))
+    return problems
 
 
 def _diagnose_nuts(idata, skip):

@@ -34,7 +34,7 @@ from jax import Array
 from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.arm_terms import arm_terms
 
-__all__ = ["ArmWeights", "arm_log_weights", "block_log_density", "pareto_k", "unpack", "KHAT_BAD", "KHAT_SHARE",
+__all__ = ["ArmWeights", "arm_log_weights", "group_log_weights", "block_log_density", "pareto_k", "unpack", "KHAT_BAD", "KHAT_SHARE",
            "khat_problems"]
 
 
@@ -79,6 +79,42 @@ def arm_log_weights(flat: Array, guide, params, model, data, context, *, arm_sit
 
     arms, shared, rest = jax.lax.map(one, flat, batch_size=batch)
     return ArmWeights(arms - log_q_arms, shared - log_q_shared, rest)
+
+
+def group_log_weights(key, guide, params, model, data, context, *, arm_sites: tuple, arm_factors: tuple,
+                      num_groups: int, num_blocks: int, batch: int | None = None) -> Array:
+    """The group-level log ratios (num_groups,) ``log p(g_s, y) - log q(g_s)`` of an
+    `AutoArmBlockNormal` guide (its blocks independent of the group level) at ``num_groups`` draws
+    ``g_s`` of its group level, each arm integrated out by importance sampling over the same
+    ``num_blocks`` draws ``b_l`` of the blocks at every ``g_s`` (common draws, so the estimates' error
+    hardly varies with ``g`` and the ratios vary as ``p(g | y) / q(g)`` does)::
+
+        log w(g_s) = log p(g_s) - log q(g_s) + mean_l rest(s, l)
+                     + sum_i log mean_l exp(arms_i(g_s, b_l) - log q(b_{l,i}))
+    """
+    group_key, block_key = jax.random.split(key)
+    posterior = guide.get_posterior(params)
+    _, globals_ = guide.split(posterior.sample(group_key, (num_groups,)))  # (G, Gdim)
+    blocks, _ = guide.split(posterior.sample(block_key, (num_blocks,)))  # (L, N, d)
+    loc, scale_tril = guide.arm_conditionals(params, globals_[:1])
+    log_q_blocks = block_log_density(blocks, loc, scale_tril)  # (L, N): the blocks do not depend on g
+    flat = guide.join(jnp.broadcast_to(blocks[None], (num_groups,) + blocks.shape),
+                      jnp.broadcast_to(globals_[:, None], (num_groups, num_blocks) + globals_.shape[-1:]))
+    flat = flat.reshape((-1, flat.shape[-1]))  # (G * L, L_latent), group draw major
+    n_arms = data.shape[-1]
+    if batch is None:
+        batch = max(1, min(16, 100_000 // n_arms))
+
+    def one(latent):
+        terms = arm_terms(model, unpack(guide, latent), data, context, arm_sites=arm_sites, arm_factors=arm_factors)
+        return terms.arms, terms.shared, terms.rest
+
+    arms, shared, rest = jax.lax.map(one, flat, batch_size=batch)
+    arm = arms.reshape(num_groups, num_blocks, n_arms) - log_q_blocks  # (G, L, N)
+    integrated = jax.scipy.special.logsumexp(arm, axis=1) - jnp.log(num_blocks)  # (G, N)
+    group = (shared.reshape(num_groups, num_blocks)[:, 0] - guide.global_log_density(params, globals_)
+             + rest.reshape(num_groups, num_blocks).mean(1) + integrated.sum(-1))
+    return group
 
 
 def pareto_k(log_weights) -> np.ndarray:

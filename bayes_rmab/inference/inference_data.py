@@ -137,6 +137,8 @@ def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, 
         variables = {name: ("epoch", history[name]) for name in ("loss", "gradient_norm") if name in history}
         if "pareto_k" in history:  # VI's per-arm diagnostic (`bayes_rmab.inference.importance`)
             variables["pareto_k"] = xr.DataArray(np.asarray(history["pareto_k"]), dims=["arm"], coords={"arm": labels["arm"]})
+        if "group_pareto_k" in history:
+            variables["group_pareto_k"] = ((), float(history["group_pareto_k"]))
         for name, values in history.get("tracked", {}).items():
             values = np.asarray(values)
             variables[name] = (("epoch_with_start",) + tuple(f"{name}_dim_{i}" for i in range(values.ndim - 1)), values)

@@ -10,8 +10,9 @@ fit of same-shaped data reuses every compiled program, whatever its ``num_steps`
 
 `run_vi` is what ``fit(method=VI())`` runs: `vi_run` in compiled chunks with a progress bar between
 them, then `vi_samples`, then (``guide="arm_blocks"``) VI's own diagnostic: the per-arm Pareto k of
-`vi_arm_log_weights` at `diagnostic_draws` guide draws (`bayes_rmab.inference.importance`), kept in the
-history as ``pareto_k`` (one per arm) and judged by `bayes_rmab.inference.diagnose`.
+`vi_log_weights` on a grid of guide draws (`diagnostic_grid`, `bayes_rmab.inference.importance`), kept
+in the history as ``pareto_k`` (one per arm) and ``group_pareto_k`` and judged by
+`bayes_rmab.inference.diagnose`.
 """
 
 from __future__ import annotations
@@ -27,29 +28,31 @@ from numpyro.infer.autoguide import AutoLowRankMultivariateNormal, AutoNormal
 
 from bayes_rmab.inference.arm_terms import ArmSplitError
 from bayes_rmab.inference.guides import AutoArmBlockNormal
-from bayes_rmab.inference.importance import arm_log_weights, pareto_k
+from bayes_rmab.inference.importance import arm_log_weights, group_log_weights, pareto_k
 from bayes_rmab.inference.methods import VI
 from bayes_rmab.inference.modelling import ModelSpec, trace_model
 from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms
 from bayes_rmab.inference.tracking import Progress, callback_values
 
-__all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_arm_log_weights", "run_vi",
-           "diagnostic_draws", "DIAGNOSTIC_DRAWS"]
+__all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_log_weights", "run_vi",
+           "diagnostic_grid", "DIAGNOSTIC_DRAWS"]
 
-# guide draws behind the per-arm Pareto k: forward passes only, about a tenth of a default fit's work;
-# the k of one arm is then known to about 0.13 (its tail: the largest 3 sqrt(S) = 95 ratios)
-DIAGNOSTIC_DRAWS = 1000
-_MIN_DIAGNOSTIC_DRAWS = 100
+# VI's own check at a default fit (2,000 steps): 1,000 guide draws for the arms' k (each then known to
+# about 0.13: its tail holds the largest 3 sqrt(1000) = 95 ratios), and 200 group-level draws by 4 draws
+# of the blocks for the group level's: 1,800 forward passes, no gradients, under a third of the fit's work
+DIAGNOSTIC_DRAWS, DIAGNOSTIC_GROUPS, DIAGNOSTIC_BLOCKS = 1000, 200, 4
+_DIAGNOSTIC_STEPS = 2000
 
 
-def diagnostic_draws(method: VI) -> int:
-    """The guide draws behind VI's per-arm Pareto k: `DIAGNOSTIC_DRAWS`, at most half the steps (the
-    check stays a fraction of the fit's own work), none below 100 (too few for a tail: a fit of fewer
-    than 200 steps is not checked)."""
-    draws = min(DIAGNOSTIC_DRAWS, method.num_steps // 2)
-    return draws if draws >= _MIN_DIAGNOSTIC_DRAWS else 0
-
-_GUIDES = {"normal": AutoNormal, "lowrank": AutoLowRankMultivariateNormal}
+def diagnostic_grid(method: VI) -> tuple[int, int, int]:
+    """(draws, group draws, block draws) of VI's check: the defaults above, scaled down for a fit of
+    fewer than 2,000 steps (the check stays a fraction of its work); an arm check needs 100 draws (a
+    fit of 200 steps), a group-level one 100 group draws (1,000 steps), else 0 (not checked)."""
+    share = min(1.0, method.num_steps / _DIAGNOSTIC_STEPS)
+    draws, groups = int(DIAGNOSTIC_DRAWS * share), int(DIAGNOSTIC_GROUPS * share)
+    if draws < 100:
+        return 0, 0, 0
+    return (draws, groups, DIAGNOSTIC_BLOCKS) if groups >= 100 else (draws, 0, 0)
 
 
 def _svi(model, options, data, init_values=None):
@@ -131,16 +134,26 @@ def vi_samples(key, state, data, context, *, model, guide: str = "arm_blocks", l
     return guide_.sample_posterior(key, svi.get_params(state), sample_shape=(num_samples,))
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("arm_factors", "num_draws"))
-def vi_arm_log_weights(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
-                       arm_sites: tuple = (), arm_factors: tuple = (), num_draws: int):
-    """Per-arm log importance ratios (num_draws, N) of an ``"arm_blocks"`` guide's draws against the
-    posterior, given each draw's group-level values (`bayes_rmab.inference.importance.arm_log_weights`)."""
+@partial(jax.jit, static_argnames=_STATIC + ("arm_factors", "grid"))
+def vi_log_weights(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+                   arm_sites: tuple = (), arm_factors: tuple = (), grid: tuple):
+    """Log importance ratios of an ``"arm_blocks"`` guide against the posterior, ``grid`` = (draws,
+    group draws, block draws) (`diagnostic_grid`): per arm (draws, N) at independent guide draws, given
+    each draw's group-level values (`bayes_rmab.inference.importance.arm_log_weights`), and the group
+    level's (group draws,), the arms integrated out (`~bayes_rmab.inference.importance.group_log_weights`;
+    None without group draws or group-level sites)."""
+    num_draws, num_groups, num_blocks = grid
+    arm_key, group_key = jax.random.split(key)
     svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
     params = svi.get_params(state)
-    flat = guide_.get_posterior(params).sample(key, (num_draws,))
-    return arm_log_weights(flat, guide_, params, model, data, context, arm_sites=arm_sites,
-                           arm_factors=arm_factors).log_weights
+    flat = guide_.get_posterior(params).sample(arm_key, (num_draws,))
+    arm = arm_log_weights(flat, guide_, params, model, data, context, arm_sites=arm_sites,
+                          arm_factors=arm_factors).log_weights
+    group = None
+    if num_groups and guide_.split(guide_._init_latent)[1].shape[-1]:  # a group level to check
+        group = group_log_weights(group_key, guide_, params, model, data, context, arm_sites=arm_sites,
+                                  arm_factors=arm_factors, num_groups=num_groups, num_blocks=num_blocks)
+    return arm, group
 
 
 # --- the driver of fit(method=VI()) ----------------------------------------------------------------------
@@ -171,16 +184,18 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
     samples = vi_samples(sample_key, state, data, context, num_samples=method.num_samples, **static)
     samples = {name: np.asarray(value)[None] for name, value in samples.items()}
     history = {"loss": np.concatenate(losses), "attrs": dict(num_steps=method.num_steps, guide=method.guide)}
-    num_draws = diagnostic_draws(method)
-    if method.guide == "arm_blocks" and num_draws:
+    grid = diagnostic_grid(method)
+    if method.guide == "arm_blocks" and grid[0]:
         try:
-            log_weights = vi_arm_log_weights(check_key, state, data, context, arm_factors=spec.arm_factors(data),
-                                             num_draws=num_draws, **static)
-        except ArmSplitError:  # a model whose density does not split by arm: no per-arm diagnostic
-            log_weights = None
-        if log_weights is not None:
-            history["pareto_k"] = pareto_k(log_weights)
-            history["attrs"]["pareto_draws"] = num_draws
+            arm, group = vi_log_weights(check_key, state, data, context, arm_factors=spec.arm_factors(data), grid=grid,
+                                        **static)
+        except ArmSplitError:  # a model whose density does not split by arm: no check
+            arm = None
+        if arm is not None:
+            history["pareto_k"] = pareto_k(arm)
+            if group is not None:
+                history["group_pareto_k"] = float(pareto_k(np.asarray(group)[:, None])[0])
+            history["attrs"].update(pareto_draws=grid[0], pareto_group_draws=grid[1], pareto_block_draws=grid[2])
     if callback is not None:
         history["tracked"] = {name: np.concatenate([np.asarray(t[name]) for t in tracked]) for name in tracked[0]}
     return samples, history

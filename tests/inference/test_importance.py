@@ -25,7 +25,7 @@ from bayes_rmab.inference.arm_terms import arm_terms
 from bayes_rmab.inference.diagnose import KHAT_BAD, diagnose, khat_problems
 from bayes_rmab.inference.diagnostics import verdict
 from bayes_rmab.inference.guides import AutoArmBlockNormal
-from bayes_rmab.inference.importance import arm_log_weights, block_log_density, pareto_k
+from bayes_rmab.inference.importance import arm_log_weights, block_log_density, group_log_weights, pareto_k
 from bayes_rmab.inference.results import FitResult
 from bayes_rmab.inference.modelling import ModelContext, encode_groups, load_model
 from bayes_rmab.workflow.cli import _diagnostics_lines
@@ -121,6 +121,9 @@ def test_khat_rule_and_its_verdict():
     (problem,) = khat_problems(np.r_[np.full(15, 0.3), 0.9, np.inf, 0.8, 0.75, 0.71], arms)
     assert problem.code == "vi_khat" and problem.quantity == "pareto_k[a16]" and "NUTS" in problem
     assert verdict([problem]).label == "not yet"
+    (group,) = khat_problems(np.full(20, 0.3), arms, 0.8)  # the group level alone
+    assert (group.code, group.quantity) == ("vi_khat", "group_pareto_k") and "group-level" in group
+    assert khat_problems(np.full(20, 0.3), arms, 0.6) == []
 
 
 @pytest.fixture(scope="module")
@@ -161,17 +164,57 @@ def test_fitted_guide_passes_and_a_too_narrow_one_fails(fitted):
     assert [p.code for p in khat_problems(bad)] == ["vi_khat"]
 
 
+def test_group_level_k_sees_a_too_narrow_or_misplaced_group_level(fitted):
+    """The group-level ratios (200 group draws, each arm integrated over the same 4 block draws).
+    The fitted mean-field group level is itself borderline here (k 0.55-0.9 with the seed: 6 arms a
+    group, skewed spreads), so the good proposal is the fitted one twice as wide (k below 0.7, the rule
+    silent); with the group-level scales shrunk to a fifth, or the locations moved by 3 of their
+    scales, k is above 0.7 and the rule fires."""
+    spec, data, context, guide, params = fitted
+
+    def group_k(params):
+        weights = group_log_weights(jax.random.key(2), guide, params, spec.model, data, context,
+                                    arm_sites=spec.arm_sites(data), arm_factors=spec.arm_factors(data),
+                                    num_groups=200, num_blocks=4)
+        assert weights.shape == (200,)
+        return pareto_k(weights[:, None])[0]
+
+    wide = {**params, "auto_global_scale": 2.0 * params["auto_global_scale"]}
+    good = group_k(wide)
+    assert good < KHAT_BAD and khat_problems(np.zeros(N_ARMS), None, good) == []
+    narrow = {**params, "auto_global_scale": 0.2 * params["auto_global_scale"]}
+    moved = {**params, "auto_global_loc": params["auto_global_loc"] + 3 * params["auto_global_scale"]}
+    for bad in (narrow, moved):
+        k = group_k(bad)
+        assert k > KHAT_BAD
+        assert [p.code for p in khat_problems(np.zeros(N_ARMS), None, k)] == ["vi_khat"]
+
+
 def test_vi_fit_records_pareto_k_per_arm_and_a_bad_one_is_not_yet(logged):
-    """fit(method=VI()) keeps one k per arm in fit_history (dims arm) and judges it (`khat_problems`);
-    the same fit with every k at 0.9 is 'vi_khat', and the CLI's verdict says 'not yet'."""
-    result = br.fit(logged, method=br.VI(num_steps=300, num_samples=20), progress_bar=False)
+    """fit(method=VI()) keeps one k per arm in fit_history (dims arm) and the group level's, and
+    judges them (`khat_problems`); the same fit with every arm's k at 0.9 is 'vi_khat', and the CLI's
+    verdict says 'not yet'."""
+    result = br.fit(logged, method=br.VI(num_steps=1000, num_samples=20), progress_bar=False)
     khat = result.idata.fit_history["pareto_k"]
     assert khat.dims == ("arm",) and khat.sizes["arm"] == N_ARMS and np.all(~np.isnan(khat.values))
+    assert np.isfinite(float(result.idata.fit_history["group_pareto_k"]))
     assert list(khat["arm"].values) == list(result.idata.posterior["arm"].values)
-    assert ("vi_khat" in [p.code for p in result.problems]) == bool(khat_problems(khat.values))
+    group = float(result.idata.fit_history["group_pareto_k"])
+    assert ("vi_khat" in [p.code for p in result.problems]) == bool(khat_problems(khat.values, None, group))
     idata = result.idata.copy()
     idata.fit_history["pareto_k"] = khat * 0 + 0.9
+    idata.fit_history["group_pareto_k"] = idata.fit_history["group_pareto_k"] * 0
     problems = [p for p in diagnose(idata, "vi") if p.code == "vi_khat"]
     assert len(problems) == 1 and problems[0].quantity == f"pareto_k[{khat['arm'].values[0]}]"
     lines = _diagnostics_lines(FitResult(idata, "vi", result.model, problems))
     assert lines[0].startswith("verdict: not yet") and "vi_khat" in lines[0] and "NUTS" in lines[1]
+
+
+def test_the_check_is_sized_by_the_fit():
+    """The default fit gets 1,000 draws and a 200 x 4 group grid; shorter fits a smaller check."""
+    from bayes_rmab.inference.vi import diagnostic_grid
+
+    assert diagnostic_grid(br.VI()) == (1000, 200, 4) == diagnostic_grid(br.VI(num_steps=5000))
+    assert diagnostic_grid(br.VI(num_steps=1000)) == (500, 100, 4)
+    assert diagnostic_grid(br.VI(num_steps=500)) == (250, 0, 0)
+    assert diagnostic_grid(br.VI(num_steps=100)) == (0, 0, 0)
