@@ -18,6 +18,11 @@ For an exact guide the ratio is ``p(y_i | g_s)``, which varies only with the gro
 (little, when groups hold many arms), so k is small; a block too narrow for its arm's posterior (a
 Gaussian where the reward x call-effect posterior is curved) gives heavy tails and a large k.
 
+The per-arm ratios cannot see a group level that is itself wrong (a spread squeezed towards zero:
+given it, every arm is well approximated).  `group_log_weights` checks it: the ratio ``p(g, y) /
+q(g)`` at the guide's group-level draws, each arm integrated out by importance sampling over its
+guide block.  `bayes_rmab.inference.diagnose.khat_problems` judges both.
+
 The arm guides (`bayes_rmab.inference.guides`) provide ``split``, ``join``, ``arm_conditionals`` and
 ``global_log_density`` on flat latent vectors; `arm_log_weights` needs nothing else.
 """
@@ -34,8 +39,7 @@ from jax import Array
 from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.arm_terms import arm_terms
 
-__all__ = ["ArmWeights", "arm_log_weights", "group_log_weights", "block_log_density", "pareto_k", "unpack", "KHAT_BAD", "KHAT_SHARE",
-           "khat_problems"]
+__all__ = ["ArmWeights", "arm_log_weights", "group_log_weights", "block_log_density", "pareto_k", "unpack"]
 
 
 class ArmWeights(NamedTuple):
