@@ -10,7 +10,13 @@ from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.diagnostics import Problem
 from bayes_rmab.inference.results import identified
 
-__all__ = ["diagnose"]
+__all__ = ["diagnose", "khat_problems", "KHAT_BAD", "KHAT_SHARE"]
+
+KHAT_BAD = 0.7  # Yao et al. (2018): above it importance sampling cannot repair the guide
+# VI is "not yet" when more than this share of the arms have k above KHAT_BAD.  Not 0: each arm's k is
+# estimated from `vi.DIAGNOSTIC_DRAWS` = 1000 draws to about +-0.13, so an arm whose true k is 0.5 (a
+# good guide) reads above 0.7 about one time in ten
+KHAT_SHARE = 0.2
 
 
 def diagnose(idata, method: str, *, skip=()) -> list[Problem]:
@@ -19,7 +25,7 @@ def diagnose(idata, method: str, *, skip=()) -> list[Problem]:
 
     Codes: ``"rhat"``, ``"one_chain"``, ``"ess_bulk"``, ``"ess_tail"``, ``"divergences"`` (NUTS; the
     quantity is the worst parameter, as ``az.summary`` labels it), ``"nonfinite_loss"``,
-    ``"map_unconverged"``, ``"vi_unconverged"`` (quantity ``"loss"``).
+    ``"map_unconverged"``, ``"vi_unconverged"`` (quantity ``"loss"``), ``"vi_khat"`` (`khat_problems`).
 
     Checked: every posterior variable except those in ``skip`` (sites a model marks unidentified); the
     posterior holds no anchored reward.
@@ -29,7 +35,9 @@ def diagnose(idata, method: str, *, skip=()) -> list[Problem]:
     doing: rising, oscillating or still falling); without a stopping rule (`MAP.seed`), a loss that
     rose, oscillated or still fell by more than 1% over the last tenth of the epochs.  VI: a loss that
     is not finite, or an ELBO whose mean over the last tenth of the steps differs from the tenth
-    before by more than its Monte Carlo noise allows (3 standard errors) and by more than 0.1%.
+    before by more than its Monte Carlo noise allows (3 standard errors) and by more than 0.1%; or a
+    per-arm Pareto k (``fit_history["pareto_k"]``) above 0.7 for more than 20% of the arms, or a
+    group-level one (``group_pareto_k``) above 0.7.
     """
     if method == "nuts":
         return _diagnose_nuts(idata, skip)
@@ -41,7 +49,36 @@ def diagnose(idata, method: str, *, skip=()) -> list[Problem]:
         return [Problem("nonfinite_loss", "the loss became non-finite during optimisation", "loss")]
     if method == "map":
         return _diagnose_map(loss, history.attrs)
-    return _diagnose_vi(loss)
+    problems = _diagnose_vi(loss)
+    if "pareto_k" in history:
+        arms = [str(a) for a in history["pareto_k"]["arm"].values] if "arm" in history["pareto_k"].coords else None
+        group = float(history["group_pareto_k"]) if "group_pareto_k" in history else None
+        problems += khat_problems(np.asarray(history["pareto_k"]), arms, group)
+    return problems
+
+
+def khat_problems(khat, arms=None, group_khat=None) -> list[Problem]:
+    """A ``"vi_khat"`` problem when more than `KHAT_SHARE` of the arms' Pareto k (VI's per-arm
+    importance ratios given the group level, `bayes_rmab.inference.importance`) exceed `KHAT_BAD`
+    (quantity: the worst arm), or when the group level's does (quantity ``"group_pareto_k"``); a k that
+    is not finite counts as above.  khat: (N,); group_khat: a number or None (not checked)."""
+    khat = np.asarray(khat, dtype=float)
+    bad = ~(khat <= KHAT_BAD)
+    problems = []
+    if group_khat is not None and not group_khat <= KHAT_BAD:
+        problems.append(Problem(
+            "vi_khat",
+            f"VI's approximation of the group-level values fails its own check (Pareto k {group_khat:.2f} > {KHAT_BAD}): "
+            "its intervals are not to be trusted; fit with NUTS", "group_pareto_k"))
+    if khat.size and bad.mean() > KHAT_SHARE:
+        worst = int(np.argmax(np.where(np.isnan(khat), np.inf, khat)))
+        label = f"pareto_k[{arms[worst] if arms is not None else worst}]"
+        problems.append(Problem(
+            "vi_khat",
+            f"VI's approximation fails its own check for {int(bad.sum())} of {khat.size} arms (Pareto k above "
+            f"{KHAT_BAD} in {100 * bad.mean():.0f}% of them, > {100 * KHAT_SHARE:.0f}% allowed; up to "
+            f"{np.max(khat):.2f}): its intervals are not to be trusted; fit with NUTS", label))
+    return problems
 
 
 def _diagnose_nuts(idata, skip):

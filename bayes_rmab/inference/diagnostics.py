@@ -28,6 +28,8 @@ CODES = {
                        "steps.",
     "vi_unconverged": "The approximation had not settled when it stopped; the numbers may still change with more "
                       "steps.",
+    "vi_khat": "The quick approximation (VI) does not match the model closely enough for many beneficiaries, "
+               "by its own check: its ranges are not to be trusted. Fit with the full sampler (NUTS) instead.",
     "maxent_unconverged": "The maximum-entropy fit had not settled when it stopped; the numbers may still change "
                           "with more steps.",
     "calls_hurt": "The fit assumed that a call never lowers a beneficiary's engagement, and the call logs say "

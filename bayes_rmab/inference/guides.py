@@ -110,6 +110,25 @@ class AutoArmBlockNormal(AutoContinuous):
         block_loc, _, global_loc, _ = self._values(params)
         return self._unpack_and_constrain(self._flat(block_loc, global_loc), params)
 
+    # --- per-arm pieces, on flat latent vectors (..., L) in the model's order (`bayes_rmab.inference.importance`)
+    def split(self, flat):
+        """Flat latent (..., L) -> (arm blocks (..., N, d), group-level values (..., G))."""
+        return self._blocks(flat)
+
+    def join(self, blocks, globals_):
+        """Inverse of `split`."""
+        return self._flat(blocks, globals_)
+
+    def arm_conditionals(self, params, globals_):
+        """Each arm block's Gaussian given the group-level values: (loc (..., N, d), scale_tril (N, d, d))."""
+        block_loc, block_scale_tril, _, _ = self._values(params)
+        return jnp.broadcast_to(block_loc, globals_.shape[:-1] + block_loc.shape), block_scale_tril
+
+    def global_log_density(self, params, globals_):
+        """log q of the group-level values (..., G) -> (...)."""
+        _, _, global_loc, global_scale = self._values(params)
+        return jnp.sum(dist.Normal(global_loc, global_scale).log_prob(globals_), axis=-1)
+
 
 class _BlockAffine(Transform):
     """Standard normals (L,) -> the latent vector: per-arm ``loc + L eps``, global ``loc + scale eps``."""
@@ -141,3 +160,4 @@ class _BlockAffine(Transform):
 
     def tree_flatten(self):
         raise NotImplementedError("_BlockAffine is built inside the guide, never passed through jit")
+
