@@ -11,13 +11,10 @@ are set beside the same statistics of the observed ones:
   than the budget ``K`` (the budget behaviour: real experts rarely break it, Bernoulli experts do).
 
 The states are held at their observed values, so the check is of the *policy* (which arms get
-called in which state), conditional on where the arms were; the transitions are not checked.  A fit
-that inferred the transitions (``"joint"``, ``"cut"``) is simulated at each draw's own transitions.
-Because the number of decisions in each cell is fixed by the observed states, every simulated rate
-has the same denominator as the observed one.  Conditioning on the states is an approximation when
-the states follow the actions (a pull changes the next state, so the states after step ``h`` carry
-a little information about the action at ``h``): under the true rewards the p-values are then
-close to, not exactly, uniform.
+called in which state), conditional on where the arms were (so every simulated rate has the observed
+one's denominator); the transitions are not checked, and a fit that inferred them is simulated at
+each draw's own.  Conditioning on the states is an approximation (a pull changes the next state):
+under the true rewards the p-values are close to, not exactly, uniform.
 
 A posterior predictive p-value is the share of draws whose simulated statistic is ``>=`` the
 observed one: near 0 the experts did this more often than the posterior predicts, near 1 less
