@@ -13,6 +13,7 @@ data and settings in, the method's draws through the conversion and the diagnost
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import warnings
 from pathlib import Path
@@ -163,18 +164,15 @@ def fit(
         n_draws = method.num_samples
     plan = storage_plan(shapes, chains=chains, n_draws=n_draws, n_arms=problem.n_arms, kind=kind,
                         budget=problem.budget, storage=storage, sampled=isinstance(method, VI))
+    convert = functools.partial(to_inference_data, spec, data, context, samples, sample_stats=sample_stats,
+                                history=history, dataset=dataset, group_names=group_names, key=key)
     # NUTS's diagnostics read every site at every draw, before the thinning (VI's and MAP's read the loss curve)
-    if isinstance(method, NUTS) and (plan.thinned or plan.dropped):
+    diagnose_before_thinning = isinstance(method, NUTS) and bool(plan.thinned or plan.dropped)
+    if diagnose_before_thinning:
         every = plan._replace(draws=np.arange(n_draws), dropped=(), pointwise=False, predictive=False)
-        full = to_inference_data(spec, data, context, samples, sample_stats=sample_stats, history=history,
-                                 dataset=dataset, group_names=group_names, key=key, plan=every)
-        problems = diagnose(full, method.name, skip=spec.unidentified)
-        del full
-        idata = to_inference_data(spec, data, context, samples, sample_stats=sample_stats, history=history,
-                                  dataset=dataset, group_names=group_names, key=key, plan=plan)
-    else:
-        idata = to_inference_data(spec, data, context, samples, sample_stats=sample_stats, history=history,
-                                  dataset=dataset, group_names=group_names, key=key, plan=plan)
+        problems = diagnose(convert(plan=every), method.name, skip=spec.unidentified)
+    idata = convert(plan=plan)
+    if not diagnose_before_thinning:
         problems = diagnose(idata, method.name, skip=spec.unidentified)
     if calls_help:
         problems += calls_hurt_problems(dataset)
