@@ -42,6 +42,7 @@ __all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_log_w
 # of the blocks for the group level's: 1,800 forward passes, no gradients, under a third of the fit's work
 DIAGNOSTIC_DRAWS, DIAGNOSTIC_GROUPS, DIAGNOSTIC_BLOCKS = 1000, 200, 4
 _DIAGNOSTIC_STEPS = 2000
+_GUIDES = {"normal": AutoNormal, "lowrank": AutoLowRankMultivariateNormal}
 
 
 def diagnostic_grid(method: VI) -> tuple[int, int, int]:

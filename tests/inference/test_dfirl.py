@@ -197,6 +197,14 @@ def test_unconverged_vi_is_a_problem_and_a_long_run_is_not():
     assert not any("plateau" in p for p in long.problems)
 
 
+@pytest.mark.parametrize("guide", ["normal", "lowrank"])
+def test_vi_with_numpyros_own_guides_runs(guide):
+    """Every guide `VI` accepts builds and draws (the names reach numpyro's guides)."""
+    result = quiet_fit(small_dataset(6, seed=4), model="unconstrained",
+                       method=br.VI(num_steps=20, num_samples=5, guide=guide))
+    assert result.idata.posterior["free_rewards"].shape[:2] == (1, 5)
+
+
 @pytest.mark.slow  # statistical, about 14 s
 def test_vi_low_rank_guide_gives_correlated_draws():
     """``VI(guide="lowrank")``: the draws of two arms' increments are not independent by construction."""
