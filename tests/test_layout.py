@@ -4,6 +4,7 @@ layers below it (core < inference, baseline < workflow)."""
 
 import ast
 import importlib
+import importlib.util
 import types
 from pathlib import Path
 
@@ -21,11 +22,17 @@ def library_imports():
                     yield path.relative_to(PACKAGE), node.module, alias.name
 
 
+def is_submodule(module, name) -> bool:
+    """Whether ``module.name`` is a module file: whether it is already an attribute of its package depends on
+    what the test session imported before (and on which test removed modules from ``sys.modules``)."""
+    return hasattr(module, "__path__") and importlib.util.find_spec(f"{module.__name__}.{name}") is not None
+
+
 def test_imports_between_modules_use_public_names():
     unlisted = []
     for path, module_name, name in library_imports():
         module = importlib.import_module(module_name)
-        if isinstance(getattr(module, name, None), types.ModuleType):
+        if isinstance(getattr(module, name, None), types.ModuleType) or is_submodule(module, name):
             continue
         if name not in getattr(module, "__all__", ()):
             unlisted.append(f"{path}: {module_name}.{name}")

@@ -25,7 +25,8 @@ TOLERANCE = 1e-8
 
 @pytest.fixture(scope="module")
 def sharded():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")
     done = subprocess.run(
         [sys.executable, str(HERE / "sharded_run.py")], capture_output=True, text=True, env=env, timeout=600
     )
