@@ -7,6 +7,8 @@ The file is an ordinary NetCDF-4 file written through xarray (engine ``h5netcdf`
     variables    transitions  (arm, state, action, next_state)  float
                  states       (trajectory, time, arm)           int
                  actions      (trajectory, time, arm)           int, 0/1
+                 observed     (trajectory, time, arm)           int8, 0/1  optional: 0 where the experts
+                                                                did not review the decision (partial review)
                  risk_group   (arm,)                            str      optional
                  features     (arm, feature)                    float    optional
                  true_rewards (arm, state)                      float    optional
@@ -53,6 +55,7 @@ _DIMS = {
     "transitions": ("arm", "state", "action", "next_state"),
     "states": ("trajectory", "time", "arm"),
     "actions": ("trajectory", "time", "arm"),
+    "observed": ("trajectory", "time", "arm"),
     "risk_group": ("arm",),
     "features": ("arm", "feature"),
     "true_rewards": ("arm", "state"),
@@ -194,6 +197,9 @@ class RMABDataset:
             "states": (_DIMS["states"], trajectories.states.copy()),
             "actions": (_DIMS["actions"], trajectories.actions.copy()),
         }
+        if trajectories.observed is not None:
+            # NetCDF has no boolean type: 1 reviewed, 0 not reviewed (the action there is a placeholder 0)
+            data_vars["observed"] = (_DIMS["observed"], trajectories.observed.astype(np.int8))
         if self.risk_groups is not None:
             data_vars["risk_group"] = (_DIMS["risk_group"], self.risk_groups.copy())
         if self.features is not None:
@@ -254,6 +260,7 @@ class RMABDataset:
             _variable(ds, "states"),
             _variable(ds, "actions"),
             allow_over_budget=_flag(ds.attrs.get("allow_over_budget", 0), "allow_over_budget"),
+            observed=_variable(ds, "observed", required=False),
         )
         state_names = _coordinate(ds, "state")
         next_state_names = _coordinate(ds, "next_state")
@@ -307,7 +314,7 @@ def save_dataset(dataset: RMABDataset, path: str | os.PathLike, *, overwrite: bo
     if not isinstance(dataset, RMABDataset):
         raise TypeError(f"dataset must be an RMABDataset; got {type(dataset).__name__}")
     ds = dataset.to_xarray()
-    encoding = {name: {"zlib": True, "complevel": 4} for name in ("states", "actions")}
+    encoding = {name: {"zlib": True, "complevel": 4} for name in ("states", "actions", "observed") if name in ds}
     with atomic_path(path, overwrite=overwrite) as temporary:
         ds.to_netcdf(temporary, engine=_ENGINE, encoding=encoding)
     return Path(path)

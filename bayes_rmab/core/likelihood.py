@@ -10,6 +10,23 @@ temperature (the expert's rationality, in reward units).  Two observation models
 Transition terms of Eq. 7 do not depend on the rewards when the transitions are known, so they
 are left out: the value is the log-likelihood up to a reward-independent constant.
 
+Partial reviews
+---------------
+Trajectories may carry a mask of the decisions the experts reviewed (`Trajectories.observed`; the
+others are unknown, not "not pulled").  The soft top-k at a step still runs over every arm (the
+unreviewed arms compete for the K calls all the same), and:
+
+* ``"bernoulli"`` sums the terms of the reviewed decisions only: with arms independent given the
+  step, leaving a decision out is exactly marginalising its unknown action.
+* ``"exact_k"`` uses the K-subset law only on the steps reviewed in full.  A partly reviewed step
+  names no K-subset; its reviewed decisions enter as their Bernoulli terms (the soft top-k's
+  probabilities, which are the law's marginal pull probabilities to within the Bernoulli model's own
+  approximation).  So a dataset mixing full weeks and a few reviewed rows uses each as far as it goes.
+  ``exactly_k`` (the default choice of ``"exact_k"``) asks that every fully reviewed step pulls
+  exactly K and that at least one step is fully reviewed.
+
+Unreviewed decisions contribute 0 to `decision_log_likelihood` and nothing to the sums.
+
 Uncertain transitions
 ---------------------
 When `ExpertData` carries a ``transition_prior`` (`bayes_rmab.core.transition_priors`; e.g. the
@@ -88,10 +105,12 @@ class ExpertData:
     actions: Array  # (J, H, N) int8
     budget: int = dataclasses.field(metadata=dict(static=True))
     discount: float = dataclasses.field(metadata=dict(static=True))
-    exactly_k: bool = dataclasses.field(metadata=dict(static=True))  # every step pulls exactly K arms
+    exactly_k: bool = dataclasses.field(metadata=dict(static=True))  # every fully reviewed step pulls exactly K arms
     # a prior of the transitions when they are uncertain (`bayes_rmab.core.transition_priors`;
     # `expert_factor` then samples them); None when they are taken as known
     transition_prior: object | None = None
+    # (J, H, N) int8, 1 where the experts reviewed the decision; None when every decision was reviewed
+    observed: Array | None = None
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -126,8 +145,9 @@ def expert_data(problem: RMAB, trajectories: Trajectories, *, dtype=None, transi
         actions=jnp.asarray(trajectories.actions, dtype=jnp.int8),
         budget=problem.budget,
         discount=problem.discount,
-        exactly_k=bool((trajectories.actions.sum(-1) == problem.budget).all()),
+        exactly_k=trajectories.pulls_exactly(problem.budget),
         transition_prior=transition_prior,
+        observed=None if trajectories.observed is None else jnp.asarray(trajectories.observed, dtype=jnp.int8),
     )
 
 
@@ -228,8 +248,9 @@ def _checked(rewards, data, kind):
         raise ValueError(f"rewards must have shape (N, M) = {data.transitions.shape[:2]}; got {rewards.shape}")
     if kind == "exact_k" and not data.exactly_k:
         raise ValueError(
-            f"kind='exact_k' needs every step to pull exactly K={data.budget} arms; these trajectories "
-            "have steps that pull fewer (use kind='bernoulli')"
+            f"kind='exact_k' needs every step to pull exactly K={data.budget} arms (of a partial review: every "
+            "step reviewed in full, and at least one such step); these trajectories have steps that pull fewer "
+            "(use kind='bernoulli')"
         )
     return rewards
 
@@ -241,8 +262,10 @@ def decision_log_likelihood(
 
     rewards: (N, M) -> (J, H, N), one value per (trajectory, step, arm) under ``"bernoulli"`` (log p
     or log(1 - p) of that arm's action); (J, H), one per step, under ``"exact_k"`` (the observed
-    K-subset has no per-arm terms).  Same arguments, clamping and ``-inf`` (where some arm is not
-    indexable) as `trajectory_log_likelihood`, which equals this summed over every axis but the first.
+    K-subset has no per-arm terms; a partly reviewed step: the sum of its reviewed decisions' Bernoulli
+    terms).  An unreviewed decision's value is 0.  Same arguments, clamping and ``-inf`` (where some
+    arm is not indexable) as `trajectory_log_likelihood`, which equals this summed over every axis but
+    the first.
     """
     rewards = _checked(rewards, data, kind)
     return _decision_log_likelihood(rewards, data, temperature, kind, min_probability)
@@ -280,12 +303,17 @@ def _decision_log_likelihood(rewards, data, temperature, kind, min_probability):
     indices, indexable = _finite_indices(rewards, data)
     scores = index_scores(indices, data.states)  # (J, H, N)
     temperature = jnp.asarray(temperature, scores.dtype)
-    if kind == "exact_k":
+    if data.budget == scores.shape[-1]:
+        values = jnp.zeros(scores.shape[:-1] if kind == "exact_k" else scores.shape, scores.dtype)  # all pulled: certain
+    elif kind == "exact_k":
         values = k_subset_log_prob(scores, data.actions, data.budget, temperature=temperature)  # (J, H)
-    elif data.budget == scores.shape[-1]:
-        values = jnp.zeros(scores.shape, scores.dtype)  # every arm pulled: certain
+        if data.observed is not None:  # partly reviewed steps: their reviewed decisions' Bernoulli terms
+            terms = _bernoulli_terms(scores, data.actions, data.budget, _bound(min_probability), temperature,
+                                     data.observed)[0]
+            values = jnp.where(jnp.all(data.observed > 0, axis=-1), values, jnp.sum(terms, axis=-1))
     else:
-        values = _bernoulli_terms(scores, data.actions, data.budget, _bound(min_probability), temperature)[0]
+        values = _bernoulli_terms(scores, data.actions, data.budget, _bound(min_probability), temperature,
+                                  data.observed)[0]
     return jnp.where(indexable, values, -jnp.inf)
 
 
@@ -298,17 +326,20 @@ def _trajectory_log_likelihood(rewards, data, temperature, kind, min_probability
     scores = index_scores(indices, data.states)  # (J, H, N)
     temperature = jnp.asarray(temperature, scores.dtype)
     # the same terms, summed per step by a custom-gradient function (O(N) backward per step)
-    steps = _bernoulli_step_log_likelihood(scores, data.actions, data.budget, _bound(min_probability), temperature)
+    steps = _bernoulli_step_log_likelihood(scores, data.actions, data.budget, _bound(min_probability), temperature,
+                                           data.observed)
     return jnp.where(indexable, jnp.sum(steps, axis=-1), -jnp.inf)
 
 
-def _bernoulli_terms(scores, actions, budget, bound, temperature):
-    """Eq. 7's term of every decision, ``log P(a_i | soft top-k)``, and the logits ``z`` behind it.
-    scores, actions: (..., N) -> (..., N), (..., N)."""
+def _bernoulli_terms(scores, actions, budget, bound, temperature, observed=None):
+    """Eq. 7's term of every decision, ``log P(a_i | soft top-k)`` (0 where ``observed`` is 0), and the
+    logits ``z`` behind it.  scores, actions, observed: (..., N) -> (..., N), (..., N)."""
     lam = topk_threshold(scores, budget, temperature)
     z = (scores - lam[..., None]) / temperature
     clipped = jnp.clip(z, -bound, bound)
     terms = jnp.where(actions > 0, jax.nn.log_sigmoid(clipped), jax.nn.log_sigmoid(-clipped))
+    if observed is not None:
+        terms = jnp.where(observed > 0, terms, 0)
     return terms, z
 
 
@@ -320,12 +351,13 @@ _CPU_BLOCK_MIN_ROWS = 4
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _bernoulli_step_log_likelihood(scores, actions, budget, bound, temperature):
-    """Eq. 7 at every step: ``sum_i log P(a_i | soft top-k)``.  scores, actions: (..., N) -> (...,)."""
-    return _bernoulli_forward(scores, actions, budget, bound, temperature)[0]
+def _bernoulli_step_log_likelihood(scores, actions, budget, bound, temperature, observed=None):
+    """Eq. 7 at every step: ``sum_i log P(a_i | soft top-k)`` over the reviewed decisions (all when
+    ``observed`` is None).  scores, actions, observed: (..., N) -> (...,)."""
+    return _bernoulli_forward(scores, actions, budget, bound, temperature, observed)[0]
 
 
-def _bernoulli_forward(scores, actions, budget, bound, temperature):
+def _bernoulli_forward(scores, actions, budget, bound, temperature, observed=None):
     """Value and gradient, block by block of rows.  scores: (..., N) -> (...,), ((..., N), (...,))."""
     batch, n = scores.shape[:-1], scores.shape[-1]
     rows = scores.reshape(-1, n)
@@ -333,26 +365,28 @@ def _bernoulli_forward(scores, actions, budget, bound, temperature):
     if jax.default_backend() == "cpu":
         block = min(block, max(_CPU_BLOCK_MIN_ROWS, _CPU_BLOCK_BYTES // (n * rows.dtype.itemsize)))
     values, d_scores, d_temperature = jax.lax.map(
-        lambda row: _bernoulli_row(row[0], row[1], budget, bound, temperature),
-        (rows, actions.reshape(-1, n)),
+        lambda row: _bernoulli_row(row[0], row[1], budget, bound, temperature, row[2]),
+        (rows, actions.reshape(-1, n), None if observed is None else observed.reshape(-1, n)),
         batch_size=block,
     )
     values = values.reshape(batch)
-    return values, (d_scores.reshape(scores.shape), d_temperature.reshape(batch))
+    return values, (d_scores.reshape(scores.shape), d_temperature.reshape(batch), observed)
 
 
-def _bernoulli_row(scores, actions, budget, bound, temperature):
+def _bernoulli_row(scores, actions, budget, bound, temperature, observed=None):
     """One row's value, d/d scores and d/d temperature in closed form.  scores: (N,).
 
     With ``z_i = (x_i - lam) / t`` and ``lam`` the threshold, ``dz_j/dx_i = (delta_ij - w_i / sum w) / t``
     (implicit function theorem on ``sum_i sigmoid(z_i) = K``, ``w = p (1 - p)``), so the gradient of
     ``sum_j f(z_j)`` is ``(g_i - w_i sum g / sum w) / t`` with ``g = f'(z)``: one pass, no transpose.
     """
-    terms, z = _bernoulli_terms(scores, actions, budget, bound, temperature)
+    terms, z = _bernoulli_terms(scores, actions, budget, bound, temperature, observed)
     values = jnp.sum(terms, axis=-1)
     pulled = actions > 0
     p = jax.nn.sigmoid(z)
     g = jnp.where(jnp.abs(z) < bound, pulled - p, 0)  # d log P / dz; zero where the clamp holds
+    if observed is not None:
+        g = jnp.where(observed > 0, g, 0)  # an unreviewed decision has no term (the threshold still sees its arm)
     w = p * (1 - p)
     total_w = jnp.maximum(jnp.sum(w, axis=-1, keepdims=True), jnp.finfo(scores.dtype).tiny)
     d_scores = (g - w * (jnp.sum(g, axis=-1, keepdims=True) / total_w)) / temperature
@@ -363,10 +397,11 @@ def _bernoulli_row(scores, actions, budget, bound, temperature):
 
 
 def _bernoulli_bwd(budget, bound, residuals, cotangent):
-    d_scores, d_temperature = residuals
-    # actions are integers: their cotangent is float0 zeros
+    d_scores, d_temperature, observed = residuals
+    # actions (and the mask) are integers: their cotangent is float0 zeros
     d_actions = np.zeros(d_scores.shape, jax.dtypes.float0)
-    return cotangent[..., None] * d_scores, d_actions, jnp.sum(cotangent * d_temperature)
+    d_observed = None if observed is None else np.zeros(d_scores.shape, jax.dtypes.float0)
+    return cotangent[..., None] * d_scores, d_actions, jnp.sum(cotangent * d_temperature), d_observed
 
 
 _bernoulli_step_log_likelihood.defvjp(_bernoulli_forward, _bernoulli_bwd)

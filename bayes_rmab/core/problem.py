@@ -161,6 +161,11 @@ class Trajectories:
         ``allow_over_budget=True``.
     allow_over_budget : bool
         Accept steps that pull more than ``budget`` arms (for logs that broke the budget).
+    observed : (J, H, N) bool array, optional
+        ``observed[j, h, i]`` is False where the experts did not review that decision (a partial
+        review): its action is unknown, not "not pulled", and every likelihood leaves it out.  The
+        action stored there must be 0 (a placeholder; an unreviewed 1 is an error).  None: every
+        decision was reviewed.  An all-True mask is stored as None.
     """
 
     states: np.ndarray
@@ -168,6 +173,7 @@ class Trajectories:
     n_states: int | None = None
     budget: int | None = None
     allow_over_budget: bool = field(default=False, kw_only=True)
+    observed: np.ndarray | None = field(default=None, kw_only=True)
 
     def __post_init__(self):
         states = _as_int_array(self.states, "states")
@@ -208,19 +214,23 @@ class Trajectories:
                     f"trajectory {j}, step {h} pulls {pulls[j, h]} arms, more than the budget K={self.budget} "
                     f"({len(over)} steps like this); pass allow_over_budget=True to accept such logs"
                 )
+        observed = _observed_mask(self.observed, actions)
         states.setflags(write=False)
         actions.setflags(write=False)
         object.__setattr__(self, "states", states)
         object.__setattr__(self, "actions", actions)
+        object.__setattr__(self, "observed", observed)
 
     @classmethod
-    def for_problem(cls, problem: RMAB, states, actions, *, allow_over_budget: bool = False) -> "Trajectories":
+    def for_problem(cls, problem: RMAB, states, actions, *, allow_over_budget: bool = False,
+                    observed=None) -> "Trajectories":
         """Trajectories checked against ``problem``: arm count, state range and budget."""
         # arm count first: with the wrong N, a state-range or budget message would mislead
-        unchecked = cls(states, actions, allow_over_budget=allow_over_budget)
+        unchecked = cls(states, actions, allow_over_budget=allow_over_budget, observed=observed)
         unchecked.check_against(problem)
         return cls(
-            unchecked.states, unchecked.actions, problem.n_states, problem.budget, allow_over_budget=allow_over_budget
+            unchecked.states, unchecked.actions, problem.n_states, problem.budget, allow_over_budget=allow_over_budget,
+            observed=unchecked.observed,
         )
 
     def check_against(self, problem: RMAB) -> None:
@@ -231,8 +241,28 @@ class Trajectories:
                 f"but the problem has N={problem.n_arms}"
             )
         Trajectories(
-            self.states, self.actions, problem.n_states, problem.budget, allow_over_budget=self.allow_over_budget
+            self.states, self.actions, problem.n_states, problem.budget, allow_over_budget=self.allow_over_budget,
+            observed=self.observed,
         )
+
+    @property
+    def observed_mask(self) -> np.ndarray:
+        """``observed`` as a (J, H, N) bool array, all True when every decision was reviewed."""
+        if self.observed is None:
+            return np.ones(self.states.shape, bool)
+        return self.observed
+
+    @property
+    def fully_observed_steps(self) -> np.ndarray:
+        """(J, H) bool: the steps whose every decision was reviewed (the only ones a K-subset law can use)."""
+        return self.observed_mask.all(-1)
+
+    def pulls_exactly(self, budget: int) -> bool:
+        """Whether these are experts who name exactly ``budget`` arms a step: every fully reviewed
+        step pulls exactly ``budget``, and at least one step is fully reviewed (the rule by which a fit
+        picks the exact-K likelihood, `bayes_rmab.core.likelihood.resolve_kind`)."""
+        full = self.fully_observed_steps
+        return bool(full.any() and (self.actions.sum(-1)[full] == budget).all())
 
     @property
     def n_trajectories(self) -> int:
@@ -250,7 +280,38 @@ class Trajectories:
         return self.states.shape[2]
 
     def __repr__(self) -> str:
-        return f"Trajectories(J={self.n_trajectories}, H={self.horizon}, N={self.n_arms})"
+        reviewed = "" if self.observed is None else f", {int(self.observed.sum())} of {self.observed.size} decisions reviewed"
+        return f"Trajectories(J={self.n_trajectories}, H={self.horizon}, N={self.n_arms}{reviewed})"
+
+
+def _observed_mask(observed, actions: np.ndarray) -> np.ndarray | None:
+    """The checked, read-only (J, H, N) bool mask of reviewed decisions, or None when all are reviewed."""
+    if observed is None:
+        return None
+    mask = np.array(observed, copy=True)
+    if mask.shape != actions.shape:
+        raise ValueError(f"observed must have the shape of actions (J, H, N) = {actions.shape}; got {mask.shape}")
+    if mask.dtype != bool:
+        if mask.dtype.kind not in "biuf":
+            raise ValueError(f"observed must be a bool (or 0/1) array; got dtype {mask.dtype}")
+        bad = np.argwhere((mask != 0) & (mask != 1))
+        if bad.size:
+            j, h, i = bad[0]
+            raise ValueError(f"observed[{j}, {h}, {i}] = {show_value(mask[j, h, i])}; observed is 0/1 (False/True)")
+        mask = mask.astype(bool)
+    guessed = np.argwhere(~mask & (actions != 0))
+    if guessed.size:
+        j, h, i = guessed[0]
+        raise ValueError(
+            f"actions[{j}, {h}, {i}] = 1 but observed[{j}, {h}, {i}] is False ({len(guessed)} entries like this); "
+            "an unreviewed decision has no action: store 0 there"
+        )
+    if not mask.any():
+        raise ValueError("observed is False everywhere: no decision was reviewed, so there is nothing to learn from")
+    if mask.all():
+        return None
+    mask.setflags(write=False)
+    return mask
 
 
 def _as_int_array(values, name: str) -> np.ndarray:

@@ -124,6 +124,8 @@ def bernoulli_terms(rewards: Array, data, *, temperature, thresholds: Array | No
     terms = jnp.where(data.actions > 0, jax.nn.log_sigmoid(z), jax.nn.log_sigmoid(-z))
     if budget == n_arms:
         terms = jnp.zeros_like(terms)  # every arm pulled: certain
+    if data.observed is not None:
+        terms = jnp.where(data.observed > 0, terms, 0)  # an unreviewed decision has no term
     return jnp.where(indexable, terms, -jnp.inf), thresholds
 
 

@@ -64,6 +64,7 @@ def shard_expert_data(data: ExpertData, mesh: Mesh | None) -> ExpertData:
         tables=shard_along_arms(data.tables, mesh, 0),
         states=shard_along_arms(data.states, mesh, -1),
         actions=shard_along_arms(data.actions, mesh, -1),
+        observed=None if data.observed is None else shard_along_arms(data.observed, mesh, -1),
     )
 
 

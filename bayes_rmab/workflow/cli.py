@@ -238,7 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="how expert trajectories are made; file: read from --experts-file")
     ingest.add_argument("--experts-file", default=None, metavar="EXPERTS.csv",
                         help="file: the experts' decisions on logged weeks, columns id, week, called and optionally "
-                        "trajectory; one row per beneficiary per week (the states come from the logs)")
+                        "trajectory; one row per beneficiary per week (the states come from the logs). A partial "
+                        "review adds a column reviewed (1, or 0 with called left empty); beneficiaries without a row "
+                        "in a reviewed week are then unreviewed, never 'not called'")
     ingest.add_argument("--move-from", default="low", help="edit: risk group whose calls are moved")
     ingest.add_argument("--move-to", default="high", help="edit: risk group that receives them")
     ingest.add_argument("--rate", type=float, default=0.5, help="edit: probability that each such call is moved")
@@ -649,7 +651,7 @@ def _fit(args, dataset, progress):
     else:
         helps = transitions in ("hierarchical", "joint") if args.calls_help is None else args.calls_help
         detail += f", transitions {transitions}" + (", calls help" if helps else "")
-    exactly_k = bool((dataset.trajectories.actions.sum(-1) == dataset.problem.budget).all())
+    exactly_k = dataset.trajectories.pulls_exactly(dataset.problem.budget)
     kind = args.kind or ("exact_k" if exactly_k else "bernoulli")
     detail += ", the experts' K a week as a set" if kind == "exact_k" else ", each call on its own"
     progress.step(f"fitting model {model!r} ({detail}; the first run compiles, which takes a while)")

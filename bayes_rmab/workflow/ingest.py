@@ -16,6 +16,12 @@ trajectory covers consecutive logged weeks, all trajectories equally many, with 
 beneficiary per week; ``called`` says whom the experts would have called that week.  The states
 are the logged ones.
 
+A *partial review* (experts who looked at some beneficiaries of a week, not all) says so with a
+``reviewed`` column, 1 or 0 on every row: where it is 0 the decision is unknown (``called`` must then
+be empty), and a beneficiary with no row in a covered week is not reviewed either.  Without a
+``reviewed`` column every beneficiary needs a row every week and an empty ``called`` is an error: a
+blank is never read as "not called".  The dataset records the mask (`Trajectories.observed`).
+
 Every field is read through `bayes_rmab.core.csv_files.read_cell`: a leading ``'`` before ``=``, ``+``,
 ``-``, ``@``, a tab, a carriage return or another ``'`` is dropped (the quote the program's own CSV
 files put there so that no spreadsheet runs such a cell as a formula, and a spreadsheet's own "this
@@ -407,7 +413,8 @@ def _read_log_rows(path, index, beneficiaries_path, *, n_states, budget):
 
 
 def read_expert_decisions(path: str | os.PathLike, logs: CallLogs, *, budget: int) -> Trajectories:
-    """The experts' decisions file (module docstring) as `Trajectories` (J, H, N) on the logged states.
+    """The experts' decisions file (module docstring) as `Trajectories` (J, H, N) on the logged states,
+    with the mask of reviewed decisions when the file has a ``reviewed`` column.
 
     Raises `InputError` naming the row and column of a bad value, an unknown beneficiary or week, a
     repeated or missing row, a trajectory of other weeks than the rest, or a week over ``budget``.
@@ -418,7 +425,8 @@ def read_expert_decisions(path: str | os.PathLike, logs: CallLogs, *, budget: in
     index = {str(arm_id): i for i, arm_id in enumerate(logs.arm_ids)}
     first_week, n_weeks, n_arms = int(logs.weeks[0]), len(logs.weeks), len(logs.arm_ids)
     labels: dict[str, int] = {}
-    decisions: dict[tuple[int, int, int], tuple[int, int]] = {}  # (trajectory, week, arm) -> (called, line)
+    partial = "reviewed" in header
+    decisions: dict[tuple[int, int, int], tuple[int, int]] = {}  # (trajectory, week, arm) -> (called, line); -1: not reviewed
     for line, fields in rows:
         record = _fields(name, line, fields, header)
         label = record.get("trajectory", "")
@@ -432,9 +440,7 @@ def read_expert_decisions(path: str | os.PathLike, logs: CallLogs, *, budget: in
         if not first_week <= week < first_week + n_weeks:
             raise InputError(name, line, "week", f"week {week} is not a logged week ({first_week}..{first_week + n_weeks - 1}); "
                              "the states of the experts' weeks come from the logs")
-        called = _integer(name, line, "called", record["called"])
-        if called not in (0, 1):
-            raise InputError(name, line, "called", f"called is {record['called']!r}; it must be 0 or 1")
+        called = _decision(name, line, record, partial)
         key = (trajectory, week - first_week, index[arm_id])
         if key in decisions:
             raise InputError(name, line, "week", f"beneficiary {arm_id!r} has a second row for week {week}"
@@ -444,6 +450,8 @@ def read_expert_decisions(path: str | os.PathLike, logs: CallLogs, *, budget: in
         raise InputError(name, header_line + 1, None, "no decision rows after the header")
     keys = np.array(list(decisions), np.int64)  # (rows, 3)
     values = np.array([called for called, _ in decisions.values()], np.int64)
+    if partial and not (values >= 0).any():
+        raise InputError(name, header_line, "reviewed", "no row has reviewed = 1: the file reviews no decision")
     last_line = {trajectory: line for (trajectory, _, _), (_, line) in decisions.items()}
     weeks_of = [np.unique(keys[keys[:, 0] == t, 1]) for t in range(len(labels))]
     names = list(labels)
@@ -456,20 +464,48 @@ def read_expert_decisions(path: str | os.PathLike, logs: CallLogs, *, budget: in
             raise InputError(name, last_line[t], "week", f"{what} covers {len(weeks)} weeks but trajectory {names[0]!r} "
                              f"covers {len(weeks_of[0])}; every trajectory needs the same number of weeks")
         per_week = np.bincount(keys[keys[:, 0] == t, 1] - weeks[0], minlength=len(weeks))
-        if np.any(per_week != n_arms):
+        if not partial and np.any(per_week != n_arms):
             week = int(np.flatnonzero(per_week != n_arms)[0])
             raise InputError(name, last_line[t], "id", f"{what} has {int(per_week[week])} rows for week "
                              f"{int(weeks[week]) + first_week} but there are N={n_arms} beneficiaries; each needs one row per week")
     horizon = len(weeks_of[0])
     states = np.stack([np.asarray(logs.states)[weeks[0]: weeks[0] + horizon] for weeks in weeks_of])  # (J, H, N)
     actions = np.zeros_like(states)
-    actions[keys[:, 0], keys[:, 1] - np.array([w[0] for w in weeks_of])[keys[:, 0]], keys[:, 2]] = values
+    observed = np.zeros(states.shape, bool)
+    where = (keys[:, 0], keys[:, 1] - np.array([w[0] for w in weeks_of])[keys[:, 0]], keys[:, 2])
+    actions[where] = np.maximum(values, 0)  # an unreviewed decision stores the placeholder 0, masked out
+    observed[where] = values >= 0
     over = np.argwhere(actions.sum(-1) > budget)
     if over.size:
         t, h = over[0]
         raise InputError(name, last_line[t], "called", f"{int(actions[t, h].sum())} calls in week {int(weeks_of[t][h]) + first_week}"
                          + (f" of trajectory {names[t]!r}" if names[t] else "") + f", more than the budget K={budget}")
-    return Trajectories(states, actions, logs.n_states, budget)
+    return Trajectories(states, actions, logs.n_states, budget, observed=observed if partial else None)
+
+
+def _decision(name, line, record, partial: bool) -> int:
+    """A row's decision: 1 called, 0 not called, -1 not reviewed (only with a ``reviewed`` column)."""
+    text = record["called"]
+    if partial:
+        reviewed = _integer(name, line, "reviewed", record["reviewed"])
+        if reviewed not in (0, 1):
+            raise InputError(name, line, "reviewed", f"reviewed is {record['reviewed']!r}; it must be 1 (reviewed) "
+                             "or 0 (not reviewed)")
+        if not reviewed:
+            if text:
+                raise InputError(name, line, "called", f"called is {text!r} but reviewed is 0; leave called empty "
+                                 "for a decision nobody reviewed, or set reviewed to 1")
+            return -1
+        if not text:
+            raise InputError(name, line, "called", "called is empty but reviewed is 1; give 1 (called) or 0 (not "
+                             "called), or set reviewed to 0")
+    elif not text:
+        raise InputError(name, line, "called", "called is empty; a decision nobody reviewed needs a 'reviewed' "
+                         "column with 0 on its row (a blank is never read as 'not called')")
+    called = _integer(name, line, "called", text)
+    if called not in (0, 1):
+        raise InputError(name, line, "called", f"called is {text!r}; it must be 0 or 1")
+    return called
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -672,11 +708,13 @@ def logs_to_dataset(
     if estimate.notes:
         provenance["transitions_notes"] = " | ".join(estimate.notes)
     # the observation model `fit` chooses by default (kind=None): experts who name exactly K a week
-    exactly_k = bool((np.asarray(trajectories.actions).sum(-1) == budget).all())
+    exactly_k = trajectories.pulls_exactly(budget)
     provenance["expert_likelihood"] = "exact_k" if exactly_k else "bernoulli"
     provenance["expert_likelihood_reason"] = (
-        f"every step of the expert trajectories names exactly K={budget}" if exactly_k
-        else f"some steps of the expert trajectories name fewer than K={budget}")
+        f"every fully reviewed step of the expert trajectories names exactly K={budget}" if exactly_k
+        else f"some steps of the expert trajectories name fewer than K={budget}, or none is reviewed in full")
+    if trajectories.observed is not None:
+        provenance["expert_reviewed_decisions"] = int(trajectories.observed.sum())
     return RMABDataset(
         problem,
         trajectories,
