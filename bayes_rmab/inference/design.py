@@ -1,0 +1,216 @@
+"""Which decisions to ask the experts about next: queries ranked by what their answers would teach.
+
+A *query* is one decision the experts could review: would they call beneficiary ``i`` in the logged
+week ``(j, h)``, at the logged states?  Every posterior draw ``d`` predicts the answer's probability
+``p[d, q]`` (the soft Whittle policy's call probability, `call_probabilities`: the pointwise
+log-likelihood of a "called" answer, `bayes_rmab.core.likelihood.decision_log_likelihood`).  With the
+draws weighted by ``w`` (uniform: the posterior itself), three scores per query (`query_scores`):
+
+* ``information``: the mutual information between the yes/no answer and the parameters,
+  ``H(sum_d w_d p_dq) - sum_d w_d H(p_dq)`` (nats; ``H`` the binary entropy): the entropy of the mean
+  predicted call probability minus the mean entropy.  High where the draws disagree about the answer,
+  not where each draw is itself unsure (Lopes, Melo and Montesano 2009 query the states whose action
+  the posterior is least sure of; this is the Bayesian experimental-design form of that idea).
+* ``uncertainty``: ``H(sum_d w_d p_dq)`` alone, "least sure": the baseline the information improves on.
+* ``decision``: the expected change of next week's call list, ``E_answer sum_i |P(i in top K | answer)
+  - P(i in top K)|``, the draws reweighted by each answer's likelihood (no refit).  With ``c[d, i]``
+  the indicator that draw ``d`` puts arm ``i`` in next week's top K, both answers move ``P`` by the same
+  amount, and the expectation is ``2 sum_i |sum_d w_d (p_dq - pbar_q) c_di|``: twice the summed absolute
+  weighted covariance of the answer's probability with the plan (one matrix product).
+
+`choose_queries` picks a batch greedily.  After each pick the answer is not known, so the draws'
+reweighting is averaged over it by Monte Carlo: ``scenarios`` answer sequences, each drawn from the
+predictive distribution of its own reweighted draws, each carrying its own weights; the next pick
+maximises the score averaged over the scenarios (for the information, the mutual information of the
+next answer given the earlier ones).  So a batch does not ask the same thing twice: once one answer
+is in, a question whose answer it predicts is worth little.  The first pick's score is exact.  To
+keep a batch cheap, the greedy search runs over the ``pool`` queries of highest first-pick score.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from bayes_rmab.core.likelihood import arm_indices, decision_log_likelihood, index_scores, with_transitions
+from bayes_rmab.core.topk import top_k_mask
+
+__all__ = ["OBJECTIVES", "QueryScores", "Design", "call_probabilities", "next_week_top_k", "query_scores",
+           "choose_queries"]
+
+OBJECTIVES = ("information", "decision", "uncertainty", "random")
+_CLAMP = 1e-10  # the likelihood's own clamp of probabilities
+
+
+class QueryScores(NamedTuple):
+    """Each query's scores under one weighting of the draws.  All (Q,)."""
+
+    information: Array  # mutual information of the answer and the parameters, nats
+    uncertainty: Array  # entropy of the mean predicted call probability, nats
+    decision: Array  # expected summed absolute change of next week's P(in top K)
+    call_probability: Array  # mean predicted probability that the experts answer "called"
+
+
+class Design(NamedTuple):
+    """A batch of queries in the order picked, with each one's scores at the moment it was picked
+    (averaged over the answer scenarios of the earlier picks).  All (B,)."""
+
+    queries: np.ndarray  # int, positions in the candidate axis Q
+    information: np.ndarray
+    uncertainty: np.ndarray
+    decision: np.ndarray
+    call_probability: np.ndarray  # under the posterior itself (before any answer)
+
+
+def call_probabilities(reward_draws, data, *, temperature, transition_draws=None, batch: int = 64) -> Array:
+    """Every draw's probability that the experts call each arm at each observed step.
+
+    reward_draws: (D, N, M); data: `bayes_rmab.core.likelihood.ExpertData`; transition_draws: (D, N, M,
+    2, M) or None (``data``'s transitions) -> (D, J, H, N).  The soft top-k marginal, which is what
+    both observation models predict for one reviewed decision on its own (a partly reviewed step's
+    term, `bayes_rmab.core.likelihood`): the Bernoulli pointwise log-likelihood of "called" everywhere.
+    """
+    called = dataclasses.replace(data, actions=jnp.ones_like(data.actions), observed=None, exactly_k=False)
+    rewards = jnp.asarray(reward_draws)
+    transitions = None if transition_draws is None else jnp.asarray(transition_draws, rewards.dtype)
+    return _call_probabilities(rewards, transitions, called, jnp.asarray(temperature, rewards.dtype),
+                               batch=int(max(1, min(batch, rewards.shape[0]))))
+
+
+@partial(jax.jit, static_argnames="batch")
+def _call_probabilities(rewards, transitions, data, temperature, *, batch):
+    def one(inputs):
+        reward, transition = inputs
+        at = data if transition is None else with_transitions(data, transition)
+        return jnp.exp(decision_log_likelihood(reward, at, temperature=temperature, kind="bernoulli"))
+
+    return jax.lax.map(one, (rewards, transitions), batch_size=batch)
+
+
+def next_week_top_k(reward_draws, data, current_states, *, budget: int, transition_draws=None) -> Array:
+    """Whether each draw puts each arm among next week's ``budget`` calls (the plan's rule: the largest
+    Whittle indices in the current states).  current_states: (N,) -> (D, N) float 0/1."""
+    rewards = jnp.asarray(reward_draws)
+    transitions = None if transition_draws is None else jnp.asarray(transition_draws, rewards.dtype)
+    return _next_week_top_k(rewards, transitions, data, jnp.asarray(current_states, jnp.int32), budget=int(budget))
+
+
+@partial(jax.jit, static_argnames="budget")
+def _next_week_top_k(rewards, transitions, data, states, *, budget):
+    def one(inputs):
+        reward, transition = inputs
+        at = data if transition is None else with_transitions(data, transition)
+        return top_k_mask(index_scores(arm_indices(reward, at), states), budget).astype(reward.dtype)
+
+    return jax.lax.map(one, (rewards, transitions), batch_size=min(64, rewards.shape[0]))
+
+
+def _entropy(p):
+    p = jnp.clip(p, _CLAMP, 1 - _CLAMP)
+    return -(p * jnp.log(p) + (1 - p) * jnp.log1p(-p))
+
+
+def query_scores(call_probability, in_top_k, log_weights=None) -> QueryScores:
+    """The scores of every query (module docstring) under draws weighted by ``softmax(log_weights)``.
+
+    call_probability: (D, Q); in_top_k: (D, N) 0/1 (`next_week_top_k`); log_weights: (D,) or None
+    (uniform) -> `QueryScores` of (Q,) arrays.
+    """
+    p = jnp.asarray(call_probability)
+    log_weights = jnp.zeros(p.shape[0], p.dtype) if log_weights is None else jnp.asarray(log_weights, p.dtype)
+    return _scores(p, _entropy(p), jnp.asarray(in_top_k, p.dtype), log_weights, with_decision=True)
+
+
+def _scores(p, entropy, in_top_k, log_weights, *, with_decision):
+    """Scores under one weighting.  p, entropy: (D, Q); in_top_k: (D, N); log_weights: (D,)."""
+    w = jax.nn.softmax(log_weights)
+    mean = w @ p  # (Q,)
+    uncertainty = _entropy(mean)
+    information = jnp.maximum(uncertainty - w @ entropy, 0.0)  # >= 0 exactly; rounding can dip below
+    if with_decision:
+        # sum_d w_d (p_dq - mean_q) c_di for every (q, i): one (Q, D) x (D, N) product
+        covariance = ((p - mean) * w[:, None]).T @ in_top_k
+        decision = 2 * jnp.sum(jnp.abs(covariance), axis=-1)
+    else:
+        decision = jnp.zeros_like(mean)
+    return QueryScores(information, uncertainty, decision, mean)
+
+
+def choose_queries(call_probability, in_top_k, *, size: int, objective: str = "information", scenarios: int = 16,
+                   pool: int = 512, seed: int = 0) -> Design:
+    """A batch of ``size`` queries, picked greedily (module docstring).
+
+    Parameters
+    ----------
+    call_probability : (D, Q) each draw's probability of a "called" answer to each candidate query
+    in_top_k : (D, N) 0/1, each draw's next-week call list (`next_week_top_k`)
+    size : queries in the batch, at most Q
+    objective : ``"information"`` (mutual information), ``"decision"`` (expected change of next week's
+        P(in top K)), ``"uncertainty"`` (entropy of the mean prediction only) or ``"random"``
+    scenarios : answer sequences the reweighting after each pick is averaged over
+    pool : the greedy search runs over the ``pool`` candidates of highest first-pick score (all when Q <= pool)
+    seed : the scenarios' answers (and the random objective's choice)
+    """
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}; got {objective!r}")
+    p = jnp.asarray(call_probability)
+    if p.ndim != 2:
+        raise ValueError(f"call_probability must have shape (D, Q); got {p.shape}")
+    top = np.asarray(in_top_k, dtype=np.float64)
+    if top.ndim != 2 or top.shape[0] != p.shape[0]:
+        raise ValueError(f"in_top_k must have shape (D, N) with D={p.shape[0]} draws; got {top.shape}")
+    n_candidates = p.shape[1]
+    if not (isinstance(size, (int, np.integer)) and 1 <= size <= n_candidates):
+        raise ValueError(f"size must be a whole number from 1 to the {n_candidates} candidate queries; got {size!r}")
+    if not (isinstance(scenarios, (int, np.integer)) and scenarios >= 1):
+        raise ValueError(f"scenarios must be a positive whole number; got {scenarios!r}")
+    # arms on which every draw agrees cannot move: the decision score needs only the others
+    varying = (top.min(0) != top.max(0))
+    top = jnp.asarray(top[:, varying], p.dtype)
+    key = jax.random.key(seed)
+    pool = int(min(max(pool, size), n_candidates))
+    first = _scores(p, _entropy(p), top, jnp.zeros(p.shape[0], p.dtype), with_decision=objective == "decision")
+    score = {"information": first.information, "decision": first.decision, "uncertainty": first.uncertainty,
+             "random": jax.random.uniform(jax.random.fold_in(key, 1), (n_candidates,))}[objective]
+    kept = jax.lax.top_k(score, pool)[1]
+    picks, values = _greedy(p[:, kept], top, jax.random.fold_in(key, 2), size=int(size), objective=objective,
+                            scenarios=int(scenarios))
+    chosen = np.asarray(kept)[np.asarray(picks)]
+    information, uncertainty, decision = (np.asarray(v) for v in values)
+    return Design(chosen, information, uncertainty, decision, np.asarray(first.call_probability)[chosen])
+
+
+@partial(jax.jit, static_argnames=("size", "objective", "scenarios"))
+def _greedy(p, top, key, *, size, objective, scenarios):
+    """Greedy picks over the pool: p (D, Q) -> picks (size,), (information, uncertainty, decision) (size,)."""
+    n_draws, n_candidates = p.shape
+    entropy = _entropy(p)
+    clamped = jnp.clip(p, _CLAMP, 1 - _CLAMP)
+    log_yes, log_no = jnp.log(clamped), jnp.log1p(-clamped)
+    scores = jax.vmap(partial(_scores, with_decision=objective == "decision"), in_axes=(None, None, None, 0))
+
+    def pick(carry, step_key):
+        log_weights, taken = carry  # (S, D), (Q,)
+        each = scores(p, entropy, top, log_weights)  # fields (S, Q)
+        mean = jax.tree_util.tree_map(lambda value: value.mean(0), each)
+        value = {"information": mean.information, "decision": mean.decision, "uncertainty": mean.uncertainty,
+                 "random": jax.random.uniform(jax.random.fold_in(step_key, 1), (n_candidates,))}[objective]
+        query = jnp.argmax(jnp.where(taken, -jnp.inf, value))
+        # the decision score of the pick itself (all S scenarios, one query): the "why" of every objective
+        one = jax.vmap(partial(_scores, with_decision=True), in_axes=(None, None, None, 0))(
+            jax.lax.dynamic_slice_in_dim(p, query, 1, axis=1), jax.lax.dynamic_slice_in_dim(entropy, query, 1, axis=1),
+            top, log_weights)
+        answers = jax.random.uniform(step_key, (scenarios,)) < each.call_probability[:, query]
+        log_weights = log_weights + jnp.where(answers[:, None], log_yes[:, query], log_no[:, query])
+        out = (query, mean.information[query], mean.uncertainty[query], one.decision.mean())
+        return (log_weights, taken.at[query].set(True)), out
+
+    start = (jnp.zeros((scenarios, n_draws), p.dtype), jnp.zeros(n_candidates, bool))
+    _, (picks, information, uncertainty, decision) = jax.lax.scan(pick, start, jax.random.split(key, size))
+    return picks, (information, uncertainty, decision)

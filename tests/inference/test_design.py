@@ -1,0 +1,116 @@
+"""The query design: its scores against references written here with loops, and the greedy batch.
+
+References: the mutual information in its Kullback-Leibler form, ``sum_d w_d sum_y p(y | d) log(p(y | d) /
+p(y))`` (the module computes the entropy difference instead), and the decision score by reweighting the
+draws with each answer's likelihood explicitly, then ``sum_y p(y) sum_i |P(i | y) - P(i)|`` (the module
+uses a covariance identity).  Both in NumPy float64 with Python loops over queries and answers.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bayes_rmab.core.likelihood import expert_data, policy_probabilities
+from bayes_rmab.core.problem import RMAB, Trajectories
+from bayes_rmab.inference.design import call_probabilities, choose_queries, next_week_top_k, query_scores
+
+
+def reference_scores(p, top, log_weights):
+    w = np.exp(log_weights - log_weights.max())
+    w /= w.sum()
+    information, decision = [], []
+    before = w @ top
+    for q in range(p.shape[1]):
+        likelihood = {1: p[:, q], 0: 1 - p[:, q]}
+        mean = {y: float(w @ likelihood[y]) for y in (0, 1)}
+        information.append(sum(float(w @ (likelihood[y] * np.log(likelihood[y] / mean[y]))) for y in (0, 1)))
+        moved = 0.0
+        for y in (0, 1):
+            reweighted = w * likelihood[y] / mean[y]
+            moved += mean[y] * np.abs(reweighted @ top - before).sum()
+        decision.append(moved)
+    return np.array(information), np.array(decision)
+
+
+def _unrelated_plan(n_draws):
+    """(D, 2) next-week indicators driven by a parameter no query sees (every test has this shape: one compilation)."""
+    c = np.random.default_rng(9).random(n_draws) < 0.5
+    return np.stack([c, ~c], axis=1).astype(float)
+
+
+def test_scores_match_the_references():
+    """Tolerance 1e-10 absolute: float64 sums of a few hundred terms of order 1."""
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0.02, 0.98, size=(200, 7))
+    top = (rng.random((200, 5)) < 0.4).astype(float)
+    log_weights = rng.normal(size=200)
+    got = query_scores(jnp.asarray(p), jnp.asarray(top), jnp.asarray(log_weights))
+    information, decision = reference_scores(p, top, log_weights)
+    np.testing.assert_allclose(got.information, information, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(got.decision, decision, rtol=0, atol=1e-10)
+    assert np.all(np.asarray(got.uncertainty) >= np.asarray(got.information))
+
+
+def test_a_batch_does_not_ask_the_same_thing_twice():
+    """Query 0 and its twin 1 both reveal the first parameter (p is 0.01 or 0.99 by its sign); query 2
+    reveals an independent second one slightly less well.  The greedy batch of two takes 0 (or 1) and
+    then 2, not the twin, whose answer the first predicts; ranking by first-pick scores alone would
+    take the twins.  Deterministic given the seed; with 16 scenarios the twin's conditional information
+    is about 0.01 nats against 0.5 for query 2."""
+    rng = np.random.default_rng(1)
+    first, second = rng.random(400) < 0.5, rng.random(400) < 0.5
+    p = np.stack([np.where(first, 0.99, 0.01), np.where(first, 0.99, 0.01), np.where(second, 0.95, 0.05)], axis=1)
+    top = _unrelated_plan(400)
+    design = choose_queries(p, top, size=2, objective="information")
+    assert design.queries[0] in (0, 1) and design.queries[1] == 2
+    assert design.information[1] < query_scores(p, top).information[0]
+
+
+def test_information_ignores_a_coin_toss_that_uncertainty_asks_first():
+    """Query 1 is a coin toss in every draw (p = 0.5: the answer teaches nothing); query 0 reveals a
+    parameter.  "Least sure" asks the coin toss first; the mutual information does not."""
+    first = np.random.default_rng(4).random(400) < 0.5
+    p = np.stack([np.where(first, 0.8, 0.2), np.full(400, 0.5), np.where(first, 0.7, 0.3)], axis=1)
+    top = _unrelated_plan(400)
+    assert choose_queries(p, top, size=2, objective="uncertainty").queries[0] == 1
+    design = choose_queries(p, top, size=2, objective="information")
+    assert design.queries[0] == 0 and design.information[0] > 0.15
+
+
+def test_decision_objective_prefers_the_query_that_moves_the_plan():
+    """Queries 0 and 1 are equally informative; only 1's answer predicts who is in next week's top K."""
+    rng = np.random.default_rng(2)
+    a, b = rng.random(400) < 0.5, rng.random(400) < 0.5
+    p = np.stack([np.where(b, 0.9, 0.1), np.where(a, 0.9, 0.1), np.full(400, 0.5)], axis=1)
+    top = np.stack([a, ~a], axis=1).astype(float)
+    design = choose_queries(p, top, size=2, objective="decision")
+    assert design.queries[0] == 1 and design.decision[0] > 0.5
+
+
+def test_call_probabilities_are_the_policy_probabilities():
+    """Against `policy_probabilities` (the soft top-k directly), per draw, 1e-9; and the plan indicator
+    calls exactly K per draw."""
+    rng = np.random.default_rng(3)
+    transitions = np.zeros((4, 2, 2, 2))
+    transitions[:, :, 0] = [[0.7, 0.3], [0.4, 0.6]]
+    transitions[:, :, 1] = [[0.4, 0.6], [0.2, 0.8]]
+    problem = RMAB(transitions, 2, 0.9)
+    states = rng.integers(0, 2, size=(1, 3, 4))
+    data = expert_data(problem, Trajectories(states, np.zeros_like(states), 2, 2))
+    draws = np.concatenate([np.zeros((5, 4, 1)), rng.uniform(0.1, 1, (5, 4, 1))], axis=-1)
+    got = np.asarray(call_probabilities(draws, data, temperature=0.1))
+    want = jax.jit(jax.vmap(lambda r: policy_probabilities(r, data, temperature=0.1)))(jnp.asarray(draws))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    top = np.asarray(next_week_top_k(draws, data, states[0, -1], budget=2))
+    assert top.shape == (5, 4) and (top.sum(-1) == 2).all()
+
+
+def test_bad_arguments_raise():
+    p, top = np.full((3, 4), 0.5), np.zeros((3, 2))
+    with pytest.raises(ValueError, match="objective must be one of"):
+        choose_queries(p, top, size=1, objective="entropy")
+    with pytest.raises(ValueError, match="size must be a whole number from 1 to the 4 candidate queries"):
+        choose_queries(p, top, size=5)
+    with pytest.raises(ValueError, match=r"in_top_k must have shape \(D, N\) with D=3"):
+        choose_queries(p, top[:2], size=1)
