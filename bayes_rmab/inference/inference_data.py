@@ -25,7 +25,7 @@ from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.modelling import ModelSpec, trace_model
 from bayes_rmab.inference.storage import StoragePlan
 
-__all__ = ["to_inference_data", "coords", "logged_weeks", "posterior_extras", "predicted_actions", "site_shapes",
+__all__ = ["to_inference_data", "coords", "logged_weeks", "review_sources", "posterior_extras", "predicted_actions", "site_shapes",
            "extras_sizes"]
 
 # The pointwise log-likelihood is stored per decision (trajectory, step, arm) when it fits in this many
@@ -66,7 +66,8 @@ def coords(dataset: RMABDataset, group_names) -> dict:
 def logged_weeks(dataset: RMABDataset) -> np.ndarray | None:
     """The logged week of every (trajectory, step), (J, H), when the trajectories are the call logs'
     own weeks (``ingest`` with the experts' edit: ``expert_method`` ``"edit_weeks"``, the logs' weeks
-    ``a..b`` in ``source_weeks``, cut into ``J`` trajectories of ``H`` consecutive weeks); else None."""
+    ``a..b`` in ``source_weeks``, cut into trajectories of ``H`` consecutive weeks, and after them any
+    trajectories of review answers, each on the weeks of its source, `review_sources`); else None."""
     attrs = dataset.attrs
     if attrs.get("expert_method") != "edit_weeks":
         return None
@@ -75,10 +76,29 @@ def logged_weeks(dataset: RMABDataset) -> np.ndarray | None:
         first, last = int(first), int(last)
     except ValueError:
         return None
-    j, h = dataset.trajectories.n_trajectories, dataset.trajectories.horizon
+    sources = review_sources(dataset)
+    j, h = dataset.trajectories.n_trajectories - len(sources), dataset.trajectories.horizon
     if last - first + 1 != j * h:
         return None
-    return first + np.arange(j * h).reshape(j, h)
+    weeks = first + np.arange(j * h).reshape(j, h)
+    return np.concatenate([weeks, weeks[sources]]) if sources else weeks
+
+
+def review_sources(dataset: RMABDataset) -> list[int]:
+    """For each trajectory of review answers (appended after the original ones by
+    `bayes_rmab.workflow.review.add_reviews`, attribute ``review_sources``), the original trajectory whose
+    states it repeats; [] when there are none."""
+    import json
+
+    text = dataset.attrs.get("review_sources")
+    if not text:
+        return []
+    sources = json.loads(str(text))
+    n_original = dataset.trajectories.n_trajectories - len(sources)
+    if not (isinstance(sources, list) and all(isinstance(s, int) and 0 <= s < n_original for s in sources)):
+        raise ValueError(f"dataset attribute 'review_sources' = {text!r} must list, for each of the last "
+                         f"{len(sources)} trajectories, an original trajectory 0..{n_original - 1}")
+    return sources
 
 
 def extras_sizes(*, chains: int, draws: int, data_shape: tuple, kind: str) -> tuple[int, int]:

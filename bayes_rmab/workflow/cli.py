@@ -37,6 +37,8 @@ the path, step by step:
   bayes-rmab summary posterior.nc
   bayes-rmab report data.nc posterior.nc --out report.html
   bayes-rmab plan data.nc posterior.nc --out plan.csv
+  bayes-rmab review-next data.nc posterior.nc --queries 30 --out review.csv   (experts fill in 'called')
+  bayes-rmab add-reviews data.nc review.csv --out data2.nc                    (then fit data2.nc again)
 or all of it on the built-in demo cohort:  bayes-rmab demo --out demo/
 
 exit codes:
@@ -302,6 +304,36 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("posterior", help="posterior file (.nc) fitted on that dataset")
     plan.add_argument("--out", required=True, help="CSV file to write")
     plan.add_argument("--budget", type=int, default=None, help="calls to plan (default: the dataset's K)")
+
+    review = commands.add_parser(
+        "review-next", parents=[common, seeded, forced], formatter_class=_Formatter,
+        help="write a form of the decisions the experts should review next",
+        description="Choose the decisions (beneficiary, logged week, at the logged states) whose answers would "
+        "teach the posterior most, and write them as a form for the experts: id, risk group, week, state, an "
+        "empty 'called' column to fill in with 1 or 0, and why each was chosen. Read the answers back with "
+        "'bayes-rmab add-reviews', then fit again. --objective information (default) asks where the plausible "
+        "reward settings disagree most (mutual information); decision asks what would change next week's call "
+        "list most; uncertainty asks where the fit is least sure; random is the baseline. Needs a posterior "
+        "with draws (NUTS or VI).",
+    )
+    review.add_argument("dataset", help="dataset file (.nc)")
+    review.add_argument("posterior", help="posterior file (.nc) fitted on that dataset")
+    review.add_argument("--queries", type=int, default=30, help="questions on the form")
+    review.add_argument("--out", required=True, help="CSV form to write")
+    review.add_argument("--objective", choices=("information", "decision", "uncertainty", "random"),
+                        default="information", help="what a question is worth")
+    review.add_argument("--draws", type=int, default=1000, help="posterior draws used, at most")
+
+    add_reviews = commands.add_parser(
+        "add-reviews", parents=[common, forced], formatter_class=_Formatter,
+        help="add the experts' answers on a review form to a dataset",
+        description="Read a review form from 'bayes-rmab review-next' with the experts' answers in its 'called' "
+        "column (1 called, 0 not called; empty: not answered, which stays unknown, never 'not called') and "
+        "write a new dataset with the answers added, for the next fit.",
+    )
+    add_reviews.add_argument("dataset", help="dataset file (.nc) the form was made from")
+    add_reviews.add_argument("reviews", help="the filled-in review form (CSV)")
+    add_reviews.add_argument("--out", required=True, help="dataset file to write (.nc)")
     return parser
 
 
@@ -493,13 +525,13 @@ def _load_posterior(path):
 
 
 _INPUTS = {"logs": "call-log", "beneficiaries": "beneficiary", "experts_file": "experts' decisions",
-           "dataset": "dataset", "posterior": "posterior"}
+           "dataset": "dataset", "posterior": "posterior", "reviews": "review form"}
 _DEMO_OUTPUTS = ("logs.csv", "beneficiaries.csv", "dataset.nc", "posterior.nc", "report.html", "report.csv", "plan.csv")
 
 
 # integer flags that must be positive, whichever command has them
 _POSITIVE = ("budget", "epochs", "steps", "chains", "warmup", "samples", "draws", "arms", "states", "trajectories",
-             "horizon", "weeks", "segment_weeks", "imputations")
+             "horizon", "weeks", "segment_weeks", "imputations", "queries")
 
 
 def _preflight(args) -> None:
@@ -924,7 +956,44 @@ def _command_plan(args) -> int:
     return EXIT_OK
 
 
+def _command_review_next(args) -> int:
+    from bayes_rmab.core.data import load_dataset
+    from bayes_rmab.workflow.review import next_reviews
+
+    dataset = load_dataset(args.dataset)
+    result = _load_posterior(args.posterior)
+    progress = _Progress(args.quiet)
+    progress.step(f"choosing {_count(args.queries, 'question')} for the experts ({args.objective})")
+    form = next_reviews(dataset, result, queries=args.queries, objective=args.objective, seed=args.seed,
+                        max_draws=args.draws)
+    path = form.to_csv(args.out, overwrite=args.force)
+    progress.done()
+    bits = float(form.design.information.sum()) / 0.6931471805599453  # nats to bits
+    _say(args, f"wrote {path}: {_count(args.queries, 'question')} for the experts (about {bits:.1f} bits in all, "
+               "before any answer); fill in 'called' with 1 or 0, then: bayes-rmab add-reviews "
+               f"{args.dataset} {path} --out NEW.nc")
+    return EXIT_OK
+
+
+def _command_add_reviews(args) -> int:
+    from bayes_rmab.core.data import load_dataset, save_dataset
+    from bayes_rmab.workflow.review import add_reviews
+
+    dataset = load_dataset(args.dataset)
+    updated, answered, blank = add_reviews(dataset, args.reviews)
+    if not answered:
+        raise ValueError(f"{args.reviews}: no question has an answer in 'called' ({_count(blank, 'blank row')}); "
+                         "nothing to add")
+    path = save_dataset(updated, args.out, overwrite=args.force)
+    _say(args, f"wrote {path}: {_count(answered, 'answer')} added" + (f", {blank} left blank (unknown)" if blank else "")
+         + f"; {int(updated.trajectories.observed_mask.sum())} reviewed decisions in all. Fit it again: "
+         f"bayes-rmab fit {path} --out POSTERIOR.nc")
+    return EXIT_OK
+
+
 _COMMANDS = {
+    "review-next": _command_review_next,
+    "add-reviews": _command_add_reviews,
     "demo": _command_demo,
     "simulate": _command_simulate,
     "ingest": _command_ingest,
