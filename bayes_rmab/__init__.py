@@ -30,6 +30,9 @@ _DEFINED_IN = {
     "bayes_rmab.core.topk": ("k_subset_log_prob", "soft_topk"),
     "bayes_rmab.core.whittle": ("WhittleResult", "non_indexable_arms", "whittle", "whittle_indices"),
     "bayes_rmab.workflow.ingest": ("read_logs", "simulate_call_logs"),
+    "bayes_rmab.inference.design": ("Design", "QueryScores", "call_probabilities", "choose_queries", "next_week_top_k",
+                                    "query_scores"),
+    "bayes_rmab.workflow.review": ("ReviewForm", "add_reviews", "next_reviews"),
     "bayes_rmab.workflow.pipeline": (
         "DecisionsFile", "EditWeeks", "IdealPatterns", "ReportOutputs", "build_dataset", "current_rule_plan",
         "default_method", "default_model", "last_states", "plan_next_week", "write_outputs",
@@ -127,4 +130,14 @@ __all__ = [
     "current_rule_plan",
     "write_outputs",
     "ReportOutputs",
+    # asking the experts where it matters: the review design, the form and its answers
+    "call_probabilities",
+    "next_week_top_k",
+    "query_scores",
+    "choose_queries",
+    "QueryScores",
+    "Design",
+    "next_reviews",
+    "add_reviews",
+    "ReviewForm",
 ]

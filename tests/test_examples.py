@@ -219,3 +219,29 @@ def test_programme_coverage(tmp_path):
     assert (decisions.groupby("week")["called"].sum() == budget).all()
     assert (logs.calls.sum(1) == budget).all() and truth.shape == (9, 2) and np.all(truth[:, 1] > 0)
     assert np.all(transitions[:, :, 1, 1] >= transitions[:, :, 0, 1])  # calls help
+
+
+def test_active_review(tmp_path):
+    """The review-design study with tiny settings (VI instead of NUTS): a row per (strategy, queries),
+    the design's queries are new decisions each round, a resumed run fits nothing again, the summary and figure."""
+    study = load_example("active_review")
+    import bayes_rmab as br
+
+    fits = []
+
+    def tiny_fit(dataset, args, seed):
+        fits.append(int(dataset.trajectories.observed_mask.sum()))
+        return br.fit(dataset, model="hierarchical", method=br.VI(num_steps=20, num_samples=30),
+                      temperature=study.TEMPERATURE, transition_mode="fixed", seed=seed, progress_bar=False)
+
+    study.fit_posterior = tiny_fit
+    flags = ["--quick", "--datasets", "1", "--rounds", "1", "--strategies", "design", "random", "--out", str(tmp_path)]
+    results = study.main(study.parse_args(flags))
+    # initial reviews: 1 week of 6 beneficiaries; each strategy then asks 3 new decisions
+    assert fits == [6, 9, 9]
+    table = {(row["strategy"], row["queries"]): row for row in results["table"]}
+    assert set(table) == {("design", 0), ("design", 3), ("random", 0), ("random", 3)}
+    assert all(0 <= row["group_coverage"] <= 1 and row["group_width"] > 0 for row in table.values())
+    assert (tmp_path / "active_review.csv").exists() and (tmp_path / "active_review.png").stat().st_size > 0
+    study.main(study.parse_args(flags))
+    assert len(fits) == 3  # resumed: nothing fitted twice

@@ -26,7 +26,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
-COMMANDS = ("demo", "simulate", "ingest", "fit", "summary", "report", "plan")
+COMMANDS = ("demo", "simulate", "ingest", "fit", "summary", "report", "plan", "review-next", "add-reviews")
 FLAG = re.compile(r"(?<![\w=-])--[a-z][a-z0-9-]*")
 SCRIPT = re.compile(r"\b((?:examples|benchmarks|docs)/[\w/]+\.py|\b\w+\.py)\b")
 
@@ -70,7 +70,7 @@ def mentions(text: str):
     """(where, flag) for every flag in ``text`` (a code span or a block's command line), ``where`` the
     bayes-rmab command or the script it belongs to, or None when the text names neither."""
     where = None
-    for token in re.finditer(r"bayes-rmab\s+(?:-\S+\s+)*(\w+)|" + SCRIPT.pattern + "|" + FLAG.pattern, text):
+    for token in re.finditer(r"bayes-rmab\s+(?:-\S+\s+)*(\w[\w-]*)|" + SCRIPT.pattern + "|" + FLAG.pattern, text):
         if token[0].startswith("bayes-rmab"):
             where = ("command", token[1])
         elif token[0].endswith(".py"):

@@ -1,0 +1,269 @@
+"""Does asking the experts where it matters help?  Sequential review rounds on simulated programmes.
+
+Each dataset is a programme with a known truth (`programme_coverage.simulate_programme`: three risk
+groups, rewards from the hierarchical model's prior, transitions that differ by beneficiary, call logs
+under the programme's own rule), and simulated experts whose decision in every logged week is drawn
+from the soft Whittle policy (exact K) of the true rewards and transitions.  The experts first review
+``--initial-weeks`` weeks in full; then, in rounds, each strategy asks ``--batch`` more single
+decisions (beneficiary, week) from the rest, the simulated experts answer with their decision there,
+and the posterior is refitted (NUTS) on everything reviewed so far:
+
+* ``design``: `bayes_rmab.inference.design.choose_queries`, mutual information, greedy batches;
+* ``uncertainty``: the same greedy batches by the entropy of the mean prediction only ("least sure");
+* ``random``: uniformly among the decisions not yet asked.
+
+After every round: the mean width of the 90% intervals of the groups' values (each group's mean reward
+difference, engaged minus not), whether they cover the true values, and the decision value of next
+week's plan (the posterior's call list, `plan_calls`) under the true rewards, normalised so that a
+random choice of K is 0 and the true rewards' plan is 1 (one-step value: the expected true reward of
+next week's states plus the value of each called beneficiary's expected move; see `plan_value`).
+
+The transitions are estimated from the logs (`estimate_transitions`) and held fixed at their posterior
+mean in every fit, the same for every strategy.  Rows go to ``active_review_runs.csv`` as they finish;
+``--summarise`` writes ``active_review.csv`` (mean and standard error over datasets per strategy and
+number of queries) and the figure.
+
+    python examples/active_review.py --datasets 10                 # the README's run
+    python examples/active_review.py --datasets 2 --rounds 1 --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _shared import save_figure, write_csv  # noqa: E402
+from programme_coverage import GROUPS, TEMPERATURE, simulate_programme  # noqa: E402
+
+STRATEGIES = ("design", "uncertainty", "random")
+OUT = Path(__file__).resolve().parents[1] / "docs" / "results" / "active_review"
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--datasets", type=int, default=10)
+    parser.add_argument("--per-group", type=int, default=5, help="beneficiaries per risk group (3 groups)")
+    parser.add_argument("--weeks", type=int, default=20)
+    parser.add_argument("--initial-weeks", type=int, default=2, help="weeks the experts review in full first")
+    parser.add_argument("--batch", type=int, default=20, help="queries per round")
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=300)
+    parser.add_argument("--samples", type=int, default=400)
+    parser.add_argument("--strategies", nargs="+", default=list(STRATEGIES), choices=STRATEGIES)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=OUT)
+    parser.add_argument("--summarise", action="store_true", help="only summarise the runs file")
+    parser.add_argument("--quick", action="store_true", help="tiny settings for the test")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.per_group, args.weeks, args.initial_weeks, args.batch = 2, 4, 1, 3
+        args.warmup, args.samples = 50, 50
+    return args
+
+
+def build(seed, args):
+    """The programme's dataset with the first weeks reviewed, the experts' answer to every decision, the truth."""
+    from bayes_rmab.core.data import RMABDataset
+    from bayes_rmab.core.problem import RMAB, Trajectories
+    from bayes_rmab.workflow.ingest import estimate_transitions, read_expert_decisions
+
+    logs, experts_path, rewards, _, budget = simulate_programme(seed, per_group=args.per_group, weeks=args.weeks)
+    answers = read_expert_decisions(experts_path, logs, budget=budget)  # the experts' decision everywhere
+    experts_path.unlink()
+    problem = RMAB(estimate_transitions(logs).transitions, budget, 0.95)
+    observed = np.zeros(answers.states.shape, bool)
+    observed[:, : args.initial_weeks] = True
+    dataset = RMABDataset(problem, Trajectories(answers.states, np.where(observed, answers.actions, 0), 2, budget,
+                                                observed=observed),
+                          arm_ids=logs.arm_ids, risk_groups=logs.risk_groups,
+                          attrs={"last_logged_states": "[" + ",".join(map(str, logs.states[-1])) + "]"})
+    return dataset, np.asarray(answers.actions), rewards
+
+
+def with_reviews(dataset, answers, observed):
+    from dataclasses import replace
+
+    from bayes_rmab.core.problem import Trajectories
+
+    old = dataset.trajectories
+    return replace(dataset, trajectories=Trajectories(old.states, np.where(observed, answers, 0), 2, old.budget,
+                                                      observed=observed))
+
+
+def fit_posterior(dataset, args, seed):
+    import bayes_rmab as br
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return br.fit(dataset, model="hierarchical", method=br.NUTS(num_chains=1, num_warmup=args.warmup,
+                                                                    num_samples=args.samples),
+                      temperature=TEMPERATURE, transition_mode="fixed", seed=seed, progress_bar=False)
+
+
+def choose(strategy, dataset, result, observed, size, rng, seed):
+    """(J, H, N) bool of the ``size`` new decisions a strategy asks about."""
+    from bayes_rmab.core.likelihood import expert_data
+    from bayes_rmab.inference.design import call_probabilities, choose_queries, next_week_top_k
+
+    free = np.flatnonzero(~observed)
+    if strategy == "random":
+        picked = rng.choice(free, size, replace=False)
+    else:
+        rewards = result.reward_draws()
+        data = expert_data(dataset.problem, dataset.trajectories)
+        p = np.asarray(call_probabilities(rewards, data, temperature=TEMPERATURE)).reshape(len(rewards), -1)[:, free]
+        states = np.asarray(dataset.trajectories.states[-1, -1])
+        top = next_week_top_k(rewards, data, states, budget=dataset.problem.budget)
+        objective = "information" if strategy == "design" else "uncertainty"
+        picked = free[choose_queries(p, top, size=size, objective=objective, seed=seed).queries]
+    chosen = np.zeros(observed.shape, bool)
+    chosen.flat[picked] = True
+    return chosen
+
+
+def plan_value(dataset, result, truth) -> float:
+    """Next week's plan under the true rewards: (value of the plan - random K) / (true plan - random K),
+    where a plan's value is the sum over called beneficiaries of the true reward gained by the call's
+    expected move, ``sum_s' (P[i, s, 1, s'] - P[i, s, 0, s']) R[i, s']``: the one-step effect of calling."""
+    from bayes_rmab.workflow.planning import plan_calls
+
+    states = np.asarray(dataset.trajectories.states[-1, -1])
+    transitions = np.asarray(dataset.problem.transitions)
+    arms = np.arange(len(states))
+    gain = ((transitions[arms, states, 1] - transitions[arms, states, 0]) * truth).sum(-1)  # (N,)
+    budget = dataset.problem.budget
+    planned = plan_calls(dataset.problem, result.reward_draws(), states).called
+    best = np.sort(gain)[::-1][:budget].sum()
+    random = gain.mean() * budget
+    return float((gain[planned].sum() - random) / (best - random)) if best > random else float("nan")
+
+
+def group_intervals(result, dataset, truth) -> dict:
+    draws = result.reward_draws()
+    difference = draws[:, :, 1] - draws[:, :, 0]
+    true = truth[:, 1] - truth[:, 0]
+    groups = np.asarray(dataset.risk_groups)
+    values = np.stack([difference[:, groups == g].mean(1) for g in GROUPS], 1)
+    want = np.array([true[groups == g].mean() for g in GROUPS])
+    low, high = np.quantile(values, [0.05, 0.95], axis=0)
+    return dict(group_width=float(np.mean(high - low)), group_coverage=float(np.mean((low <= want) & (want <= high))))
+
+
+def run_dataset(index, args, runs: Path) -> None:
+    seed = args.seed * 1000 + index
+    dataset, answers, truth = build(seed, args)
+    start_observed = dataset.trajectories.observed_mask.copy()
+    started = time.perf_counter()
+    initial = fit_posterior(dataset, args, seed)
+    base = dict(dataset=index, queries=0, **group_intervals(initial, dataset, truth),
+                decision_value=plan_value(dataset, initial, truth), seconds=round(time.perf_counter() - started, 1))
+    for strategy in args.strategies:
+        _append(runs, dict(strategy=strategy, **base))
+        observed, result, current = start_observed.copy(), initial, dataset
+        rng = np.random.default_rng([seed, STRATEGIES.index(strategy)])
+        for round_ in range(1, args.rounds + 1):
+            started = time.perf_counter()
+            observed = observed | choose(strategy, current, result, observed, args.batch, rng, seed + round_)
+            current = with_reviews(dataset, answers, observed)
+            result = fit_posterior(current, args, seed + round_)
+            _append(runs, dict(strategy=strategy, dataset=index, queries=round_ * args.batch,
+                               **group_intervals(result, current, truth), decision_value=plan_value(current, result, truth),
+                               seconds=round(time.perf_counter() - started, 1)))
+
+
+FIELDS = ("strategy", "dataset", "queries", "group_width", "group_coverage", "decision_value", "seconds")
+
+
+def _append(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with open(path, "a", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerow({key: (round(value, 4) if isinstance(value, float) else value) for key, value in row.items()})
+
+
+def summarise(rows) -> list[dict]:
+    table = []
+    for strategy in STRATEGIES:
+        for queries in sorted({int(r["queries"]) for r in rows}):
+            mine = [r for r in rows if r["strategy"] == strategy and int(r["queries"]) == queries]
+            if not mine:
+                continue
+            row = dict(strategy=strategy, queries=queries, datasets=len(mine))
+            for name in ("group_width", "group_coverage", "decision_value"):
+                values = np.array([float(r[name]) for r in mine])
+                row[name] = round(float(np.nanmean(values)), 4)
+                row[name + "_se"] = round(float(np.nanstd(values, ddof=1) / np.sqrt(len(values))), 4) if len(values) > 1 else ""
+            table.append(row)
+    return table
+
+
+def queries_to_reach(table, width: float, strategy: str):
+    """The fewest queries (linear interpolation between rounds) at which ``strategy``'s mean width is <= width."""
+    points = sorted((r["queries"], r["group_width"]) for r in table if r["strategy"] == strategy)
+    for (q0, w0), (q1, w1) in zip(points, points[1:]):
+        if w1 <= width:
+            return q0 + (q1 - q0) * (w0 - width) / (w0 - w1) if w0 > width else q0
+    return None
+
+
+def figure(table, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    for strategy, colour in zip(STRATEGIES, ("C0", "C1", "C7")):
+        mine = [r for r in table if r["strategy"] == strategy]
+        if not mine:
+            continue
+        queries = [r["queries"] for r in mine]
+        for axis, name in zip(axes, ("group_width", "group_coverage", "decision_value")):
+            values = np.array([r[name] for r in mine])
+            errors = np.array([r[name + "_se"] or 0 for r in mine], dtype=float)
+            axis.errorbar(queries, values, yerr=errors, label=strategy, color=colour, marker="o", capsize=2)
+    axes[0].set_ylabel("mean width of the groups' 90% intervals")
+    axes[1].axhline(0.9, color="k", lw=0.8, ls="--")
+    axes[1].set_ylabel("coverage of the groups' values")
+    axes[2].set_ylabel("decision value of next week's plan")
+    for axis in axes:
+        axis.set_xlabel("queries answered")
+    axes[0].legend()
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def main(args: argparse.Namespace) -> dict:
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs = args.out / "active_review_runs.csv"
+    if not args.summarise:
+        done = set()
+        if runs.exists():
+            with open(runs) as handle:
+                done = {int(r["dataset"]) for r in csv.DictReader(handle) if int(r["queries"]) == args.rounds * args.batch}
+        for index in range(args.datasets):
+            if index not in done:
+                run_dataset(index, args, runs)
+    with open(runs) as handle:
+        rows = list(csv.DictReader(handle))
+    table = summarise(rows)
+    write_csv(args.out / "active_review.csv", table)
+    figure(table, args.out / "active_review.png")
+    last = max(r["queries"] for r in table)
+    random_width = next((r["group_width"] for r in table if r["strategy"] == "random" and r["queries"] == last), None)
+    needed = None if random_width is None else queries_to_reach(table, random_width, "design")
+    print(f"random's width at {last} queries: {random_width}; the design reaches it at {needed} queries")
+    return dict(table=table, design_queries_for_random_width=needed, random_width=random_width)
+
+
+if __name__ == "__main__":
+    main(parse_args())
