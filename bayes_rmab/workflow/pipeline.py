@@ -249,9 +249,12 @@ def write_outputs(
     seed: int = 0,
     overwrite: bool = False,
     progress: Callable[[str], None] | None = None,
+    reviews: int = 5,
 ) -> ReportOutputs:
     """The posterior predictive check (``draws`` simulations), next week's plan and the report at ``path``
-    (HTML, and its numbers beside it as CSV): what ``bayes-rmab report`` does."""
+    (HTML, and its numbers beside it as CSV): what ``bayes-rmab report`` does.  The report's "what to ask
+    the experts next" lists the first ``reviews`` questions of `bayes_rmab.workflow.review.next_reviews`
+    (0, or a posterior without draws: no such section)."""
     from bayes_rmab.inference.ppc import posterior_predictive_check
     from bayes_rmab.workflow.report_html import write_report
 
@@ -260,8 +263,18 @@ def write_outputs(
     ppc = posterior_predictive_check(result, dataset, num_draws=draws, seed=seed)
     say("planning next week's calls")
     plan = plan_next_week(dataset, result, seed=seed)
+    questions = None
+    if reviews and np.asarray(result.reward_draws()).shape[0] > 1:
+        from bayes_rmab.workflow.review import next_reviews
+
+        say(f"choosing the first {reviews} questions for the experts")
+        try:
+            questions = next_reviews(dataset, result, queries=reviews, seed=seed, max_draws=200, scenarios=4).table
+        except ValueError:  # fewer decisions left to ask about than the section shows
+            questions = None
     say("writing the report")
     html, csv = write_report(
-        path, result, dataset, ppc=ppc, plan=plan, current_rule_plan=current_rule_plan(dataset), overwrite=overwrite
+        path, result, dataset, ppc=ppc, plan=plan, current_rule_plan=current_rule_plan(dataset), overwrite=overwrite,
+        reviews=questions,
     )
     return ReportOutputs(html, csv, ppc, plan)

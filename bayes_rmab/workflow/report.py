@@ -149,9 +149,11 @@ class ReportNumbers(NamedTuple):
     check: ModelCheck | None  # `model_check`, None when no check was run
     plan: PlanComparison | None  # `plan_comparison`, None when no plan was made
     provenance: pd.DataFrame  # `provenance`
+    # the first questions of `bayes_rmab.workflow.review.next_reviews` (its form's table), None when not asked
+    reviews: pd.DataFrame | None = None
 
 
-def report_numbers(result, dataset, *, ppc=None, plan=None, current_rule_plan=None) -> ReportNumbers:
+def report_numbers(result, dataset, *, ppc=None, plan=None, current_rule_plan=None, reviews=None) -> ReportNumbers:
     """Everything the report shows, computed from the fit and its dataset (see `write_report` for the
     arguments)."""
     differences = reward_differences(result, dataset)
@@ -182,6 +184,7 @@ def report_numbers(result, dataset, *, ppc=None, plan=None, current_rule_plan=No
         check=None if ppc is None else model_check(ppc, _state_names(dataset)),
         plan=None if plan is None else plan_comparison(plan, current_rule_plan, dataset),
         provenance=provenance(dataset, result),
+        reviews=reviews,
     )
 
 

@@ -232,6 +232,15 @@ def render_html(numbers: ReportNumbers, *, title: str | None = None) -> str:
     # 5. planning
     parts.append("<h2>Who would be called next week</h2>")
     parts.append(_plan_html(numbers.plan))
+    if numbers.reviews is not None and len(numbers.reviews):
+        parts.append("<h2>What to ask the experts next</h2>")
+        parts.append("<p>The decisions whose review would teach the fit most (the plausible reward settings disagree "
+                     "most on what the experts would do there). <code>bayes-rmab review-next</code> writes the whole "
+                     "form; <code>bayes-rmab add-reviews</code> reads the answers back for the next fit.</p>")
+        rows = numbers.reviews
+        parts.append(_table(["beneficiary", "risk group", "week", "state", "why"],
+                            [[row["id"], row["risk_group"], row["week"], row["state"], row["why"]]
+                             for _, row in rows.iterrows()]))
 
     # 6. provenance
     parts.append("<h2>Where the data came from</h2>")
@@ -562,6 +571,7 @@ def write_report(
     current_rule_plan=None,
     overwrite: bool = False,
     title: str | None = None,
+    reviews=None,
 ) -> tuple[Path, Path]:
     """Write the report: ``path`` (HTML) and, beside it, the same name with ``.csv`` (the numbers).
 
@@ -576,6 +586,8 @@ def write_report(
         `bayes_rmab.workflow.pipeline.current_rule_plan`), or a CallPlan / DataFrame with ``risk_group`` and ``call`` columns
     overwrite : replace existing files; without it an existing HTML or CSV is a ``FileExistsError``
     title : the page title
+    reviews : DataFrame, optional: the first rows of a review form (`bayes_rmab.workflow.review.next_reviews`);
+        adds "What to ask the experts next"
 
     Returns
     -------
@@ -588,7 +600,7 @@ def write_report(
     for target in (html_path, csv_path):
         if target.exists() and not overwrite:
             raise FileExistsError(f"{str(target)!r} already exists; pass overwrite=True (--force) to replace it")
-    numbers = report_numbers(result, dataset, ppc=ppc, plan=plan, current_rule_plan=current_rule_plan)
+    numbers = report_numbers(result, dataset, ppc=ppc, plan=plan, current_rule_plan=current_rule_plan, reviews=reviews)
     page = render_html(numbers, title=title)
     table = report_table(numbers)
     write_csv(csv_path, list(table.columns), table.itertuples(index=False, name=None), overwrite=overwrite,

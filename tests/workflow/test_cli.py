@@ -77,6 +77,7 @@ def test_whole_path(path_run):
                f"<td>{low:.3g} to {high:.3g}</td>" in page
     assert "Can this fit be trusted?" in page and "posterior predictive" in page.lower()
     assert re.search(r"calls under the current rule", page)
+    assert "What to ask the experts next" in page and "Question 1 of 5" in page  # the review design's first rows
     table = pd.read_csv(paths["report.html"].with_suffix(".csv"))
     arm0 = table[(table["level"] == "beneficiary") & (table["id"] == dataset.arm_ids[0])].iloc[0]
     np.testing.assert_allclose(arm0["q95"], np.quantile(difference[:, 0], 0.95), rtol=1e-6)

@@ -91,6 +91,7 @@ def test_demo_round_trip_through_the_cli(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--quick", "--out", str(out), "--method", "vi", "--steps", "300", "--samples", "100",
                  "--quiet"]) == EXIT_OK
+    assert "What to ask the experts next" in (out / "report.html").read_text(encoding="utf-8")
     review = tmp_path / "review.csv"
     assert main(["review-next", str(out / "dataset.nc"), str(out / "posterior.nc"), "--queries", "8",
                  "--out", str(review), "--quiet"]) == EXIT_OK
