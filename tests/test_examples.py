@@ -221,9 +221,11 @@ def test_programme_coverage(tmp_path):
     assert np.all(transitions[:, :, 1, 1] >= transitions[:, :, 0, 1])  # calls help
 
 
+@pytest.mark.slow
 def test_active_review(tmp_path):
     """The review-design study with tiny settings (VI instead of NUTS): a row per (strategy, queries),
-    the design's queries are new decisions each round, a resumed run fits nothing again, the summary and figure."""
+    the design's queries are new decisions each round, a resumed run fits nothing again, the summary and
+    figure.  About 35 s of CPU (85 s on 2 busy cores): ``pytest -m slow tests/test_examples.py -k active_review``."""
     study = load_example("active_review")
     import bayes_rmab as br
 
