@@ -31,7 +31,7 @@ from bayes_rmab.workflow.ingest import CallLogs, estimate_transitions, logs_to_d
 __all__ = [
     "DEFAULT_METHOD_RULE", "DecisionsFile", "EditWeeks", "IdealPatterns", "NUTS_MAX_ARMS", "ReportOutputs",
     "build_dataset", "call_rates", "current_rule_allocation", "current_rule_plan",
-    "default_method", "default_model", "last_states", "plan_next_week", "write_outputs",
+    "default_method", "default_model", "last_states", "plan_next_week", "reviewed_in_full", "write_outputs",
 ]
 
 
@@ -168,6 +168,27 @@ def last_states(dataset: RMABDataset) -> np.ndarray:
     return np.asarray(dataset.trajectories.states[-1, -1], dtype=np.int64)
 
 
+def reviewed_in_full(dataset: RMABDataset) -> RMABDataset | None:
+    """``dataset`` without the trajectories of review answers (`bayes_rmab.workflow.review.add_reviews`), when
+    what remains is reviewed in full; None when it is not.  The posterior predictive check runs on it: its
+    statistics (calls per week, share called) read every decision of a week, and an unreviewed one has no call."""
+    from dataclasses import replace
+
+    from bayes_rmab.core.problem import Trajectories
+    from bayes_rmab.inference.inference_data import review_sources
+
+    trajectories = dataset.trajectories
+    original = trajectories.n_trajectories - len(review_sources(dataset))
+    if trajectories.observed is not None and not trajectories.observed[:original].all():
+        return None
+    if original == trajectories.n_trajectories:
+        return dataset
+    kept = Trajectories(trajectories.states[:original], trajectories.actions[:original], dataset.problem.n_states,
+                        dataset.problem.budget, allow_over_budget=trajectories.allow_over_budget)
+    attrs = {key: value for key, value in dataset.attrs.items() if not key.startswith("review_")}
+    return replace(dataset, trajectories=kept, attrs=attrs)
+
+
 def plan_next_week(dataset: RMABDataset, result, *, budget: int | None = None, seed: int = 0):
     """Next week's calls from the posterior (`bayes_rmab.workflow.planning.plan_calls`), starting from
     `last_states`, with each draw's transitions when the fit inferred them."""
@@ -259,8 +280,13 @@ def write_outputs(
     from bayes_rmab.workflow.report_html import write_report
 
     say = progress or (lambda message: None)
-    say(f"posterior predictive check ({draws} simulations)")
-    ppc = posterior_predictive_check(result, dataset, num_draws=draws, seed=seed)
+    checked = reviewed_in_full(dataset)
+    if checked is None:  # the check compares every decision's call with simulated ones: it needs whole weeks
+        say("no posterior predictive check: the experts' own trajectories are only partly reviewed")
+        ppc = None
+    else:
+        say(f"posterior predictive check ({draws} simulations)")
+        ppc = posterior_predictive_check(result, checked, num_draws=draws, seed=seed)
     say("planning next week's calls")
     plan = plan_next_week(dataset, result, seed=seed)
     questions = None

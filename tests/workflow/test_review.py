@@ -106,3 +106,21 @@ def test_demo_round_trip_through_the_cli(tmp_path):
     assert dataset.attrs["review_answers"] == 6
     assert main(["fit", str(updated), "--out", str(tmp_path / "posterior2.nc"), "--method", "vi", "--steps", "300",
                  "--samples", "100", "--quiet"]) == EXIT_OK
+
+
+def test_the_model_check_runs_on_the_weeks_reviewed_in_full(dataset, tmp_path):
+    """The posterior predictive check counts calls per week: it gets the dataset without the review answers
+    (`reviewed_in_full`), and no dataset at all when the experts' own weeks are partly reviewed."""
+    from bayes_rmab.workflow.pipeline import reviewed_in_full
+
+    assert reviewed_in_full(dataset) is dataset
+    updated, _, _ = add_reviews(dataset, form([("b2", 1, "1")], tmp_path))
+    checked = reviewed_in_full(updated)
+    assert checked.trajectories.n_trajectories == 1 and checked.trajectories.observed is None
+    assert not any(key.startswith("review_") for key in checked.attrs)
+    observed = np.ones((1, 3, 4), bool)
+    observed[0, 0, 1] = False
+    partial = Trajectories(dataset.trajectories.states, dataset.trajectories.actions, 2, 1, observed=observed)
+    from dataclasses import replace
+
+    assert reviewed_in_full(replace(dataset, trajectories=partial)) is None
