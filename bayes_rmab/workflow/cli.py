@@ -879,6 +879,9 @@ def _command_ingest(args) -> int:
                      f"{_count(dataset.attrs['expert_calls_eligible'], 'call')} to {args.move_from!r} "
                      f"moved to {args.move_to!r} "
                      f"({dataset.attrs['expert_calls_blocked']} could not be moved)")
+    if traj.observed is not None:
+        lines.append(f"  partial review: {int(traj.observed.sum())} of {traj.observed.size} decisions reviewed "
+                     f"({int(traj.fully_observed_steps.sum())} weeks in full); the others are unknown, not 'not called'")
     if "transitions_notes" in dataset.attrs:
         lines.append(f"  note: {dataset.attrs['transitions_notes']}")
     if logs.ignored_columns:
