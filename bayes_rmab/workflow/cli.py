@@ -881,7 +881,7 @@ def _command_ingest(args) -> int:
                      f"({dataset.attrs['expert_calls_blocked']} could not be moved)")
     if traj.observed is not None:
         lines.append(f"  partial review: {int(traj.observed.sum())} of {traj.observed.size} decisions reviewed "
-                     f"({int(traj.fully_observed_steps.sum())} weeks in full); the others are unknown, not 'not called'")
+                     f"({_count(int(traj.fully_observed_steps.sum()), 'week')} in full); the others are unknown, not 'not called'")
     if "transitions_notes" in dataset.attrs:
         lines.append(f"  note: {dataset.attrs['transitions_notes']}")
     if logs.ignored_columns:

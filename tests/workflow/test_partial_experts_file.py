@@ -55,3 +55,19 @@ def test_a_file_that_reviews_nothing_is_an_error(tmp_path):
     with pytest.raises(InputError) as caught:
         read_expert_decisions(path, logs, budget=1)
     _check(caught.value, "experts.csv", 1, "reviewed", "no row has reviewed = 1")
+
+
+def test_ingest_records_the_mask_through_the_cli(tmp_path, capsys):
+    from bayes_rmab.core.data import load_dataset
+    from bayes_rmab.workflow.cli import EXIT_OK, main
+
+    logs, beneficiaries = _write(tmp_path)
+    experts = tmp_path / "experts.csv"
+    experts.write_text("id,week,called,reviewed\nA,1,1,1\nB,1,,0\nC,1,0,1\nA,2,0,1\nB,2,1,1\nC,2,0,1\n")
+    out = tmp_path / "data.nc"
+    assert main(["ingest", str(logs), str(beneficiaries), "--budget", "1", "--expert", "file", "--experts-file",
+                 str(experts), "--out", str(out)]) == EXIT_OK
+    assert "partial review: 5 of 6 decisions reviewed (1 week in full)" in capsys.readouterr().out
+    dataset = load_dataset(out)
+    assert dataset.trajectories.observed.tolist() == [[[True, False, True], [True, True, True]]]
+    assert dataset.attrs["expert_likelihood"] == "exact_k" and dataset.attrs["expert_reviewed_decisions"] == 5
