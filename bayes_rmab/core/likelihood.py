@@ -18,12 +18,14 @@ unreviewed arms compete for the K calls all the same), and:
 
 * ``"bernoulli"`` sums the terms of the reviewed decisions only: with arms independent given the
   step, leaving a decision out is exactly marginalising its unknown action.
-* ``"exact_k"`` uses the K-subset law only on the steps reviewed in full.  A partly reviewed step
-  names no K-subset; its reviewed decisions enter as their Bernoulli terms (the soft top-k's
-  probabilities, which are the law's marginal pull probabilities to within the Bernoulli model's own
-  approximation).  So a dataset mixing full weeks and a few reviewed rows uses each as far as it goes.
-  ``exactly_k`` (the default choice of ``"exact_k"``) asks that every fully reviewed step pulls
-  exactly K and that at least one step is fully reviewed.
+* ``"exact_k"``: a step reviewed in full is the probability of its K-subset.  A partly reviewed step
+  is the K-subset law's exact marginal over the unreviewed arms: with ``A`` the reviewed pulls (``a``
+  of them), ``U`` the unreviewed arms and ``w = x / t``, ``P = exp(sum_A w) e_{K-a}(exp(w_U)) /
+  e_K(exp(w))``, by the same log-space recursion as the normaliser (O(N K) a step).  Above
+  ``N K = EXACT_K_RECURSION_MAX`` (where the full steps switch to their O(N) form) a partly reviewed
+  step falls back to its reviewed decisions' Bernoulli terms, the soft top-k's marginals, which are the
+  law's own marginals only approximately.  ``exactly_k`` (the default choice of ``"exact_k"``) asks
+  that every fully reviewed step pulls exactly K and that at least one step is fully reviewed.
 
 Unreviewed decisions contribute 0 to `decision_log_likelihood` and nothing to the sums.
 
@@ -54,7 +56,10 @@ import numpy as np
 from jax import Array
 
 from bayes_rmab.core.problem import RMAB, Trajectories
-from bayes_rmab.core.topk import k_subset_log_prob, soft_topk, topk_threshold
+from bayes_rmab.core.topk import (
+    EXACT_K_RECURSION_MAX, k_subset_log_prob, log_elementary_symmetric, log_elementary_symmetric_prefixes, soft_topk,
+    topk_threshold,
+)
 from bayes_rmab.core.transition_priors import as_transition_prior
 from bayes_rmab.core.whittle import two_state_indices, two_state_tables, whittle_indices
 
@@ -262,8 +267,7 @@ def decision_log_likelihood(
 
     rewards: (N, M) -> (J, H, N), one value per (trajectory, step, arm) under ``"bernoulli"`` (log p
     or log(1 - p) of that arm's action); (J, H), one per step, under ``"exact_k"`` (the observed
-    K-subset has no per-arm terms; a partly reviewed step: the sum of its reviewed decisions' Bernoulli
-    terms).  An unreviewed decision's value is 0.  Same arguments, clamping and ``-inf`` (where some
+    K-subset has no per-arm terms; a partly reviewed step: the law's marginal of its reviewed decisions).  An unreviewed decision's value is 0.  Same arguments, clamping and ``-inf`` (where some
     arm is not indexable) as `trajectory_log_likelihood`, which equals this summed over every axis but
     the first.
     """
@@ -307,14 +311,30 @@ def _decision_log_likelihood(rewards, data, temperature, kind, min_probability):
         values = jnp.zeros(scores.shape[:-1] if kind == "exact_k" else scores.shape, scores.dtype)  # all pulled: certain
     elif kind == "exact_k":
         values = k_subset_log_prob(scores, data.actions, data.budget, temperature=temperature)  # (J, H)
-        if data.observed is not None:  # partly reviewed steps: their reviewed decisions' Bernoulli terms
-            terms = _bernoulli_terms(scores, data.actions, data.budget, _bound(min_probability), temperature,
-                                     data.observed)[0]
-            values = jnp.where(jnp.all(data.observed > 0, axis=-1), values, jnp.sum(terms, axis=-1))
+        if data.observed is not None:
+            values = jnp.where(jnp.all(data.observed > 0, axis=-1), values,
+                               _partial_k_subset(scores, data, temperature, min_probability))
     else:
         values = _bernoulli_terms(scores, data.actions, data.budget, _bound(min_probability), temperature,
                                   data.observed)[0]
     return jnp.where(indexable, values, -jnp.inf)
+
+
+def _partial_k_subset(scores, data, temperature, min_probability):
+    """Each step's log-probability of its reviewed decisions under the K-subset law (module docstring).
+    scores: (J, H, N) -> (J, H)."""
+    budget, n = data.budget, scores.shape[-1]
+    reviewed = data.observed > 0
+    if n * budget > EXACT_K_RECURSION_MAX:  # the fallback: the reviewed decisions' Bernoulli terms
+        terms = _bernoulli_terms(scores, data.actions, budget, _bound(min_probability), temperature, data.observed)[0]
+        return jnp.sum(terms, axis=-1)
+    logits = scores / temperature
+    pulled = reviewed & (data.actions > 0)
+    log_zero = jnp.finfo(logits.dtype).min / 4  # excludes a reviewed arm from e_j(U), finite for the gradient
+    unreviewed, _ = log_elementary_symmetric_prefixes(jnp.where(reviewed, log_zero, logits), budget)  # (J, H, K+1)
+    need = jnp.clip(budget - jnp.sum(pulled, axis=-1), 0, budget)
+    log_e_unreviewed = jnp.take_along_axis(unreviewed, need[..., None], axis=-1)[..., 0]
+    return jnp.sum(jnp.where(pulled, logits, 0), axis=-1) + log_e_unreviewed - log_elementary_symmetric(logits, budget)
 
 
 @partial(jax.jit, static_argnums=(3, 4))

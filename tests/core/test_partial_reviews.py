@@ -4,8 +4,9 @@ and the experts' decisions file.
 Reference (`masked_reference`), written for this test only: Python loops over every step and every
 *reviewed* arm, the soft top-k threshold of the step by SciPy's Brent root over *all* arms (an
 unreviewed arm still competes for the K calls), the clamped Bernoulli term ``a log p + (1 - a)
-log(1 - p)``, and for the exact-K kind on a fully reviewed step the observed K-subset's probability by
-listing every K-subset with itertools.  It shares no code with `bayes_rmab.core.likelihood`
+log(1 - p)``; for the exact-K kind, the probability of the step's reviewed decisions by listing every
+K-subset with itertools and adding up those that agree with every reviewed decision (on a fully
+reviewed step, only the observed one).  It shares no code with `bayes_rmab.core.likelihood`
 (no JAX, no Newton iteration, no custom derivative), so agreement to 1e-10 is a real check.
 """
 
@@ -39,10 +40,12 @@ def masked_reference(indices, states, actions, observed, budget, temperature, ki
     for j in range(n_trajectories):
         for h in range(horizon):
             scores = np.array([indices[i, states[j, h, i]] for i in range(n_arms)], dtype=np.float64)
-            if kind == "exact_k" and observed[j, h].all():
+            if kind == "exact_k":
                 logits = scores / temperature
-                chosen = [i for i in range(n_arms) if actions[j, h, i]]
-                total[j] += logits[chosen].sum() - logsumexp([logits[list(s)].sum() for s in subsets])
+                agree = [s for s in subsets if all((i in s) == bool(actions[j, h, i])
+                                                   for i in range(n_arms) if observed[j, h, i])]
+                total[j] += logsumexp([logits[list(s)].sum() for s in agree]) - logsumexp(
+                    [logits[list(s)].sum() for s in subsets])
                 continue
             lam = brentq(lambda x: expit((scores - x) / temperature).sum() - budget,
                          scores.min() - 50 * temperature, scores.max() + 50 * temperature, xtol=1e-15, maxiter=500)
@@ -170,3 +173,26 @@ def test_partial_steps_do_not_make_exact_k_the_default_unless_a_full_step_calls_
     assert resolve_kind(None, data) == "bernoulli"
     with pytest.raises(ValueError, match="of a partial review: every step reviewed in full"):
         trajectory_log_likelihood(jnp.zeros((5, 2)), data, temperature=TEMPERATURE, kind="exact_k")
+
+
+def test_exact_k_gradient_on_partial_steps_matches_finite_differences(case):
+    """d/d rewards of the exact-K likelihood (autodiff through the recursion, partial steps included)
+    against central differences of `masked_reference` (enumeration), step 1e-6; tolerance 1e-6."""
+    problem, rewards, trajectories, _, _ = case
+    data = expert_data(problem, trajectories)
+    got = jax.grad(lambda r: jnp.sum(trajectory_log_likelihood(r, data, temperature=TEMPERATURE, kind="exact_k")))(
+        jnp.asarray(rewards))
+
+    def reference(r):
+        indices = np.asarray(arm_indices(jnp.asarray(r), data))
+        return masked_reference(indices, trajectories.states, trajectories.actions, trajectories.observed_mask,
+                                problem.budget, TEMPERATURE, "exact_k").sum()
+
+    want = np.zeros_like(rewards)
+    for index in np.ndindex(rewards.shape):
+        up, down = rewards.copy(), rewards.copy()
+        up[index] += 1e-6
+        down[index] -= 1e-6
+        want[index] = (reference(up) - reference(down)) / 2e-6
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+    assert np.abs(want).max() > 1e-2
