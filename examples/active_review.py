@@ -118,7 +118,9 @@ def choose(strategy, dataset, result, observed, size, rng, seed):
     else:
         rewards = result.reward_draws()
         data = expert_data(dataset.problem, dataset.trajectories)
-        p = np.asarray(call_probabilities(rewards, data, temperature=TEMPERATURE)).reshape(len(rewards), -1)[:, free]
+        kind = str(result.idata.posterior.attrs.get("kind", "bernoulli"))
+        p = np.asarray(call_probabilities(rewards, data, temperature=TEMPERATURE, kind=kind))
+        p = p.reshape(len(rewards), -1)[:, free]
         states = np.asarray(dataset.trajectories.states[-1, -1])
         top = next_week_top_k(rewards, data, states, budget=dataset.problem.budget)
         objective = "information" if strategy == "design" else "uncertainty"

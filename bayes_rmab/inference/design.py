@@ -39,7 +39,7 @@ import numpy as np
 from jax import Array
 
 from bayes_rmab.core.likelihood import arm_indices, decision_log_likelihood, index_scores, with_transitions
-from bayes_rmab.core.topk import top_k_mask
+from bayes_rmab.core.topk import EXACT_K_RECURSION_MAX, log_elementary_symmetric, top_k_mask
 
 __all__ = ["OBJECTIVES", "QueryScores", "Design", "call_probabilities", "next_week_top_k", "query_scores",
            "choose_queries"]
@@ -68,26 +68,35 @@ class Design(NamedTuple):
     call_probability: np.ndarray  # under the posterior itself (before any answer)
 
 
-def call_probabilities(reward_draws, data, *, temperature, transition_draws=None, batch: int = 64) -> Array:
-    """Every draw's probability that the experts call each arm at each observed step.
+def call_probabilities(reward_draws, data, *, temperature, transition_draws=None, kind: str = "bernoulli",
+                       batch: int = 64) -> Array:
+    """Every draw's probability that the experts call each arm at each observed step, alone: what one
+    reviewed decision's answer is predicted to be.
 
     reward_draws: (D, N, M); data: `bayes_rmab.core.likelihood.ExpertData`; transition_draws: (D, N, M,
-    2, M) or None (``data``'s transitions) -> (D, J, H, N).  The soft top-k marginal, which is what
-    both observation models predict for one reviewed decision on its own (a partly reviewed step's
-    term, `bayes_rmab.core.likelihood`): the Bernoulli pointwise log-likelihood of "called" everywhere.
+    2, M) or None (``data``'s transitions) -> (D, J, H, N).  ``kind="bernoulli"``: the soft top-k
+    probability, i.e. the Bernoulli pointwise log-likelihood of "called"
+    (`bayes_rmab.core.likelihood.decision_log_likelihood`) everywhere.  ``kind="exact_k"``: the K-subset
+    law's inclusion probability ``d log e_K(exp(x / t)) / d (x_i / t)`` (the marginal the exact-K
+    likelihood gives a single reviewed decision), by autodiff through the recursion, up to ``N K =
+    EXACT_K_RECURSION_MAX``; above it the soft top-k probability, as the likelihood does.
     """
     called = dataclasses.replace(data, actions=jnp.ones_like(data.actions), observed=None, exactly_k=False)
     rewards = jnp.asarray(reward_draws)
     transitions = None if transition_draws is None else jnp.asarray(transition_draws, rewards.dtype)
+    exact = kind == "exact_k" and data.shape[-1] * data.budget <= EXACT_K_RECURSION_MAX and data.budget < data.shape[-1]
     return _call_probabilities(rewards, transitions, called, jnp.asarray(temperature, rewards.dtype),
-                               batch=int(max(1, min(batch, rewards.shape[0]))))
+                               batch=int(max(1, min(batch, rewards.shape[0]))), exact=bool(exact))
 
 
-@partial(jax.jit, static_argnames="batch")
-def _call_probabilities(rewards, transitions, data, temperature, *, batch):
+@partial(jax.jit, static_argnames=("batch", "exact"))
+def _call_probabilities(rewards, transitions, data, temperature, *, batch, exact):
     def one(inputs):
         reward, transition = inputs
         at = data if transition is None else with_transitions(data, transition)
+        if exact:
+            logits = index_scores(arm_indices(reward, at), at.states) / temperature
+            return jax.grad(lambda x: jnp.sum(log_elementary_symmetric(x, at.budget)))(logits)
         return jnp.exp(decision_log_likelihood(reward, at, temperature=temperature, kind="bernoulli"))
 
     return jax.lax.map(one, (rewards, transitions), batch_size=batch)

@@ -99,8 +99,9 @@ def next_reviews(dataset: RMABDataset, result, *, queries: int = 30, objective: 
         raise ValueError(f"--queries {queries} is more than the {flat.size} decisions not yet asked about")
     problem, trajectories = dataset.problem, dataset.trajectories
     data = expert_data(problem, trajectories)
+    kind = str(result.idata.posterior.attrs.get("kind", "bernoulli"))
     probability = np.asarray(call_probabilities(rewards, data, temperature=float(temperature),
-                                                transition_draws=transitions))
+                                                transition_draws=transitions, kind=kind))
     probability = probability.reshape(probability.shape[0], -1)[:, flat]
     top = next_week_top_k(rewards, data, last_states(dataset), budget=problem.budget, transition_draws=transitions)
     design = choose_queries(probability, top, size=queries, objective=objective, scenarios=scenarios, seed=seed)

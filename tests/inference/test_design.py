@@ -89,8 +89,8 @@ def test_decision_objective_prefers_the_query_that_moves_the_plan():
 
 
 def test_call_probabilities_are_the_policy_probabilities():
-    """Against `policy_probabilities` (the soft top-k directly), per draw, 1e-9; and the plan indicator
-    calls exactly K per draw."""
+    """Against `policy_probabilities` (the soft top-k directly), per draw, 1e-9; the plan indicator
+    calls exactly K per draw; the exact-K inclusion probabilities against enumeration, 1e-9."""
     rng = np.random.default_rng(3)
     transitions = np.zeros((4, 2, 2, 2))
     transitions[:, :, 0] = [[0.7, 0.3], [0.4, 0.6]]
@@ -104,6 +104,18 @@ def test_call_probabilities_are_the_policy_probabilities():
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
     top = np.asarray(next_week_top_k(draws, data, states[0, -1], budget=2))
     assert top.shape == (5, 4) and (top.sum(-1) == 2).all()
+    # exact K: each arm's inclusion probability, against a sum over the K-subsets that hold it
+    from itertools import combinations
+
+    from bayes_rmab.core.likelihood import arm_indices, index_scores
+
+    inclusion = np.asarray(call_probabilities(draws, data, temperature=0.1, kind="exact_k"))
+    for d in (0, 4):
+        logits = np.asarray(index_scores(arm_indices(jnp.asarray(draws[d]), data), data.states)) / 0.1
+        for h in range(3):
+            weights = {s: np.exp(logits[0, h, list(s)].sum()) for s in combinations(range(4), 2)}
+            want = [sum(w for s, w in weights.items() if i in s) / sum(weights.values()) for i in range(4)]
+            np.testing.assert_allclose(inclusion[d, 0, h], want, rtol=1e-9, atol=1e-12)
 
 
 def test_bad_arguments_raise():
