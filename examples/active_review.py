@@ -19,7 +19,8 @@ random choice of K is 0 and the true rewards' plan is 1 (one-step value: the exp
 next week's states plus the value of each called beneficiary's expected move; see `plan_value`).
 
 The transitions are estimated from the logs (`estimate_transitions`) and held fixed at their posterior
-mean in every fit, the same for every strategy.  Rows go to ``active_review_runs.csv`` as they finish;
+mean in every fit, the same for every strategy (``--transitions true``: the true ones, to tell the
+design's effect on coverage from the transition estimate's).  Rows go to ``active_review_runs.csv`` as they finish;
 ``--summarise`` writes ``active_review.csv`` (mean and standard error over datasets per strategy and
 number of queries) and the figure.
 
@@ -57,6 +58,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--samples", type=int, default=400)
     parser.add_argument("--strategies", nargs="+", default=list(STRATEGIES), choices=STRATEGIES)
+    parser.add_argument("--transitions", choices=("estimated", "true"), default="estimated",
+                        help="fit with the transitions estimated from the logs (default) or the true ones")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument("--summarise", action="store_true", help="only summarise the runs file")
@@ -74,10 +77,12 @@ def build(seed, args):
     from bayes_rmab.core.problem import RMAB, Trajectories
     from bayes_rmab.workflow.ingest import estimate_transitions, read_expert_decisions
 
-    logs, experts_path, rewards, _, budget = simulate_programme(seed, per_group=args.per_group, weeks=args.weeks)
+    logs, experts_path, rewards, true_transitions, budget = simulate_programme(seed, per_group=args.per_group,
+                                                                               weeks=args.weeks)
     answers = read_expert_decisions(experts_path, logs, budget=budget)  # the experts' decision everywhere
     experts_path.unlink()
-    problem = RMAB(estimate_transitions(logs).transitions, budget, 0.95)
+    transitions = true_transitions if args.transitions == "true" else estimate_transitions(logs).transitions
+    problem = RMAB(transitions, budget, 0.95)
     observed = np.zeros(answers.states.shape, bool)
     observed[:, : args.initial_weeks] = True
     dataset = RMABDataset(problem, Trajectories(answers.states, np.where(observed, answers.actions, 0), 2, budget,
@@ -204,6 +209,13 @@ def summarise(rows) -> list[dict]:
                 values = np.array([float(r[name]) for r in mine])
                 row[name] = round(float(np.nanmean(values)), 4)
                 row[name + "_se"] = round(float(np.nanstd(values, ddof=1) / np.sqrt(len(values))), 4) if len(values) > 1 else ""
+            # the width against random's on the same datasets (paired: the datasets differ far more than strategies)
+            random = {r["dataset"]: float(r["group_width"]) for r in rows
+                      if r["strategy"] == "random" and int(r["queries"]) == queries}
+            paired = np.array([float(r["group_width"]) - random[r["dataset"]] for r in mine if r["dataset"] in random])
+            row["width_minus_random"] = round(float(paired.mean()), 4) if paired.size else ""
+            row["width_minus_random_se"] = (round(float(paired.std(ddof=1) / np.sqrt(paired.size)), 4)
+                                            if paired.size > 1 else "")
             table.append(row)
     return table
 
