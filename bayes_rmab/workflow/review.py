@@ -56,12 +56,17 @@ class ReviewForm(NamedTuple):
 
 def review_candidates(dataset: RMABDataset) -> np.ndarray:
     """(J, H, N) bool: the decisions a review may ask about, in the original trajectories (the first
-    ``J - len(review_sources)``), less those an earlier round asked."""
+    ``J - len(review_sources)``), less those an earlier round asked.  When the originals are themselves
+    a partial review, the decisions the experts already reviewed there are left out too; when they are
+    reviewed in full (e.g. the experts' edit of the logged weeks, made by a rule), every decision is a
+    candidate: the experts' own answer is new information."""
     sources = review_sources(dataset)
     observed = dataset.trajectories.observed_mask
     n_original = observed.shape[0] - len(sources)
     candidates = np.zeros(observed.shape, bool)
     candidates[:n_original] = True
+    if not observed[:n_original].all():
+        candidates[:n_original] &= ~observed[:n_original]
     for t, source in enumerate(sources):
         candidates[source] &= ~observed[n_original + t]
     return candidates

@@ -124,3 +124,5 @@ def test_the_model_check_runs_on_the_weeks_reviewed_in_full(dataset, tmp_path):
     from dataclasses import replace
 
     assert reviewed_in_full(replace(dataset, trajectories=partial)) is None
+    # a partial review's own reviewed decisions are not asked again; its unreviewed one is
+    assert review_candidates(replace(dataset, trajectories=partial)).tolist() == (~observed).tolist()
