@@ -6,7 +6,8 @@ column, `add_reviews` (``bayes-rmab add-reviews``) appends the answers to the da
 uses them.
 
 Candidates are the decisions of the dataset's own trajectories, at their states (the logged weeks, for
-the experts' edit of the logs) that no earlier round has asked.  The answers become new trajectories,
+the experts' edit of the logs), that no earlier round has asked and, when those trajectories are a
+partial review, that the experts have not reviewed yet (`review_candidates`).  The answers become new trajectories,
 one per original trajectory asked about, repeating its states, with only the answered decisions
 reviewed (`bayes_rmab.core.problem.Trajectories.observed`): a question left blank is unknown, never
 "not called".  The dataset attribute ``review_sources`` lists, for each such trajectory, its original.
