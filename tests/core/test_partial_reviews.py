@@ -25,8 +25,7 @@ from bayes_rmab.core.data import RMABDataset, load_dataset, save_dataset
 from bayes_rmab.core.likelihood import (
     arm_indices, decision_log_likelihood, expert_data, resolve_kind, trajectory_log_likelihood,
 )
-from bayes_rmab.core.problem import Trajectories
-from bayes_rmab.core.simulate import random_rewards, random_rmab
+from bayes_rmab.core.problem import RMAB, Trajectories
 
 TEMPERATURE = 0.05
 CLAMP = 1e-10
@@ -61,10 +60,11 @@ def masked_reference(indices, states, actions, observed, budget, temperature, ki
 def case():
     """N = 5, M = 2, K = 2, J = 2, H = 4; each step calls exactly K of its arms, then some decisions
     are masked: step (0, 1) has one unreviewed arm, (1, 2) three, (1, 3) all but one; the rest are full."""
-    key_problem, key_rewards = jax.random.split(jax.random.key(3))
-    problem = random_rmab(key_problem, 5, 2, budget=2, discount=0.9)
-    rewards = np.asarray(random_rewards(key_rewards, 5, 2))
     rng = np.random.default_rng(3)
+    # each arm: P(engaged next) from (state, action), a call always helps; rewards (0, r) with r > 0
+    to_engaged = np.sort(rng.uniform(0.05, 0.95, (5, 2, 2)), axis=-1)
+    problem = RMAB(np.stack([1 - to_engaged, to_engaged], axis=-1), 2, 0.9)
+    rewards = np.stack([np.zeros(5), rng.uniform(0.2, 1.0, 5)], axis=1)
     shape = (2, 4, 5)
     states = rng.integers(0, 2, size=shape)
     truth = (rng.random(shape).argsort(-1) < 2).astype(int)  # what the experts would have done everywhere
