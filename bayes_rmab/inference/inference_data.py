@@ -167,9 +167,11 @@ def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, 
     steps = ["trajectory", "time", "arm"]
     dims.update({name: steps[: np.ndim(value) - 2] if level != "site" else ["trajectory"]
                  for name, value in (log_lik or {}).items()})
-    dims.update(rewards=["arm", "reward_state"], states=steps, actions=steps, true_rewards=["arm", "state"],
+    dims.update(rewards=["arm", "reward_state"], states=steps, actions=steps, observed=steps, true_rewards=["arm", "state"],
                 anchored_rewards=["arm"], **site_dims(data.transition_prior))
     constant = {"states": np.asarray(data.states), "transitions": np.asarray(data.transitions)}
+    if data.observed is not None:  # a partial review: observed_data's actions are placeholders where this is 0
+        constant["observed"] = np.asarray(data.observed, dtype=np.int8)
     if anchored:
         constant["anchored_rewards"] = np.zeros(rewards.shape[2], rewards.dtype)
     if dataset.true_rewards is not None:

@@ -47,7 +47,8 @@ class FitResult:
             states, at up to 100 evenly spaced posterior draws (``draw`` names them), for ``az.plot_ppc``
         ``observed_data``
             ``actions``; ``constant_data``: ``states``, ``transitions``, ``anchored_rewards`` (the
-            fixed state-0 reward) and ``true_rewards`` when known
+            fixed state-0 reward), ``true_rewards`` when known, and ``observed`` (1 where the experts
+            reviewed the decision) for a partial review, where ``actions`` holds a placeholder 0
         ``sample_stats``, ``fit_history``
             NUTS statistics; MAP: loss and gradient norm per epoch, why it stopped in its attrs; VI:
             loss per step; both: the callback's values at the start and after every step
