@@ -11,7 +11,9 @@ import numpy as np
 from jax import Array
 
 from bayes_rmab.core.problem import RMAB, Trajectories, parse_initial_states
-from bayes_rmab.core.topk import log_elementary_symmetric_prefixes, soft_topk, top_k_mask
+from bayes_rmab.core.topk import (
+    EXACT_K_RECURSION_MAX, log_elementary_symmetric_prefixes, soft_topk, top_k_mask, topk_threshold,
+)
 from bayes_rmab.core.whittle import whittle
 
 __all__ = [
@@ -22,6 +24,7 @@ __all__ = [
     "start_states",
     "sample_actions",
     "sample_k_subset",
+    "sample_k_subset_split",
     "flat_draws",
     "SAMPLINGS",
 ]
@@ -176,6 +179,10 @@ def sample_actions(key, scores: Array, budget: int, *, temperature, sampling: st
     ``sampling``: ``"bernoulli"`` (each arm with its soft top-k probability), ``"exact_k"`` (exactly
     ``budget`` arms, ``P(A) ∝ exp(sum_{i in A} scores_i / temperature)``), ``"top_k"`` (the ``budget``
     largest scores, ties at random).  Every row of the leading axes gets its own randomness.
+
+    ``"exact_k"`` samples by the recursion (`sample_k_subset`, O(N K) time and memory) up to ``N K =
+    EXACT_K_RECURSION_MAX``, the likelihood's own switch, and above it by `sample_k_subset_split`
+    (the same law, O(N) memory).
     """
     if sampling == "bernoulli":
         p = soft_topk(scores, budget, temperature=temperature)
@@ -190,8 +197,11 @@ def sample_actions(key, scores: Array, budget: int, *, temperature, sampling: st
         chosen = top_k_mask(jnp.take_along_axis(rows, order, axis=-1), budget)
         index = jnp.arange(rows.shape[0])[:, None]
         actions = jnp.zeros(rows.shape, jnp.int32).at[index, order].set(chosen.astype(jnp.int32))
-    else:
+    elif rows.shape[-1] * budget <= EXACT_K_RECURSION_MAX:
         actions = jax.vmap(sample_k_subset, in_axes=(0, 0, None))(keys, rows / temperature, budget)
+    else:
+        # one row at a time: each row's rejection loop stops at its own acceptance, not at the slowest row's
+        actions = jax.lax.map(lambda row: sample_k_subset_split(row[0], row[1], budget), (keys, rows / temperature))
     return actions.reshape(scores.shape)
 
 
@@ -205,12 +215,76 @@ def sample_k_subset(key, logits, k) -> Array:
     _, before = log_elementary_symmetric_prefixes(logits, k)  # (N, k+1): log e_j over arms < i
     uniforms = jax.random.uniform(key, (n,), logits.dtype)
 
-    def pick(remaining, inputs):
-        logit, table_before, u = inputs
-        total = jnp.logaddexp(table_before[remaining], table_before[jnp.maximum(remaining - 1, 0)] + logit)
-        include_log_p = jnp.where(remaining > 0, table_before[jnp.maximum(remaining - 1, 0)] + logit - total, -jnp.inf)
-        take = jnp.log(u) < include_log_p
-        return remaining - take.astype(jnp.int32), take.astype(jnp.int32)
-
-    _, chosen = jax.lax.scan(pick, jnp.int32(k), (logits, before, uniforms), reverse=True)
+    _, chosen = jax.lax.scan(_pick, jnp.int32(k), (logits, before, uniforms), reverse=True)
     return chosen
+
+
+def _pick(remaining, inputs):
+    """One backward step of the recursion's sampler: include arm ``i`` with probability
+    ``exp(logit_i) e_{r-1}(arms < i) / e_r(arms <= i)``, ``r = remaining`` arms still to pick."""
+    logit, table_before, u = inputs
+    total = jnp.logaddexp(table_before[remaining], table_before[jnp.maximum(remaining - 1, 0)] + logit)
+    include_log_p = jnp.where(remaining > 0, table_before[jnp.maximum(remaining - 1, 0)] + logit - total, -jnp.inf)
+    take = jnp.log(u) < include_log_p
+    return remaining - take.astype(jnp.int32), take.astype(jnp.int32)
+
+
+# arms of the exactly sampled core of `sample_k_subset_split`: a (core, core + 1) recursion table per row
+SPLIT_CORE = 512
+# proposals before `sample_k_subset_split` gives up (and returns a count other than k, which callers check)
+SPLIT_MAX_TRIES = 10_000
+
+
+def sample_k_subset_split(key, logits, k, *, core: int = SPLIT_CORE, max_tries: int = SPLIT_MAX_TRIES) -> Array:
+    """One draw of exactly ``k`` arms with ``P(A) ∝ exp(sum_{i in A} logits_i)``, in O(N) memory.
+    logits: (N,) -> (N,) int32.  The law of `sample_k_subset`, not its random numbers.
+
+    The law is that of independent pulls ``x_i ~ Bernoulli(p_i)``, ``p_i = sigmoid(logits_i - lam)``
+    for any ``lam``, conditioned on ``sum x = k``; ``lam`` is the soft top-k threshold (``sum p = k``).
+    The ``core`` arms with the largest ``p (1 - p)`` (the undecided ones; a choice that depends on
+    the logits only) are set apart as ``S``, the rest are ``R``.  Conditioned on the count,
+    ``P(x_R) ∝ Bernoulli(x_R) P(sum x_S = k - sum x_R)``, so ``x_R`` is drawn by rejection: propose
+    independent pulls, accept with probability ``P_S(k - sum x_R) / max_j P_S(j)`` (``P_S``, the
+    count law of the core, exactly by the recursion over its arms).  Then ``x_S`` is drawn given its
+    count ``k - sum x_R`` by the recursion (`sample_k_subset`'s backward pass).  Both steps are
+    exact.  A proposal is accepted with probability ``P(sum x = k) / max_j P_S(j)``, about the square
+    root of the core's share of the count's variance (near 1 when few arms are undecided, 0.1 to 0.5
+    otherwise; the core holds at least ``core / N`` of the variance, so at least about
+    ``sqrt(core / N)``: 0.07 at N = 100,000).  After ``max_tries`` rejections (probability below 1e-20
+    up to N = 10^8) the last proposal is returned as it is, with a count other than ``k``, which a
+    caller can check.
+    """
+    n = logits.shape[0]
+    dtype = logits.dtype
+    if k <= 0 or k >= n:
+        return jnp.full(n, int(k >= n), jnp.int32)
+    core = min(int(core), n)
+    z = logits - topk_threshold(logits, k, jnp.asarray(1.0, dtype))
+    p = jax.nn.sigmoid(z)
+    _, members = jax.lax.top_k(p * (1 - p), core)  # (core,)
+    z_core = z[members]
+    final, before = log_elementary_symmetric_prefixes(z_core, core)  # (core + 1,), (core, core + 1)
+    log_count = final - jnp.sum(jax.nn.softplus(z_core))  # log P(sum x_S = j), j = 0..core
+    log_accept = log_count - jnp.max(log_count)
+    rest = p.at[members].set(0.0)  # the pull probabilities of R
+    propose_key, core_key = jax.random.split(key)
+
+    def propose(state):
+        tries, _, _, _ = state
+        pulls_key, accept_key = jax.random.split(jax.random.fold_in(propose_key, tries))
+        pulls = (jax.random.uniform(pulls_key, (n,), dtype) < rest).astype(jnp.int32)
+        need = jnp.int32(k) - jnp.sum(pulls, dtype=jnp.int32)
+        possible = (need >= 0) & (need <= core)
+        accept = possible & (jnp.log(jax.random.uniform(accept_key, (), dtype)) < log_accept[jnp.clip(need, 0, core)])
+        return tries + 1, accept, pulls, need
+
+    def rejected(state):
+        tries, accept, _, _ = state
+        return ~accept & (tries < max_tries)
+
+    start = (jnp.int32(0), jnp.bool_(False), jnp.zeros(n, jnp.int32), jnp.int32(k))
+    _, _, pulls, need = jax.lax.while_loop(rejected, propose, start)
+    uniforms = jax.random.uniform(core_key, (core,), dtype)
+
+    _, taken = jax.lax.scan(_pick, jnp.clip(need, 0, core), (z_core, before, uniforms), reverse=True)
+    return pulls.at[members].set(taken)

@@ -22,7 +22,9 @@ from scipy import stats
 from scipy.special import logsumexp
 
 from bayes_rmab.core.problem import RMAB, Trajectories
-from bayes_rmab.core.simulate import random_rewards, random_rmab, random_transitions, rollout
+from bayes_rmab.core.simulate import (
+    random_rewards, random_rmab, random_transitions, rollout, sample_k_subset_split,
+)
 from bayes_rmab.core.topk import soft_topk
 from bayes_rmab.core.whittle import whittle_indices
 
@@ -237,6 +239,25 @@ def test_exact_k_matches_k_subset_law_by_enumeration(problem):
     assert observed.sum() == J
     assert probability.max() < 0.6  # a law worth testing, not a near-deterministic choice
     assert _chi_square_pvalue(observed, J * probability) > ALPHA
+
+
+@pytest.mark.parametrize("core", [1, 3])
+def test_split_sampler_matches_k_subset_law_by_enumeration(core):
+    """`sample_k_subset_split` (the exact-K sampler above N K = 2**17) draws the k-subset law: the 210
+    four-subsets of 10 arms against exp(sum_A x) / sum_B exp(sum_B x) listed with itertools, with a core of
+    1 arm (nearly all of it by rejection) and of 3.  Chi-square (cells expecting under 5 pooled), error
+    rate 1e-3 each."""
+    n, k, draws = 10, 4, 20_000
+    logits = np.random.default_rng(0).normal(0.0, 1.5, n).astype(np.float32)
+    sample = jax.jit(jax.vmap(lambda key: sample_k_subset_split(key, jnp.asarray(logits), k, core=core)))
+    actions = np.asarray(sample(jax.random.split(jax.random.key(core), draws)))
+    assert (actions.sum(axis=1) == k).all()
+    subsets = list(itertools.combinations(range(n), k))
+    log_weights = np.array([logits[list(s)].sum() for s in subsets], dtype=np.float64)
+    probability = np.exp(log_weights - logsumexp(log_weights))
+    codes = {s: i for i, s in enumerate(subsets)}
+    observed = np.bincount([codes[tuple(np.flatnonzero(row))] for row in actions], minlength=len(subsets))
+    assert _chi_square_pvalue(observed, draws * probability) > ALPHA
 
 
 @pytest.mark.parametrize("sampling", ["bernoulli", "top_k"])
