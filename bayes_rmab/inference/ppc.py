@@ -27,30 +27,23 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from functools import partial
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
 from bayes_rmab.core.data import RMABDataset
 from bayes_rmab.core.files import atomic_path
-from bayes_rmab.core.likelihood import KINDS, arm_indices, expert_data, index_scores, with_transitions
-from bayes_rmab.inference.modelling import encode_groups
-from bayes_rmab.inference.tracking import Progress, progress_mode
+from bayes_rmab.core.likelihood import KINDS, expert_data
 from bayes_rmab.core.problem import RMAB, Trajectories
-from bayes_rmab.core.simulate import sample_actions
+from bayes_rmab.inference.modelling import encode_groups
+from bayes_rmab.inference.ppc_simulation import decision_cells, posterior_transitions, simulate_checks
 
 __all__ = ["PPCResult", "posterior_predictive_check", "CHECKS", "COLUMNS"]
 
 CHECKS = ("share called", "calls per step", "steps over the budget")
 COLUMNS = ("check", "group", "state", "time", "decisions", "observed", "predictive_mean", "q05", "q95", "p_value")
 ALL = "all"  # the group label of rows pooled over every arm
-# simulated (draw, J, H, N) values held in memory at once, at most
-_BATCH_ELEMENTS = 2**24
-_MAX_BATCH = 50  # divides the default num_draws=200: no padded draws
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -221,6 +214,7 @@ def posterior_predictive_check(
     groups=None,
     num_draws: int = 200,
     seed: int = 0,
+    chunk: int | None = None,
 ) -> PPCResult:
     """Simulate expert actions from the posterior at the observed states and compare them with the data.
 
@@ -235,6 +229,8 @@ def posterior_predictive_check(
     num_draws : simulations; a posterior with more draws is subsampled without replacement, one with
         fewer (MAP) is cycled through
     seed : the draw subsample and every simulated action follow from it
+    chunk : simulations run together (memory grows with it, the results do not change); None: as many as
+        keep 2**24 simulated decisions (`bayes_rmab.inference.ppc_simulation`)
 
     Returns
     -------
@@ -271,18 +267,23 @@ def posterior_predictive_check(
         draws = np.sort(rng.choice(available, size=num_draws, replace=False))
     else:
         draws = np.resize(np.arange(available), num_draws)
-    segments, n_segments = _segments(data.states, group_codes, m)
+    segments, n_segments = decision_cells(data.states, group_codes, m)
     j, h, _ = data.shape
-    transition_draws = _transition_draws(result, problem)
-    counts, pulls, finite = _simulate_draws(
-        reward_draws[draws], None if transition_draws is None else transition_draws[draws], seed, data,
-        jnp.asarray(segments), temperature, kind=kind, n_segments=n_segments,
+    counts, pulls, finite = simulate_checks(
+        reward_draws, posterior_transitions(result, problem), draws, seed, data, segments, temperature,
+        kind=kind, n_cells=n_segments, chunk=chunk,
     )
     if not finite.all():
         bad = draws[~finite]
         raise ValueError(
             f"posterior draws {np.unique(bad)[:10].tolist()} make some arms non-indexable (their Whittle "
             "indices are undefined), so the soft Whittle policy cannot be simulated for them"
+        )
+    if kind == "exact_k" and (pulls != problem.budget).any():
+        raise RuntimeError(
+            f"the exact-K sampler gave up on {int((pulls != problem.budget).sum())} simulated steps (it pulled "
+            f"other than K = {problem.budget} arms; bayes_rmab.core.simulate.sample_k_subset_split); "
+            "run the check again with another seed"
         )
     counts = np.asarray(counts, dtype=np.float64)  # (D, segments)
     simulated_pulls = np.asarray(pulls, dtype=np.int32)  # (D, J, H)
@@ -393,88 +394,6 @@ def _state_column(values: list):
     if all(isinstance(value, (int, np.integer)) and not isinstance(value, bool) for value in present):
         return pd.array(values, dtype="Int64")
     return pd.array([None if value is None else str(value) for value in values], dtype=object)
-
-
-def _segments(states, group_codes, n_states) -> tuple[np.ndarray, int]:
-    """The cells of every (trajectory, step, arm) decision: its state, then its (group, state).
-
-    Pooled cells are ``0..M-1``; the cell of group ``g`` and state ``s`` is ``M + g M + s``.  A decision
-    counts once in each family, so the result is the flattened (J, H, N) cells of one family followed by
-    those of the next: ``(families * J * H * N,)``.
-    """
-    states = np.asarray(states, np.int32)
-    if group_codes is None:
-        return states.ravel(), n_states
-    n_groups = int(group_codes.max()) + 1
-    grouped = n_states + group_codes[None, None, :] * n_states + states
-    return np.concatenate([states.ravel(), grouped.ravel()]), n_states * (1 + n_groups)
-
-
-def _transition_draws(result, problem) -> np.ndarray | None:
-    """(draws, N, M, 2, M) transitions of each posterior draw when the fit inferred them, else None."""
-    draws = getattr(result, "transition_draws", lambda: None)()
-    if draws is None:
-        return None
-    draws = np.asarray(draws)
-    if draws.shape[1:] != np.shape(problem.transitions):
-        raise ValueError(
-            f"the posterior's transition draws have shape {draws.shape}; expected (draws, *{np.shape(problem.transitions)}) "
-            "to match the problem"
-        )
-    return draws
-
-
-def _simulate_draws(rewards, transitions, seed, data, segments, temperature, *, kind, n_segments):
-    """Every draw, in batches of a fixed size under ``vmap``.  rewards: (D, N, M) NumPy; transitions:
-    (D, N, M, 2, M) each draw's (joint and cut fits) or None (the data's, taken as known).
-
-    The batch size depends only on the data's shape, not on ``D`` (the last batch is padded with
-    repeats, whose results are dropped), so checks of same-shaped data with any number of draws
-    share one compilation.  Each simulation has its own key from ``seed``.
-    """
-    j, h, n = data.shape
-    batch = int(min(_MAX_BATCH, max(1, _BATCH_ELEMENTS // (j * h * n))))
-    total = rewards.shape[0]
-    padded = -(-total // batch) * batch
-    rewards = jnp.asarray(np.resize(rewards, (padded,) + rewards.shape[1:]))
-    if transitions is not None:
-        transitions = jnp.asarray(np.resize(transitions, (padded,) + transitions.shape[1:]), rewards.dtype)
-    keys = jax.random.split(jax.random.key(seed), padded)
-    temperature = jnp.asarray(temperature, rewards.dtype)
-    outputs = []
-    # no bar on a terminal (the command line's own steps show there); off one, a line a minute
-    with Progress(padded, "heartbeat" if progress_mode(None) == "heartbeat" else None, "predictive check") as bar:
-        for start in range(0, padded, batch):
-            outputs.append(jax.device_get(_simulate_batch(
-                rewards[start : start + batch], None if transitions is None else transitions[start : start + batch],
-                keys[start : start + batch], data, segments, temperature, kind=kind, n_segments=n_segments,
-            )))
-            bar.update(batch)
-    return tuple(np.concatenate([np.asarray(part[k]) for part in outputs])[:total] for k in range(3))
-
-
-@partial(jax.jit, static_argnames=("kind", "n_segments"))
-def _simulate_batch(rewards, transitions, keys, data, segments, temperature, *, kind, n_segments):
-    if transitions is None:
-        return jax.vmap(
-            lambda r, key: _simulate_draw(r, key, data, segments, temperature, kind=kind, n_segments=n_segments)
-        )(rewards, keys)
-    return jax.vmap(
-        lambda r, p, key: _simulate_draw(
-            r, key, with_transitions(data, p), segments, temperature, kind=kind, n_segments=n_segments
-        )
-    )(rewards, transitions, keys)
-
-
-def _simulate_draw(rewards, key, data, segments, temperature, *, kind, n_segments):
-    """One posterior draw: simulated pull counts per cell (segments,), pulls per step (J, H), finite ()."""
-    scores = index_scores(arm_indices(rewards, data), data.states)  # (J, H, N)
-    finite = jnp.isfinite(scores).all()
-    actions = sample_actions(key, scores, data.budget, temperature=temperature, sampling=kind)
-    flat = actions.ravel()
-    flat = jnp.tile(flat, segments.shape[0] // flat.shape[0])  # one copy per family of cells
-    counts = jax.ops.segment_sum(flat, segments, num_segments=n_segments)
-    return counts, actions.sum(-1), finite
 
 
 def _axes(ax, *, width):

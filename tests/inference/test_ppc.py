@@ -301,6 +301,29 @@ def test_draws_are_subsampled_reproducibly(tiny):
     assert not np.array_equal(first.simulated_pulls, other.simulated_pulls)
 
 
+def test_chunks_of_draws_do_not_change_the_results(tiny):
+    """The simulations run in chunks of draws (bounded memory); chunks of 4 (the last one padded) give
+    what one chunk of all 10 gives (the default here: one chunk of 50, padded), simulation by
+    simulation, with each draw's own transitions (a joint fit)."""
+    problem, trajectories, reward_draws, groups = tiny
+    rng = np.random.default_rng(5)
+    drawn = np.stack([random_transitions(rng, 3, 3) for _ in range(3)])  # (3, N, M, 2, M)
+    for transitions, rewards in zip(drawn, reward_draws):
+        assert non_indexable_arms(transitions, rewards, problem.discount).size == 0
+    idata = az.from_dict(
+        posterior={"rewards": reward_draws[None], "transitions": drawn[None]},
+        dims={"rewards": ["arm", "state"], "transitions": ["arm", "state", "action", "next_state"]},
+    )
+    idata.posterior.attrs.update(temperature=TEMPERATURE, kind="bernoulli")
+    check = partial(posterior_predictive_check, FitResult(idata, "nuts", "monotone", []), problem, trajectories,
+                    groups=groups, num_draws=10, seed=2)
+    whole, chunked = check(), check(chunk=4)
+    assert len(np.unique(whole.draws)) == 3
+    np.testing.assert_array_equal(chunked.simulated_pulls, whole.simulated_pulls)
+    np.testing.assert_array_equal(chunked.simulated, whole.simulated)
+    pd.testing.assert_frame_equal(chunked.table, whole.table)
+
+
 def test_bad_inputs_say_what_is_wrong(tiny):
     problem, trajectories, reward_draws, groups = tiny
     result = fake_fit(reward_draws)

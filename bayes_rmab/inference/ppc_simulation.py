@@ -1,0 +1,138 @@
+"""The simulations of the posterior predictive check (`bayes_rmab.inference.ppc`), in bounded memory.
+
+The draws go through in chunks of a fixed size under ``vmap``, and only a chunk's draws are ever
+gathered (the rewards and, when the fit inferred them, the transitions of the draws it simulates),
+so the memory of a check does not grow with the number of simulations: at most `CHUNK_ELEMENTS`
+simulated ``(J, H, N)`` decisions at a time, plus each chunk's draws.  The chunk size depends only on
+the data's shape (the last chunk is padded with repeats of its own draws, whose results are
+dropped), so checks of same-shaped data with any number of draws share one compilation.  Each
+simulation's key is its own (split once from the seed, whatever the chunks), so the results do not
+depend on the chunk size.  What comes back per simulation is small: the call counts of every cell
+and the calls of every step.
+
+Exact-K simulations above ``N K = EXACT_K_RECURSION_MAX`` use the O(N) sampler
+(`bayes_rmab.core.simulate.sample_k_subset_split`), whose memory does not grow with ``K``.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bayes_rmab.core.likelihood import ExpertData, arm_indices, index_scores, with_transitions
+from bayes_rmab.core.simulate import sample_actions
+from bayes_rmab.inference.tracking import Progress, progress_mode
+
+__all__ = ["CHUNK_ELEMENTS", "MAX_CHUNK", "chunk_size", "decision_cells", "posterior_transitions", "simulate_checks"]
+
+# simulated (draw, J, H, N) decisions held in memory at once, at most
+CHUNK_ELEMENTS = 2**24
+MAX_CHUNK = 50  # divides the default num_draws=200: no padded draws
+
+
+def chunk_size(shape: tuple[int, int, int]) -> int:
+    """Simulations run together for data of shape (J, H, N): as many as keep `CHUNK_ELEMENTS`, 1 to `MAX_CHUNK`."""
+    j, h, n = shape
+    return int(min(MAX_CHUNK, max(1, CHUNK_ELEMENTS // (j * h * n))))
+
+
+def decision_cells(states, group_codes, n_states) -> tuple[np.ndarray, int]:
+    """The cells of every (trajectory, step, arm) decision: its state, then its (group, state).
+
+    Pooled cells are ``0..M-1``; the cell of group ``g`` and state ``s`` is ``M + g M + s``.  A decision
+    counts once in each family, so the result is the flattened (J, H, N) cells of one family followed by
+    those of the next: ``(families * J * H * N,)``, and the number of cells.
+    """
+    states = np.asarray(states, np.int32)
+    if group_codes is None:
+        return states.ravel(), n_states
+    n_groups = int(group_codes.max()) + 1
+    grouped = n_states + group_codes[None, None, :] * n_states + states
+    return np.concatenate([states.ravel(), grouped.ravel()]), n_states * (1 + n_groups)
+
+
+def posterior_transitions(result, problem) -> np.ndarray | None:
+    """(draws, N, M, 2, M) transitions of each posterior draw when the fit inferred them, else None."""
+    draws = getattr(result, "transition_draws", lambda: None)()
+    if draws is None:
+        return None
+    draws = np.asarray(draws)
+    if draws.shape[1:] != np.shape(problem.transitions):
+        raise ValueError(
+            f"the posterior's transition draws have shape {draws.shape}; expected (draws, *{np.shape(problem.transitions)}) "
+            "to match the problem"
+        )
+    return draws
+
+
+def simulate_checks(reward_draws, transition_draws, draws, seed: int, data: ExpertData, cells, temperature, *,
+                    kind: str, n_cells: int, chunk: int | None = None):
+    """Simulate every requested draw, a chunk at a time.
+
+    Parameters
+    ----------
+    reward_draws : (available, N, M) NumPy, the posterior's reward draws
+    transition_draws : (available, N, M, 2, M) NumPy, each draw's transitions, or None (the data's)
+    draws : (D,) int, which posterior draw each simulation uses (repeats allowed)
+    seed : simulation ``d`` uses the ``d``-th key split from ``seed``
+    data : ExpertData (J, H, N) of the observed states
+    cells : (families * J * H * N,) int32, `decision_cells`
+    temperature : the fit's temperature
+    kind : ``"bernoulli"`` or ``"exact_k"``
+    n_cells : the number of cells
+    chunk : simulations run together; None: `chunk_size` of the data
+
+    Returns
+    -------
+    counts : (D, n_cells) simulated calls per cell
+    pulls : (D, J, H) simulated calls per step
+    finite : (D,) bool, every index of the draw defined
+    """
+    draws = np.asarray(draws)
+    total = draws.shape[0]
+    chunk = chunk_size(data.shape) if chunk is None else int(chunk)
+    keys = jax.random.split(jax.random.key(seed), total)
+    cells = jnp.asarray(cells)
+    outputs = []
+    # no bar on a terminal (the command line's own steps show there); off one, a line a minute
+    with Progress(total, "heartbeat" if progress_mode(None) == "heartbeat" else None, "predictive check") as bar:
+        for start in range(0, total, chunk):
+            mine = np.resize(np.arange(start, min(start + chunk, total)), chunk)  # padded with its own repeats
+            rewards = jnp.asarray(reward_draws[draws[mine]])
+            transitions = (None if transition_draws is None
+                           else jnp.asarray(transition_draws[draws[mine]], rewards.dtype))
+            out = jax.device_get(_simulate_chunk(
+                rewards, transitions, keys[mine], data, cells, jnp.asarray(temperature, rewards.dtype),
+                kind=kind, n_cells=n_cells,
+            ))
+            used = min(chunk, total - start)
+            outputs.append(tuple(np.asarray(part)[:used] for part in out))
+            bar.update(used)
+    return tuple(np.concatenate([part[k] for part in outputs]) for k in range(3))
+
+
+@partial(jax.jit, static_argnames=("kind", "n_cells"))
+def _simulate_chunk(rewards, transitions, keys, data, cells, temperature, *, kind, n_cells):
+    if transitions is None:
+        return jax.vmap(
+            lambda r, key: _simulate_draw(r, key, data, cells, temperature, kind=kind, n_cells=n_cells)
+        )(rewards, keys)
+    return jax.vmap(
+        lambda r, p, key: _simulate_draw(
+            r, key, with_transitions(data, p), cells, temperature, kind=kind, n_cells=n_cells
+        )
+    )(rewards, transitions, keys)
+
+
+def _simulate_draw(rewards, key, data, cells, temperature, *, kind, n_cells):
+    """One posterior draw: simulated calls per cell (n_cells,), calls per step (J, H), finite ()."""
+    scores = index_scores(arm_indices(rewards, data), data.states)  # (J, H, N)
+    finite = jnp.isfinite(scores).all()
+    actions = sample_actions(key, scores, data.budget, temperature=temperature, sampling=kind)
+    flat = actions.ravel()
+    flat = jnp.tile(flat, cells.shape[0] // flat.shape[0])  # one copy per family of cells
+    counts = jax.ops.segment_sum(flat, cells, num_segments=n_cells)
+    return counts, actions.sum(-1), finite
