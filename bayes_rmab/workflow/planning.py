@@ -18,6 +18,7 @@ name that a spreadsheet would run as a formula gets a leading ``'``.
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 from typing import NamedTuple
 
@@ -30,7 +31,7 @@ from bayes_rmab.core.problem import RMAB
 from bayes_rmab.core.topk import top_k_mask
 from bayes_rmab.core.whittle import whittle
 
-__all__ = ["CallPlan", "plan_calls"]
+__all__ = ["CHUNK_VALUES", "CallPlan", "plan_calls"]
 
 
 class CallPlan(NamedTuple):
@@ -97,6 +98,7 @@ def plan_calls(
     seed: int = 0,
     transition_draws=None,
     state_names=None,
+    chunk: int | None = None,
 ) -> CallPlan:
     """Plan the next step's calls from posterior reward draws.
 
@@ -111,6 +113,8 @@ def plan_calls(
     transition_draws : (D, N, M, 2, M) the transitions of each draw (``FitResult.transition_draws()``
         of a fit with uncertain transitions); None uses ``problem.transitions`` for every draw
     state_names : (M,) names of the states for the CSV's ``state`` column (the table keeps the numbers)
+    chunk : draws whose indices are computed together (memory grows with it, the plan does not change);
+        None: as many as keep `CHUNK_VALUES` transition values
     """
     import pandas as pd
 
@@ -140,19 +144,8 @@ def plan_calls(
         subset = np.random.default_rng(seed).choice(draws.shape[0], max_draws, replace=False)
         draws = draws[subset]
         transition_draws = None if transition_draws is None else transition_draws[subset]
-    if transition_draws is None:
-        result = jax.vmap(lambda rewards: whittle(problem.transitions, rewards, problem.discount))(jnp.asarray(draws))
-    else:
-        result = jax.vmap(lambda p, rewards: whittle(p, rewards, problem.discount))(
-            jnp.asarray(transition_draws), jnp.asarray(draws)
-        )
-    indexable = np.asarray(result.indexable)
-    if not indexable.all():
-        draw, arm = np.argwhere(~indexable)[0]
-        raise ValueError(f"arm {arm} is not indexable under posterior draw {draw}; no Whittle plan exists for it")
-    scores = np.asarray(result.indices)[:, np.arange(n), states]  # (D, N)
-    chosen = np.asarray(top_k_mask(jnp.asarray(scores), budget))  # (D, N), ties to the lower arm number
-    probability = chosen.mean(axis=0)
+    scores, called_in = _scores_by_chunk(problem, draws, transition_draws, states, budget, chunk)
+    probability = called_in / scores.shape[0]
     index_mean = scores.mean(axis=0)
     interval = np.quantile(scores, [0.05, 0.95], axis=0).T
     order = np.lexsort((-index_mean, -probability))  # by probability, then mean index
@@ -173,3 +166,51 @@ def plan_calls(
     names = None if state_names is None else tuple(str(name) for name in state_names)
     return CallPlan(table.reset_index(drop=True), called, probability, index_mean, interval, names)
 
+
+
+# transition values (draws x N x M x 2 x M) whose indices are computed together, at most
+CHUNK_VALUES = 2**22
+
+
+def _scores_by_chunk(problem, draws, transition_draws, states, budget, chunk):
+    """Each draw's index of every arm in its current state, and how many draws' top K include each arm,
+    a chunk of draws at a time (the last one padded with its own repeats: one compilation).
+
+    draws : (D, N, M); transition_draws : (D, N, M, 2, M) or None -> scores (D, N), called_in (N,) int
+    """
+    total, n, m = draws.shape
+    chunk = int(chunk) if chunk is not None else int(max(1, min(total, CHUNK_VALUES // (n * m * 2 * m))))
+    states = jnp.asarray(states)
+    fixed = jnp.asarray(problem.transitions)
+    parts, called_in = [], np.zeros(n, np.int64)
+    for start in range(0, total, chunk):
+        used = min(chunk, total - start)
+        mine = np.resize(np.arange(start, start + used), chunk)
+        scores, chosen, indexable = jax.device_get(_chunk_scores(
+            jnp.asarray(draws[mine]), fixed if transition_draws is None else jnp.asarray(transition_draws[mine]),
+            states, discount=float(problem.discount), budget=budget, per_draw=transition_draws is not None,
+        ))
+        if not np.asarray(indexable)[:used].all():
+            draw, arm = np.argwhere(~np.asarray(indexable)[:used])[0]
+            raise ValueError(f"arm {arm} is not indexable under posterior draw {start + draw}; no Whittle plan "
+                             "exists for it")
+        parts.append(np.asarray(scores)[:used])
+        called_in += np.asarray(chosen)[:used].sum(axis=0, dtype=np.int64)
+    return np.concatenate(parts), called_in
+
+
+@partial(jax.jit, static_argnames=("discount", "budget", "per_draw"))
+def _chunk_scores(rewards, transitions, states, *, discount, budget, per_draw):
+    """rewards (C, N, M), transitions (C, N, M, 2, M) (``per_draw``) or (N, M, 2, M) -> scores (C, N),
+    top-K mask (C, N) (ties to the lower arm number), indexable (C, N)."""
+    arms = jnp.arange(rewards.shape[1])
+
+    def one(r, p):
+        result = whittle(p, r, discount)
+        return result.indices[arms, states], result.indexable
+
+    if per_draw:
+        scores, indexable = jax.vmap(one)(rewards, transitions)
+    else:
+        scores, indexable = jax.vmap(lambda r: one(r, transitions))(rewards)
+    return scores, top_k_mask(scores, budget), indexable

@@ -40,6 +40,20 @@ def test_probabilities_match_a_loop_over_draws(setting):
     assert set(table["id"]) == {f"B{i}" for i in range(6)}
 
 
+def test_chunks_of_draws_do_not_change_the_plan(setting):
+    """Indices a chunk of draws at a time (bounded memory): chunks of 7 (the last padded) give the plan of
+    one chunk of all 40, number for number, with each draw's own transitions."""
+    problem, draws, states = setting
+    rng = np.random.default_rng(1)
+    transitions = np.clip(problem.transitions[None] + 0.02 * rng.normal(size=(40, *problem.transitions.shape)), 0.01, 1)
+    transitions /= transitions.sum(-1, keepdims=True)
+    whole = plan_calls(problem, draws, states, transition_draws=transitions, chunk=40)
+    chunked = plan_calls(problem, draws, states, transition_draws=transitions, chunk=7)
+    for got, want in zip(chunked[1:5], whole[1:5]):  # called, probability, index_mean, index_interval
+        np.testing.assert_array_equal(got, want)
+    assert ((whole.probability > 0) & (whole.probability < 1)).any()  # draws that disagree: a plan worth comparing
+
+
 def test_csv_is_written_atomically_and_not_overwritten(setting, tmp_path):
     """Read back: fixed decimals per column (3 for probabilities, the same for the three index columns,
     4 significant digits on the largest), each number within half a unit of its last decimal."""
