@@ -75,7 +75,7 @@ class FitResult:
 
     def reward_draws(self) -> np.ndarray:
         """All posterior draws of the reward table, (draws, N, M)."""
-        return np.asarray(self.reward_table().stack(sample=("chain", "draw")).transpose("sample", ...))
+        return _draws(self.reward_table())
 
     def reward_table(self):
         """The whole reward table of every draw, anchored state included: an ``xarray.DataArray``
@@ -88,7 +88,7 @@ class FitResult:
         when the fit took the transitions as known."""
         if "transitions" not in self.idata.posterior:
             return None
-        return np.asarray(self.idata.posterior["transitions"].stack(sample=("chain", "draw")).transpose("sample", ...))
+        return _draws(self.idata.posterior["transitions"])
 
     @property
     def transition_mode(self) -> str:
@@ -170,6 +170,14 @@ class FitResult:
         lines += [f"  stored: {note}" for note in self.storage_notes]
         lines += [f"  warning: {problem}" for problem in self.problems] or ["  diagnostics: no problems found"]
         return "\n".join(lines)
+
+
+def _draws(variable) -> np.ndarray:
+    """(chain, draw, ...) -> (chain * draw, ...), chain by chain: the order of ``stack(sample=("chain", "draw"))``
+    without its index (which took 13 times the array's memory and 8 times its time for the transitions of
+    N = 10,000 arms)."""
+    values = variable.transpose("chain", "draw", ...).values
+    return values.reshape((-1,) + values.shape[2:])
 
 
 def _reward_table(idata):

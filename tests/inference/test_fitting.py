@@ -289,6 +289,9 @@ def test_fit_result_helpers(nuts_fit):
     assert nuts_fit.rewards().shape == (N_ARMS, N_STATES)
     np.testing.assert_allclose(nuts_fit.rewards("median"), np.median(nuts_fit.reward_draws(), axis=0))
     assert nuts_fit.reward_draws().shape == (SHORT_NUTS.num_chains * SHORT_NUTS.num_samples, N_ARMS, N_STATES)
+    assert SHORT_NUTS.num_chains > 1  # draws in the order of xarray's stack over (chain, draw), chain by chain
+    stacked = nuts_fit.reward_table().stack(sample=("chain", "draw")).transpose("sample", ...).values
+    np.testing.assert_array_equal(nuts_fit.reward_draws(), stacked)
     summary = nuts_fit.summary()
     rewards = [label for label in summary.index if label.startswith("rewards[")]
     assert len(rewards) == N_ARMS * (N_STATES - 1)  # the anchored state-0 column is not reported
