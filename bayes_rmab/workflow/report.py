@@ -3,7 +3,8 @@
 `bayes_rmab.workflow.report_html.write_report` explains a fit to someone who has never heard of Whittle indices: what the
 programme's experts seem to value (the learned reward of each engagement state, as a *difference*
 from the least engaged state, since only differences are identified), per risk group and per
-beneficiary with 90% credible intervals; a forest plot; whether the fit can be trusted, in plain
+beneficiary with 90% credible intervals (every beneficiary up to 200 of them; above, the page lists the
+100 valued highest and the 100 lowest, and the CSV holds every one); a forest plot; whether the fit can be trusted, in plain
 words; a posterior predictive check; and how the learned priorities would change who gets called
 next week compared with the programme's current rule.
 

@@ -25,7 +25,7 @@ from bayes_rmab.workflow.report import (
     ALL, ModelCheck, Overview, PlanComparison, ReportNumbers, report_numbers, report_table,
 )
 
-__all__ = ["forest_plot", "model_check_plot", "render_html", "write_report"]
+__all__ = ["PAGE_BENEFICIARIES", "PAGE_CALLS", "forest_plot", "model_check_plot", "render_html", "write_report"]
 
 # ---------------------------------------------------------------------------------------------------
 # plots: sized to stay readable when the page shrinks them to a phone's width (about 390 px)
@@ -33,6 +33,10 @@ __all__ = ["forest_plot", "model_check_plot", "render_html", "write_report"]
 # beneficiaries shown by name in the forest plot: all of them up to this many, else the top and bottom half of it
 # (few enough rows that the figure stays readable at phone width)
 _FOREST_ARMS = 20
+# beneficiaries listed on the page: all of them up to this many, else the highest and lowest half of it each
+# (every one is in the CSV); calls listed in the plan's section, at most (the most certain first)
+PAGE_BENEFICIARIES = 200
+PAGE_CALLS = 200
 _FIGURE_WIDTH = 5.0  # inches; shown at most 36em (576 px) wide, so text is never enlarged past its size
 _FONT = 11
 
@@ -209,13 +213,7 @@ def render_html(numbers: ReportNumbers, *, title: str | None = None) -> str:
     )
     parts.append("<h2>Per beneficiary</h2>")
     arms = differences[differences["level"] == "beneficiary"].sort_values("mean", ascending=False, kind="stable")
-    parts.append(
-        "<details><summary>"
-        + _e(f"All {_plural(overview.n_arms, 'beneficiary', 'beneficiaries')}, highest first (also in the CSV file)")
-        + "</summary>"
-        + _differences_table(arms, point, first_column="beneficiary", with_group=True, compact=True)
-        + "</details>"
-    )
+    parts.append(_beneficiaries_html(arms, point, overview.n_arms))
 
     if numbers.uncertainty is not None:
         parts.append("<h2>Where the uncertainty comes from</h2>")
@@ -427,15 +425,42 @@ def _plan_html(plan: PlanComparison | None) -> str:
             "<p class='note'>The current rule's numbers are the expected calls per group if the programme kept "
             "calling as in its logs, given each beneficiary's current state; they need not be whole numbers.</p>"
         )
+    shown = plan.called.head(PAGE_CALLS)
     rows = [[row.id, row.risk_group, row.state, f"{100 * row.probability:.0f}%", _number(row.index_mean)]
-            for row in plan.called.itertuples()]
+            for row in shown.itertuples()]
+    if len(shown) < len(plan.called):
+        summary = (f"The {len(shown)} of the {plan.budget} beneficiaries to call most certain to be among the "
+                   "calls (all of them: bayes-rmab plan, a CSV file)")
+    else:
+        summary = f"The {plan.budget} beneficiaries to call"
     parts.append(
-        "<details><summary>" + _e(f"The {plan.budget} beneficiaries to call") + "</summary>"
+        "<details><summary>" + _e(summary) + "</summary>"
         + _table(["beneficiary", "risk group", "current state", "chance of being among the calls",
                   "priority (index) estimate"], rows)
         + "</details>"
     )
     return "".join(parts)
+
+
+def _beneficiaries_html(arms: pd.DataFrame, point: bool, n_arms: int) -> str:
+    """Every beneficiary up to `PAGE_BENEFICIARIES` of them; above, the highest and lowest half of that
+    many, and where the rest are (the CSV file): a page one reads, not a table of 100,000 rows."""
+    every = _plural(n_arms, "beneficiary", "beneficiaries")
+    if len(arms) <= PAGE_BENEFICIARIES:
+        return ("<details><summary>" + _e(f"All {every}, highest first (also in the CSV file)") + "</summary>"
+                + _differences_table(arms, point, first_column="beneficiary", with_group=True, compact=True)
+                + "</details>")
+    half = PAGE_BENEFICIARIES // 2
+    return (
+        "<p>" + _e(f"Of the {every}, the {half} valued highest and the {half} valued lowest are listed here; "
+                   f"all {n_arms:,} are in the CSV file beside this page (rows with level 'beneficiary'), "
+                   "to sort or search in a spreadsheet.") + "</p>"
+        + "<details><summary>" + _e(f"The {half} highest") + "</summary>"
+        + _differences_table(arms.head(half), point, first_column="beneficiary", with_group=True, compact=True)
+        + "</details><details><summary>" + _e(f"The {half} lowest") + "</summary>"
+        + _differences_table(arms.tail(half), point, first_column="beneficiary", with_group=True, compact=True)
+        + "</details>"
+    )
 
 
 def _differences_table(rows: pd.DataFrame, point: bool, *, first_column: str, with_group: bool = False,

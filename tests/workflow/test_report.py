@@ -135,6 +135,25 @@ def test_self_contained_and_escaped(full):
     assert "90% credible interval" in page
 
 
+def test_a_large_cohort_lists_the_top_and_bottom_and_points_to_the_csv(full, monkeypatch):
+    """Above PAGE_BENEFICIARIES the page lists the highest and lowest half of that many (here 4 of 6: the 2
+    highest and 2 lowest by estimate), and the calls up to PAGE_CALLS; every beneficiary stays in the CSV."""
+    from bayes_rmab.workflow import report_html
+
+    numbers, _, table, _ = full
+    monkeypatch.setattr(report_html, "PAGE_BENEFICIARIES", 4)
+    monkeypatch.setattr(report_html, "PAGE_CALLS", 1)
+    page = report_html.render_html(numbers)
+    arms = table[table["level"] == "beneficiary"].sort_values("mean", ascending=False, kind="stable")
+    section = page[page.index("<h2>Per beneficiary</h2>"):page.index("<h2>", page.index("<h2>Per beneficiary</h2>") + 5)]
+    listed = [name for name in arms["id"] if f"<td>{report_html._e(name)}</td>" in section]
+    assert listed == list(arms["id"].iloc[[0, 1, -2, -1]])
+    assert "all 6 are in the CSV file" in section and len(arms) == 6
+    calls = page[page.index("The 1 of the 2 beneficiaries to call most certain"):]
+    calls = calls[:calls.index("</details>")]
+    assert calls.count("<td>high</td>") == 1  # one row: the calls are the two high-risk beneficiaries
+
+
 def test_numbers_are_the_posterior_quantiles(full, dataset, draws):
     """The numbers come as data (no HTML parsed); the CSV carries them to 7 significant digits."""
     numbers, page, table, _ = full
