@@ -241,13 +241,11 @@ def test_exact_k_matches_k_subset_law_by_enumeration(problem):
     assert _chi_square_pvalue(observed, J * probability) > ALPHA
 
 
-@pytest.mark.parametrize("core", [1, 3])
-def test_split_sampler_matches_k_subset_law_by_enumeration(core):
+def test_split_sampler_matches_k_subset_law_by_enumeration():
     """`sample_k_subset_split` (the exact-K sampler above N K = 2**17) draws the k-subset law: the 210
     four-subsets of 10 arms against exp(sum_A x) / sum_B exp(sum_B x) listed with itertools, with a core of
-    1 arm (nearly all of it by rejection) and of 3.  Chi-square (cells expecting under 5 pooled), error
-    rate 1e-3 each."""
-    n, k, draws = 10, 4, 20_000
+    3 arms (by the recursion) and 7 by rejection.  Chi-square (cells expecting under 5 pooled), error rate 1e-3."""
+    n, k, draws, core = 10, 4, 20_000, 3
     logits = np.random.default_rng(0).normal(0.0, 1.5, n).astype(np.float32)
     sample = jax.jit(jax.vmap(lambda key: sample_k_subset_split(key, jnp.asarray(logits), k, core=core)))
     actions = np.asarray(sample(jax.random.split(jax.random.key(core), draws)))

@@ -215,6 +215,27 @@ def test_exact_k_simulates_exactly_k_pulls_with_softmax_marginals(tiny):
         assert abs(mean - cell.mean()) <= 5 * standard_error + 1e-12
 
 
+def test_exact_k_above_the_recursion_uses_the_split_sampler_with_the_same_law(tiny, monkeypatch):
+    """Above N K = EXACT_K_RECURSION_MAX the check samples exact-K by `sample_k_subset_split` (O(N) memory);
+    with the switch moved to 0 the tiny case goes that way (a chunk size of its own, so it is traced
+    afresh): one arm per step, marginals softmax(W[i, s_i] / t).  5 standard errors per cell."""
+    import bayes_rmab.core.simulate as simulate
+
+    problem, trajectories, reward_draws, groups = tiny
+    rewards = reward_draws[0]
+    monkeypatch.setattr(simulate, "EXACT_K_RECURSION_MAX", 0)
+    ppc = posterior_predictive_check(fake_fit(rewards, kind="exact_k"), problem, trajectories, num_draws=400, chunk=7)
+    assert (ppc.simulated_pulls == 1).all()
+    indices = np.asarray(whittle_indices(problem.transitions, rewards, problem.discount))
+    scores = indices[np.arange(3), trajectories.states] / TEMPERATURE  # (J, H, N)
+    softmax = np.exp(scores - scores.max(-1, keepdims=True))
+    softmax /= softmax.sum(-1, keepdims=True)
+    for state, decisions, mean in zip(ppc.rates["state"], ppc.rates["decisions"], ppc.rates["predictive_mean"]):
+        cell = softmax[trajectories.states == state]
+        standard_error = np.sqrt((cell * (1 - cell)).sum() / decisions**2 / 400)
+        assert abs(mean - cell.mean()) <= 5 * standard_error + 1e-12
+
+
 # --- calibration under the truth, and power against a wrong posterior -------------------------------
 
 
