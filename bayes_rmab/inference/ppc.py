@@ -20,6 +20,11 @@ A posterior predictive p-value is the share of draws whose simulated statistic i
 observed one: near 0 the experts did this more often than the posterior predicts, near 1 less
 often.  Statistics are discrete, so ties push p-values up (a cell where every simulation and the
 observation are 0 has p = 1); read them with the interval beside them.
+
+The simulations run a fixed-size chunk of draws at a time, and only the counts per cell and the
+calls per step of each come back (`bayes_rmab.inference.ppc_simulation`), so a check's memory is
+bounded at any N (1.5 GiB at N = 100,000 with the report and plan, README "Programme scale"); the
+chunk size changes no result.
 """
 
 from __future__ import annotations
