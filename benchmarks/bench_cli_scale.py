@@ -9,8 +9,9 @@ command with its defaults::
     bayes-rmab report data.nc posterior.nc --out report.html
     bayes-rmab plan data.nc posterior.nc --out plan.csv
 
-Each command runs in its own process; its wall time and its peak resident memory (``ru_maxrss`` of
-that child, from ``os.wait4``) are measured, and after it the size of every file it wrote.  A command
+Each command runs in its own process; its wall time, its CPU time (user and system, all threads: on
+a busy machine the wall time grows and this does not, much) and its peak resident memory
+(``ru_maxrss`` of that child, from ``os.wait4``) are measured, and after it the size of every file it wrote.  A command
 that fails is recorded with its exit code and its last line of error (a refusal in words, or a
 signal: ``-9`` is the kernel's out-of-memory killer or the timeout), and the commands that need its
 output are skipped.  The logs are generated before the clock starts (its time and memory are
@@ -41,7 +42,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 COMMANDS = ("ingest", "fit", "report", "plan")
 TARGET_MINUTES, TARGET_GIB = 15.0, 8.0  # issue 23 at N = 100,000: the whole path, and every command's peak
-COLUMNS = ("n_arms", "budget", "command", "seconds", "peak_mib", "exit_code", "outcome")
+COLUMNS = ("n_arms", "budget", "command", "seconds", "cpu_seconds", "peak_mib", "exit_code", "outcome")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -104,8 +105,8 @@ def _one_size(n_arms: int, commands, folder: Path, args) -> tuple[list, list]:
     failed = generate["exit_code"] != 0
     for command in commands:
         if failed and any(not (folder / name).exists() for name in needs[command]):
-            rows.append(dict(n_arms=n_arms, budget=budget, command=command, seconds=None, peak_mib=None,
-                             exit_code=None, outcome="skipped: an earlier command failed"))
+            rows.append(dict(n_arms=n_arms, budget=budget, command=command, seconds=None, cpu_seconds=None,
+                             peak_mib=None, exit_code=None, outcome="skipped: an earlier command failed"))
             continue
         before = {path.name for path in folder.iterdir()}
         outcome = _run(cli + arguments[command], folder, args.timeout)
@@ -143,7 +144,8 @@ def _run(command: list[str], folder: Path, timeout: float) -> dict:
     else:
         outcome = "failed: " + (lines[-1] if lines else "no output")
     log.unlink()
-    return dict(seconds=seconds, peak_mib=usage.ru_maxrss / 1024, exit_code=child.returncode, outcome=outcome)
+    return dict(seconds=seconds, cpu_seconds=usage.ru_utime + usage.ru_stime, peak_mib=usage.ru_maxrss / 1024,
+                exit_code=child.returncode, outcome=outcome)
 
 
 def _new_files(folder: Path, before: set, n_arms: int, command: str) -> list[dict]:
@@ -176,11 +178,11 @@ def _print_table(results: dict) -> None:
     settings = "every command's defaults" + (f" but fit {' '.join(results['fit_args'])}" if results["fit_args"] else "")
     print(f"bayes-rmab command line at scale: K = N/100, 26 weeks, {settings}; {os.cpu_count()} CPUs, "
           f"load average {before[0]:.1f} before, {after[0]:.1f} after")
-    print("| N | command | wall time | peak memory | outcome |")
-    print("|---|---|---|---|---|")
+    print("| N | command | wall time | CPU time | peak memory | outcome |")
+    print("|---|---|---|---|---|---|")
     for row in results["rows"]:
-        print(f"| {row['n_arms']:,} | {row['command']} | {_seconds(row['seconds'])} | {_mib(row['peak_mib'])} | "
-              f"{row['outcome']} |")
+        print(f"| {row['n_arms']:,} | {row['command']} | {_seconds(row['seconds'])} | {_seconds(row['cpu_seconds'])} | "
+              f"{_mib(row['peak_mib'])} | {row['outcome']} |")
     by_size = {}
     for row in results["rows"]:
         if row["command"] in COMMANDS:
