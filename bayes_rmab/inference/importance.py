@@ -72,17 +72,19 @@ def arm_log_weights(flat: Array, guide, params, model, data, context, *, arm_sit
     model evaluations)."""
     if batch is None:
         batch = max(1, min(16, 100_000 // data.shape[-1]))
-    blocks, globals_ = guide.split(flat)
-    loc, scale_tril = guide.arm_conditionals(params, globals_)
-    log_q_arms = block_log_density(blocks, loc, scale_tril)  # (S, N)
-    log_q_shared = guide.global_log_density(params, globals_)  # (S,)
 
     def one(latent):
         terms = arm_terms(model, unpack(guide, latent), data, context, arm_sites=arm_sites, arm_factors=arm_factors)
-        return terms.arms, terms.shared, terms.rest
+        # each draw's block densities inside the map: all S at once held S x N x d x d conditional
+        # scales (20 GB at N = 100,000 with S = 1,000, the default fit's check)
+        blocks, globals_ = guide.split(latent[None])
+        loc, scale_tril = guide.arm_conditionals(params, globals_)
+        log_q_arms = block_log_density(blocks, loc, scale_tril)[0]  # (N,)
+        log_q_shared = guide.global_log_density(params, globals_)[0]
+        return terms.arms - log_q_arms, terms.shared - log_q_shared, terms.rest
 
     arms, shared, rest = jax.lax.map(one, flat, batch_size=batch)
-    return ArmWeights(arms - log_q_arms, shared - log_q_shared, rest)
+    return ArmWeights(arms, shared, rest)
 
 
 def group_log_weights(key, guide, params, model, data, context, *, arm_sites: tuple, arm_factors: tuple,
