@@ -215,6 +215,27 @@ def test_exact_k_simulates_exactly_k_pulls_with_softmax_marginals(tiny):
         assert abs(mean - cell.mean()) <= 5 * standard_error + 1e-12
 
 
+def test_exact_k_above_the_recursion_uses_the_split_sampler_with_the_same_law(tiny, monkeypatch):
+    """Above N K = EXACT_K_RECURSION_MAX the check samples exact-K by `sample_k_subset_split` (O(N) memory);
+    with the switch moved to 0 the tiny case goes that way (a chunk size of its own, so it is traced
+    afresh): one arm per step, marginals softmax(W[i, s_i] / t).  5 standard errors per cell."""
+    import bayes_rmab.core.simulate as simulate
+
+    problem, trajectories, reward_draws, groups = tiny
+    rewards = reward_draws[0]
+    monkeypatch.setattr(simulate, "EXACT_K_RECURSION_MAX", 0)
+    ppc = posterior_predictive_check(fake_fit(rewards, kind="exact_k"), problem, trajectories, num_draws=400, chunk=7)
+    assert (ppc.simulated_pulls == 1).all()
+    indices = np.asarray(whittle_indices(problem.transitions, rewards, problem.discount))
+    scores = indices[np.arange(3), trajectories.states] / TEMPERATURE  # (J, H, N)
+    softmax = np.exp(scores - scores.max(-1, keepdims=True))
+    softmax /= softmax.sum(-1, keepdims=True)
+    for state, decisions, mean in zip(ppc.rates["state"], ppc.rates["decisions"], ppc.rates["predictive_mean"]):
+        cell = softmax[trajectories.states == state]
+        standard_error = np.sqrt((cell * (1 - cell)).sum() / decisions**2 / 400)
+        assert abs(mean - cell.mean()) <= 5 * standard_error + 1e-12
+
+
 # --- calibration under the truth, and power against a wrong posterior -------------------------------
 
 
@@ -299,6 +320,29 @@ def test_draws_are_subsampled_reproducibly(tiny):
     np.testing.assert_array_equal(first.simulated, again.simulated)
     pd.testing.assert_frame_equal(first.table, again.table)
     assert not np.array_equal(first.simulated_pulls, other.simulated_pulls)
+
+
+def test_chunks_of_draws_do_not_change_the_results(tiny):
+    """The simulations run in chunks of draws (bounded memory); chunks of 4 (the last one padded) give
+    what one chunk of all 10 gives (the default here: one chunk of 50, padded), simulation by
+    simulation, with each draw's own transitions (a joint fit)."""
+    problem, trajectories, reward_draws, groups = tiny
+    rng = np.random.default_rng(5)
+    drawn = np.stack([random_transitions(rng, 3, 3) for _ in range(3)])  # (3, N, M, 2, M)
+    for transitions, rewards in zip(drawn, reward_draws):
+        assert non_indexable_arms(transitions, rewards, problem.discount).size == 0
+    idata = az.from_dict(
+        posterior={"rewards": reward_draws[None], "transitions": drawn[None]},
+        dims={"rewards": ["arm", "state"], "transitions": ["arm", "state", "action", "next_state"]},
+    )
+    idata.posterior.attrs.update(temperature=TEMPERATURE, kind="bernoulli")
+    check = partial(posterior_predictive_check, FitResult(idata, "nuts", "monotone", []), problem, trajectories,
+                    groups=groups, num_draws=10, seed=2)
+    whole, chunked = check(), check(chunk=4)
+    assert len(np.unique(whole.draws)) == 3
+    np.testing.assert_array_equal(chunked.simulated_pulls, whole.simulated_pulls)
+    np.testing.assert_array_equal(chunked.simulated, whole.simulated)
+    pd.testing.assert_frame_equal(chunked.table, whole.table)
 
 
 def test_bad_inputs_say_what_is_wrong(tiny):
