@@ -187,9 +187,11 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
     history = {"loss": np.concatenate(losses), "attrs": dict(num_steps=method.num_steps, guide=method.guide)}
     grid = diagnostic_grid(method)
     if method.guide == "arm_blocks" and grid[0]:
-        try:
-            arm, group = vi_log_weights(check_key, state, data, context, arm_factors=spec.arm_factors(data), grid=grid,
-                                        **static)
+        try:  # a stage of its own: at 10^5 arms it outlasts the steps, and a log must not go silent meanwhile
+            with Progress(1, progress_bar, "vi's own check") as bar:
+                arm, group = vi_log_weights(check_key, state, data, context, arm_factors=spec.arm_factors(data),
+                                            grid=grid, **static)
+                bar.update(1)
         except ArmSplitError:  # a model whose density does not split by arm: no check
             arm = None
         if arm is not None:
