@@ -9,6 +9,17 @@ the first fit of each setting; ``--repeat`` times it again warm) and the problem
 
     python benchmarks/bench_map_convergence.py                        # N = 500, K = 60, J = 3, H = 10
     python benchmarks/bench_map_convergence.py --arms 100 --budget 20 --models monotone
+
+``--problem heuristic`` is issue 22's case instead: the seed's random rows (pulling helps), no groups,
+and an expert that pulls the K arms with the highest ``state + 0.9 * uniform`` (not a Whittle policy,
+so many arms' data push their increment below zero, onto the half-normal's kink ``z = 0``):
+
+    python benchmarks/bench_map_convergence.py --problem heuristic --arms 1000 --budget 10 --x64 \
+        --models monotone --settings default
+
+Before the kink was projected the default MAP ran out of 1,000 epochs there (largest gradient
+component 4.77, all of it on coordinates at ``z = 1e-12..1e-4``; the others at 0.75); now it stops
+by the gradient rule after 40 updates with 773 increments held at zero and a lower loss.
 """
 
 from __future__ import annotations
@@ -31,6 +42,7 @@ GROUP_INCREMENT = np.array([0.5, 0.8, 1.1, 1.4])
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--problem", choices=["groups", "heuristic"], default="groups")
     parser.add_argument("--arms", type=int, default=500)
     parser.add_argument("--budget", type=int, default=60)
     parser.add_argument("--trajectories", type=int, default=3)
@@ -45,10 +57,35 @@ def parse_args(argv=None):
     return parser.parse_args(argv)
 
 
+def make_heuristic_dataset(args):
+    """Issue 22's problem (see the module docstring)."""
+    import jax
+
+    import bayes_rmab as br
+
+    rng = np.random.default_rng(args.seed)
+    n, m, k = args.arms, 2, args.budget
+    problem = br.random_rmab(jax.random.key(args.seed), n, m, budget=k, discount=0.9)
+    transitions = np.asarray(problem.transitions)
+    states = np.zeros((args.trajectories, args.horizon, n), int)
+    actions = np.zeros_like(states)
+    for j in range(args.trajectories):
+        state = rng.integers(0, m, n)
+        for h in range(args.horizon):
+            states[j, h] = state
+            actions[j, h, np.argsort(-(state + 0.9 * rng.uniform(size=n)))[:k]] = 1
+            rows = transitions[np.arange(n), state, actions[j, h]]
+            state = (rows.cumsum(-1) > rng.uniform(size=(n, 1))).argmax(-1)
+    return br.RMABDataset(problem, br.Trajectories(states, actions, n_states=m, budget=k))
+
+
 def make_dataset(args):
     import jax
 
     import bayes_rmab as br
+
+    if args.problem == "heuristic":
+        return make_heuristic_dataset(args)
 
     rng = np.random.default_rng(args.seed)
     groups = np.arange(args.arms) % 4
@@ -88,7 +125,8 @@ def main(args):
 
     dataset = make_dataset(args)
     rows = []
-    print(f"N={args.arms} K={args.budget} J={args.trajectories} H={args.horizon}, four groups, "
+    print(f"N={args.arms} K={args.budget} J={args.trajectories} H={args.horizon}, "
+          f"{'four groups' if args.problem == 'groups' else 'heuristic expert'}, "
           f"{'float64' if args.x64 else 'float32'}")
     print(f"{'model':<14}{'setting':<10}{'epochs':>7} {'stop':<11}{'max |grad|':>11}{'loss':>12}{'seconds':>9}"
           f"{'warm s':>8}  problems")
@@ -106,7 +144,8 @@ def main(args):
             row = dict(model=model, setting=setting, epochs=int(history.sizes["epoch"]), stop=history.attrs["stop"],
                        gradient=float(history["gradient_norm"][-1]), loss=float(history["loss"][-1]),
                        seconds=timings[0], warm_seconds=timings[-1] if args.repeat else None,
-                       problems=result.problems, group_mean_increment=[
+                       held_at_zero=history.attrs.get("held_at_zero"), problems=result.problems,
+                       group_mean_increment=None if dataset.risk_groups is None else [
                            float(np.mean(np.diff(result.rewards(), axis=1)[dataset.risk_groups == g]))
                            for g in ("g1", "g2", "g3", "g4")])
             rows.append(row)

@@ -34,6 +34,12 @@ def increments_from_normal(z, context):
     raise ValueError(f"increment_prior must be one of {PRIORS}; got {prior!r}")
 
 
+def even_sites(context):
+    """With half-normal increments the density depends on ``z`` only through ``|z|``: an arm whose data
+    push its increment to zero has its mode on the kink ``z = 0``, which MAP then recognises."""
+    return ("z",) if context.option("increment_prior", "halfnormal") == "halfnormal" else ()
+
+
 def model(data, context):
     n_arms, n_states = data.transitions.shape[:2]
     with numpyro.plate("increment", n_states - 1, dim=-1), numpyro.plate("arm", n_arms, dim=-2):

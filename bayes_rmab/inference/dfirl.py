@@ -6,6 +6,17 @@ model with its parameters in their constrained space (increments positive, ...),
 unconstrained parameters (each site's support mapped by ``biject_to``).  The optimiser is an Optax
 transformation chosen by the `MAP` settings; L-BFGS gets the loss function for its line search.
 
+Kinks at zero: a model may name sites its density depends on only through ``|value|`` (the
+monotone model's ``z``, whose increments are ``scale * |z|``; ``even`` below, from the model file's
+``even_sites(context)``).  There the constrained mode often sits on the boundary (an arm whose data
+push an increment to zero: ``z = 0``), a kink where the gradient jumps from ``-c`` to ``c`` and never
+vanishes, and L-BFGS creeps towards it for ever (``benchmarks/bench_map_convergence.py --problem
+heuristic``).  With L-BFGS those coordinates are projected: an update that takes one across zero
+leaves it at exactly zero, and a coordinate at zero whose gradient (JAX's, the one-sided derivative
+on the positive side) is non-negative is held there, its gradient component taken as zero, because
+by symmetry zero is then a minimum along it (the subgradient contains zero).  One whose gradient is
+negative is free to leave.  The point is the same mode; it is just reached, and recognised.
+
 The stopping rule is part of the state: a step at a point where the method's rule holds (gradient
 small, loss no longer changing, ``max_epochs`` reached, or a non-finite loss) records why in
 ``state.stop`` and leaves the state as it is, so a loop may simply run until ``state.stop``.
@@ -56,8 +67,8 @@ from bayes_rmab.inference.tracking import Progress, callback_values
 __all__ = ["DFIRLState", "DFIRLInfo", "RUNNING", "STOP_REASONS", "dfirl_init", "dfirl_step", "dfirl_run",
            "dfirl_latents", "dfirl_rewards", "run_map"]
 
-# "gradient" and "loss" are convergence (the loss rule catches optima on a kink of the parameterisation,
-# e.g. the monotone model's ``|z|`` at zero, where the gradient never vanishes)
+# "gradient" and "loss" are convergence (the loss rule catches optima on a kink of the parameterisation
+# that no model declares, where the gradient never vanishes; declared ones are projected, see above)
 STOP_REASONS = ("running", "gradient", "loss", "max_epochs", "non-finite")
 RUNNING, GRADIENT, LOSS, MAX_EPOCHS, NON_FINITE = range(len(STOP_REASONS))
 CONVERGED = (GRADIENT, LOSS)
@@ -79,7 +90,8 @@ class DFIRLInfo(NamedTuple):
     """Diagnostics of one step, at the parameters *before* its update (stacked by `dfirl_run`)."""
 
     loss: Array  # (), negative log joint density
-    gradient_norm: Array  # (), largest absolute component of its gradient (unconstrained parameters)
+    gradient_norm: Array  # (), largest absolute component of its gradient (unconstrained parameters;
+    # coordinates held at a kink at zero count as zero)
     tracked: Any = None  # `dfirl_run` with a callback: its values *after* the step; else None
 
 
@@ -139,6 +151,19 @@ def _warm_started(main: optax.GradientTransformationExtraArgs, warmup: int) -> o
     return optax.GradientTransformationExtraArgs(init, update)
 
 
+def _projects(method: MAP, even) -> bool:
+    """Does this method hold the ``even`` sites' coordinates at their kink (L-BFGS only: Adam, as in
+    `MAP.seed`, runs as it always has)?"""
+    return bool(even) and method.optimizer == "lbfgs"
+
+
+def _held_at_zero(params, gradient, even):
+    """name -> bool mask: coordinates of the ``even`` sites at exactly zero with a non-negative
+    (right-sided) gradient, i.e. at a minimum on the kink."""
+    return {name: (value == 0) & (gradient[name] >= 0) for name, value in params.items()
+            if name.removesuffix("_auto_loc") in even}
+
+
 def _value_and_grad(loss, params, optimizer_state):
     """Reuse the value and gradient a line search left in the state (L-BFGS), else compute them."""
     try:
@@ -178,12 +203,21 @@ def _stop_reason(method: MAP, loss, gradient_norm, recent_losses):
     return jnp.where(jnp.isfinite(loss) & jnp.isfinite(gradient_norm), reason, NON_FINITE).astype(jnp.int32)
 
 
-@partial(jax.jit, static_argnames=("model", "method"))
-def dfirl_step(state: DFIRLState, data, context, *, model, method: MAP = MAP()) -> tuple[DFIRLState, DFIRLInfo]:
+@partial(jax.jit, static_argnames=("model", "method", "even"))
+def dfirl_step(state: DFIRLState, data, context, *, model, method: MAP = MAP(),
+               even: tuple = ()) -> tuple[DFIRLState, DFIRLInfo]:
     """One optimiser update, unless the stopping rule holds at ``state`` (then ``state.stop`` says why
-    and nothing else changes; a stopped state stays as it is)."""
+    and nothing else changes; a stopped state stays as it is).
+
+    ``even``: names of sites the model's density depends on only through ``|value|`` (a model's
+    `~bayes_rmab.inference.modelling.ModelSpec.even_sites`); with L-BFGS their coordinates are held at
+    the kink at zero (module docstring)."""
     _, loss_fn, _ = _objective(model, data, context)
     loss, gradient = _value_and_grad(loss_fn, state.params, state.optimizer_state)
+    project = _projects(method, even)
+    if project:
+        held = _held_at_zero(state.params, gradient, even)
+        gradient = {name: jnp.where(held[name], 0, g) if name in held else g for name, g in gradient.items()}
     gradient_norm = jnp.max(jnp.stack([jnp.max(jnp.abs(g)) for g in jax.tree_util.tree_leaves(gradient)]))
     reason = jnp.where(state.stop != RUNNING, state.stop, _stop_reason(method, loss, gradient_norm, state.recent_losses))
     running = reason == RUNNING
@@ -192,7 +226,18 @@ def dfirl_step(state: DFIRLState, data, context, *, model, method: MAP = MAP()) 
         updates, optimizer_state = _transformation(method).update(
             gradient, state.optimizer_state, state.params, value=loss, grad=gradient, value_fn=loss_fn
         )
-        return optax.apply_updates(state.params, updates), optimizer_state
+        params = optax.apply_updates(state.params, updates)
+        if project:
+            # across zero, or from zero to the negative side (its mirror image): exactly zero
+            crossed = {name: (state.params[name] * params[name] < 0) | ((state.params[name] == 0) & (params[name] < 0))
+                       for name in held}
+            params = {name: jnp.where(crossed[name], 0, p) if name in crossed else p for name, p in params.items()}
+            moved = jnp.any(jnp.stack([jnp.any(c) for c in crossed.values()]))
+            # the line search's stored value and gradient are for the point before the projection:
+            # an infinite value makes the next step compute them afresh
+            stored = optax.tree_utils.tree_get(optimizer_state, "value")
+            optimizer_state = optax.tree_utils.tree_set(optimizer_state, value=jnp.where(moved, jnp.inf, stored))
+        return params, optimizer_state
 
     params, optimizer_state = jax.lax.cond(running, advance, lambda _: (state.params, state.optimizer_state), None)
     step = state.step + running.astype(jnp.int32)
@@ -201,9 +246,9 @@ def dfirl_step(state: DFIRLState, data, context, *, model, method: MAP = MAP()) 
     return DFIRLState(params, optimizer_state, recent_losses, step, reason), DFIRLInfo(loss, gradient_norm)
 
 
-@partial(jax.jit, static_argnames=("model", "method", "num_steps"))
+@partial(jax.jit, static_argnames=("model", "method", "num_steps", "even"))
 def dfirl_run(state: DFIRLState, data, context, callback=None, *, model, method: MAP = MAP(),
-              num_steps: int) -> tuple[DFIRLState, DFIRLInfo]:
+              num_steps: int, even: tuple = ()) -> tuple[DFIRLState, DFIRLInfo]:
     """``num_steps`` calls of `dfirl_step` in one ``lax.scan``; info fields (num_steps,).  Entries after
     the stop repeat the stopped point's values: ``state.step`` (+1 when it stopped by a rule) are real.
 
@@ -213,7 +258,7 @@ def dfirl_run(state: DFIRLState, data, context, callback=None, *, model, method:
     """
 
     def body(state, _):
-        state, info = dfirl_step(state, data, context, model=model, method=method)
+        state, info = dfirl_step(state, data, context, model=model, method=method, even=even)
         if callback is not None:
             info = info._replace(tracked=callback(dfirl_rewards(state, data, context, model=model)))
         return state, info
@@ -250,11 +295,12 @@ def run_map(spec: ModelSpec, data, context, key, method: MAP, *, progress_bar: b
     state = shard_leading_arms(state, mesh, data.shape[-1])
     start = _tracked_at(state, data, context, callback, model=spec.model) if callback is not None else {}
     tracker = None if callback is None else jax.tree_util.Partial(callback_values, callback)  # values as a dict
+    even = spec.even_sites(context)
     infos = []
     with Progress(method.max_epochs, progress_bar, "map") as bar:
         while True:
             state, info = dfirl_run(state, data, context, tracker, model=spec.model, method=method,
-                                    num_steps=min(_CHUNK, method.max_epochs))
+                                    num_steps=min(_CHUNK, method.max_epochs), even=even)
             infos.append(jax.device_get(info))
             bar.update(int(state.step) - bar.n)
             if int(state.stop) != RUNNING:
@@ -265,6 +311,10 @@ def run_map(spec: ModelSpec, data, context, key, method: MAP, *, progress_bar: b
     loss = np.concatenate([np.asarray(i.loss) for i in infos])[:epochs]
     gradient = np.concatenate([np.asarray(i.gradient_norm) for i in infos])[:epochs]
     history = {"loss": loss, "gradient_norm": gradient, "attrs": _attrs(method, STOP_REASONS[stop], updates, gradient)}
+    if _projects(method, even):
+        # how many coordinates ended on the kink (increments exactly zero in the monotone model)
+        history["attrs"]["held_at_zero"] = int(sum(np.sum(np.asarray(state.params[f"{name}_auto_loc"]) == 0)
+                                                   for name in even if f"{name}_auto_loc" in state.params))
     if callback is not None:
         # the values at the start, then after each update (the updates come first; a stopped step repeats)
         history["tracked"] = {

@@ -14,6 +14,10 @@ A model file (see ``models/monotone.py``) is a plain Python module that defines
   ``"feature"``, ``"increment"``), used to label the InferenceData.
 * optionally ``UNIDENTIFIED``: names of sites the data cannot pin down by design (e.g. the sign of
   ``z`` when the increment is ``|z|``); convergence diagnostics skip them,
+* optionally ``even_sites(context) -> tuple`` of sample sites the density depends on only through
+  ``|value|``, elementwise (the monotone model's ``z`` with half-normal increments ``scale * |z|``):
+  MAP by L-BFGS holds such a coordinate at the kink at zero when the data push it there
+  (`bayes_rmab.inference.dfirl`),
 * optionally ``init_values(data, context) -> dict``: where MAP starts (default: the prior median),
 * optionally ``predict(posterior, features, rng_key) -> (draws, N_new, M)`` rewards for new arms.
 
@@ -103,6 +107,11 @@ class ModelSpec(NamedTuple):
     predict: Callable | None
     source: str  # the file it came from
     unidentified: tuple = ()  # sites the diagnostics skip
+    even: Callable | None = None  # the model file's even_sites(context), if any
+
+    def even_sites(self, context) -> tuple:
+        """Sites the density depends on only through ``|value|`` (with these options); () if none."""
+        return () if self.even is None else tuple(self.even(context))
 
     def start_values(self, data, context) -> dict | None:
         """Where MAP and VI start: the model's ``init_values`` and, with uncertain transitions, their
@@ -183,6 +192,7 @@ def load_model(model: str | Path | types.ModuleType) -> ModelSpec:
         predict=getattr(module, "predict", None),
         source=str(getattr(module, "__file__", "")),
         unidentified=tuple(getattr(module, "UNIDENTIFIED", ())),
+        even=getattr(module, "even_sites", None),
     )
 
 

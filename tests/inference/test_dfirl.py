@@ -125,6 +125,56 @@ def test_default_map_converges_on_every_builtin_model(model, n_arms):
     assert np.isfinite(result.rewards()).all()
 
 
+def heuristic_dataset(n_arms, budget, *, seed, n_states=2, n_trajectories=3, horizon=10):
+    """Issue 22's problem: random rows with pulling helping, and an expert that pulls the ``budget`` arms
+    with the highest ``state + 0.9 * uniform`` (not a Whittle policy: some arms' data push their
+    increment below zero)."""
+    rng = np.random.default_rng(seed)
+    problem = br.random_rmab(jax.random.key(seed), n_arms, n_states, budget=budget, discount=0.9)
+    transitions = np.asarray(problem.transitions)
+    states = np.zeros((n_trajectories, horizon, n_arms), int)
+    actions = np.zeros_like(states)
+    for j in range(n_trajectories):
+        state = rng.integers(0, n_states, n_arms)
+        for h in range(horizon):
+            states[j, h] = state
+            actions[j, h, np.argsort(-(state + 0.9 * rng.uniform(size=n_arms)))[:budget]] = 1
+            rows = transitions[np.arange(n_arms), state, actions[j, h]]
+            state = (rows.cumsum(-1) > rng.uniform(size=(n_arms, 1))).argmax(-1)
+    return problem, br.Trajectories(states, actions, n_states=n_states, budget=budget)
+
+
+def test_map_holds_an_increment_the_data_push_to_zero_at_the_kink():
+    """Issue 22: with half-normal increments ``scale * |z|`` an arm whose data push its increment below
+    zero has its mode at ``z = 0``, a kink where the gradient is ``+-c`` and never vanishes; L-BFGS
+    crept towards it (on this problem the loss rule stopped it, gradient 0.037; at N = 1,000 it ran
+    out of 1,000 epochs at 4.8).  Now the coordinate is held at exactly zero and the gradient rule
+    holds.  Reference for the optimum along it: the loss by hand at ``z = +-1e-4`` is higher."""
+    problem, trajectories = heuristic_dataset(5, 1, seed=2)
+    result = quiet_fit(problem, trajectories, model="monotone")
+    attrs = result.idata.fit_history.attrs
+    assert attrs["stop"] == "gradient" and attrs["final_gradient_norm"] <= 1e-3, dict(attrs)
+    assert attrs["held_at_zero"] == 1 and result.problems == []
+    z = result.idata.posterior["z"].values[0, 0]  # (N, 1)
+    (arm,) = np.flatnonzero(z[:, 0] == 0)
+    assert result.idata.posterior["increments"].values[0, 0, arm, 0] == 0
+
+    from bayes_rmab.inference.dfirl import _objective
+
+    spec = br.load_model("monotone")
+    data = br.expert_data(problem, trajectories)
+    context = br.ModelContext(temperature=0.1)
+    _, loss, _ = _objective(spec.model, data, context)
+    at = {"z_auto_loc": jax.numpy.asarray(z)}
+    for step in (1e-4, -1e-4):
+        moved = {"z_auto_loc": at["z_auto_loc"].at[arm, 0].set(step)}
+        assert float(loss(moved)) > float(loss(at))
+
+    # the lognormal prior has no kink: nothing is held, and Adam (the seed's DF-IRL) is not projected
+    assert spec.even_sites(br.ModelContext(0.1, options={"increment_prior": "lognormal"})) == ()
+    assert not dfirl._projects(br.MAP.seed(), ("z",)) and dfirl._projects(br.MAP(), ("z",))
+
+
 @pytest.mark.slow  # compiling MAP with joint transitions: 97 s at load 10 on 2 cores
 def test_hierarchical_map_spread_is_interior_with_uncertain_transitions(tmp_path):
     """The demo's path (logs, estimated Dirichlet rows, joint transitions).  With ``u = sigma z`` held, MAP's
