@@ -37,10 +37,11 @@ Example: a user-written loop (``dfirl_run`` does the same inside one compiled ``
     data = br.expert_data(problem, expert)
     context = br.ModelContext(temperature=0.1)
     method = br.MAP(max_epochs=200)
+    even = spec.even_sites(context)  # ("z",): held at the kink of |z| (above), as fit does
     state = br.dfirl_init(data, context, model=spec.model, method=method,
                           init_values=spec.init_values(data, context))
     while not state.stop:  # 0 while running; STOP_REASONS[state.stop] says why it stopped
-        state, info = br.dfirl_step(state, data, context, model=spec.model, method=method)
+        state, info = br.dfirl_step(state, data, context, model=spec.model, method=method, even=even)
     print(int(state.step), br.STOP_REASONS[int(state.stop)], float(info.gradient_norm))
     rewards = br.dfirl_rewards(state, data, context, model=spec.model)  # (N, M)
 """
@@ -315,6 +316,12 @@ def run_map(spec: ModelSpec, data, context, key, method: MAP, *, progress_bar: b
         # how many coordinates ended on the kink (increments exactly zero in the monotone model)
         history["attrs"]["held_at_zero"] = int(sum(np.sum(np.asarray(state.params[f"{name}_auto_loc"]) == 0)
                                                    for name in even if f"{name}_auto_loc" in state.params))
+    if STOP_REASONS[stop] == "max_epochs" and method.tolerance is not None:
+        # where the largest component is, for the problem's sentence: "z[978, 0]"
+        components = _gradient_components(state, data, context, model=spec.model, even=even)
+        name, values = max(((n, np.abs(np.asarray(v))) for n, v in components.items()), key=lambda nv: nv[1].max())
+        index = np.unravel_index(int(np.argmax(values)), values.shape)
+        history["attrs"]["largest_gradient_at"] = f"{name.removesuffix('_auto_loc')}[{', '.join(map(str, index))}]"
     if callback is not None:
         # the values at the start, then after each update (the updates come first; a stopped step repeats)
         history["tracked"] = {
@@ -333,6 +340,17 @@ def _attrs(method: MAP, stop, updates, gradient):
     if gradient.size:
         attrs["final_gradient_norm"] = float(gradient[-1])
     return attrs
+
+
+@partial(jax.jit, static_argnames=("model", "even"))
+def _gradient_components(state, data, context, *, model, even):
+    """The gradient the stopping rule sees at ``state``: "<site>_auto_loc" -> array."""
+    _, loss_fn, _ = _objective(model, data, context)
+    gradient = jax.grad(loss_fn)(state.params)
+    if even:  # the components held at a kink count as zero (every optimiser: this is where the point is)
+        held = _held_at_zero(state.params, gradient, even)
+        gradient = {name: jnp.where(held[name], 0, g) if name in held else g for name, g in gradient.items()}
+    return gradient
 
 
 @partial(jax.jit, static_argnames="model")

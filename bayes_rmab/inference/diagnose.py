@@ -135,6 +135,8 @@ def _diagnose_map(loss, attrs) -> list[Problem]:
     if stop == "max_epochs" and ("tolerance" in attrs or "loss_tolerance" in attrs):
         gradient = attrs.get("final_gradient_norm", float("nan"))
         rule = f" > tolerance {attrs['tolerance']:g}" if "tolerance" in attrs else ""
+        if "largest_gradient_at" in attrs:
+            rule = f" at {attrs['largest_gradient_at']}" + rule
         return [Problem(
             "map_unconverged",
             f"MAP did not converge in {loss.size} epochs: the largest gradient component is still {gradient:.3g}{rule}"

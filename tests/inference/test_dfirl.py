@@ -63,7 +63,7 @@ def test_the_documented_example_loop_runs():
                           method=namespace["method"],
                           init_values=namespace["spec"].init_values(namespace["data"], namespace["context"]))
     state, info = br.dfirl_run(state, namespace["data"], namespace["context"], model=namespace["spec"].model,
-                               method=namespace["method"], num_steps=int(steps) + 5)
+                               method=namespace["method"], num_steps=int(steps) + 5, even=namespace["even"])
     assert int(state.step) == int(steps) and br.STOP_REASONS[int(state.stop)] == reason
     np.testing.assert_allclose(br.dfirl_rewards(state, namespace["data"], namespace["context"],
                                                 model=namespace["spec"].model), namespace["rewards"], rtol=1e-6)
@@ -201,6 +201,9 @@ def test_map_that_runs_out_of_epochs_is_a_problem():
                        method=br.MAP(optimizer="adam", learning_rate=2.0, max_epochs=40))
     assert result.idata.fit_history.attrs["stop"] == "max_epochs"
     assert len(result.problems) == 1 and result.problems[0].startswith("MAP did not converge in 40 epochs")
+    # and it says where the largest gradient component is (a site and its index)
+    where = result.idata.fit_history.attrs["largest_gradient_at"]
+    assert re.fullmatch(r"\w+\[[0-9, ]*\]", where) and f"at {where} > tolerance" in result.problems[0]
 
 
 def fake_idata(loss, **attrs):
