@@ -318,7 +318,8 @@ def run_map(spec: ModelSpec, data, context, key, method: MAP, *, progress_bar: b
                                                    for name in even if f"{name}_auto_loc" in state.params))
     if STOP_REASONS[stop] == "max_epochs" and method.tolerance is not None:
         # where the largest component is, for the problem's sentence: "z[978, 0]"
-        components = _gradient_components(state, data, context, model=spec.model, even=even)
+        components = _gradient_components(state, data, context, model=spec.model,
+                                          even=even if _projects(method, even) else ())
         name, values = max(((n, np.abs(np.asarray(v))) for n, v in components.items()), key=lambda nv: nv[1].max())
         index = np.unravel_index(int(np.argmax(values)), values.shape)
         history["attrs"]["largest_gradient_at"] = f"{name.removesuffix('_auto_loc')}[{', '.join(map(str, index))}]"
@@ -347,7 +348,7 @@ def _gradient_components(state, data, context, *, model, even):
     """The gradient the stopping rule sees at ``state``: "<site>_auto_loc" -> array."""
     _, loss_fn, _ = _objective(model, data, context)
     gradient = jax.grad(loss_fn)(state.params)
-    if even:  # the components held at a kink count as zero (every optimiser: this is where the point is)
+    if even:  # the components held at a kink count as zero, as in the stopping rule
         held = _held_at_zero(state.params, gradient, even)
         gradient = {name: jnp.where(held[name], 0, g) if name in held else g for name, g in gradient.items()}
     return gradient
