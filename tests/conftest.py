@@ -12,8 +12,9 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 
 # The suite compiles hundreds of small programs and runs most of them a few times, so LLVM's optimisation
-# passes cost more than they save: at level 0 the suite takes about a quarter less CPU time.  What is
-# computed does not change (XLA's CPU backend uses no fast math at any level).  Set before JAX's first
+# passes cost more than they save: at level 0 the suite takes about a seventh less CPU time.  The
+# programs are the same (no fast math at any level); results may differ in the last bits, within every
+# test's stated tolerance.  Set before JAX's first
 # computation, which is when XLA reads it; the child processes of the CLI tests inherit it.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
