@@ -184,6 +184,19 @@ def test_a_fit_that_inferred_the_transitions_is_simulated_at_each_draws_own(tiny
     assert far_from_dataset >= 2  # the two answers differ: the test can tell which transitions were used
 
 
+def assert_softmax_marginals(ppc, problem, trajectories, rewards, *, num_draws):
+    """One pull a step: each state's predictive call rate is the mean of softmax(W[i, s_i] / t) over its
+    decisions, within 5 standard errors of ``num_draws`` simulations."""
+    indices = np.asarray(whittle_indices(problem.transitions, rewards, problem.discount))
+    scores = indices[np.arange(3), trajectories.states] / TEMPERATURE  # (J, H, N)
+    softmax = np.exp(scores - scores.max(-1, keepdims=True))
+    softmax /= softmax.sum(-1, keepdims=True)
+    for state, decisions, mean in zip(ppc.rates["state"], ppc.rates["decisions"], ppc.rates["predictive_mean"]):
+        cell = softmax[trajectories.states == state]
+        standard_error = np.sqrt((cell * (1 - cell)).sum() / decisions**2 / num_draws)
+        assert abs(mean - cell.mean()) <= 5 * standard_error + 1e-12
+
+
 def test_exact_k_simulates_exactly_k_pulls_with_softmax_marginals(tiny):
     """kind='exact_k', K=1: one arm per step, arm i with probability softmax(W[i, s_i] / t)."""
     problem, trajectories, reward_draws, groups = tiny
@@ -205,14 +218,7 @@ def test_exact_k_simulates_exactly_k_pulls_with_softmax_marginals(tiny):
     budget_rows = exact.table["check"] != "share called"
     assert (exact.table.loc[budget_rows, "p_value"] == 1).all()
     assert not (exact.flagged()["check"] != "share called").any()
-    indices = np.asarray(whittle_indices(problem.transitions, rewards, problem.discount))
-    scores = indices[np.arange(3), trajectories.states] / TEMPERATURE  # (J, H, N)
-    softmax = np.exp(scores - scores.max(-1, keepdims=True))
-    softmax /= softmax.sum(-1, keepdims=True)
-    for state, decisions, mean in zip(ppc.rates["state"], ppc.rates["decisions"], ppc.rates["predictive_mean"]):
-        cell = softmax[trajectories.states == state]
-        standard_error = np.sqrt((cell * (1 - cell)).sum() / decisions**2 / 3000)
-        assert abs(mean - cell.mean()) <= 5 * standard_error + 1e-12
+    assert_softmax_marginals(ppc, problem, trajectories, rewards, num_draws=3000)
 
 
 def test_exact_k_above_the_recursion_uses_the_split_sampler_with_the_same_law(tiny, monkeypatch):
@@ -226,14 +232,7 @@ def test_exact_k_above_the_recursion_uses_the_split_sampler_with_the_same_law(ti
     monkeypatch.setattr(simulate, "EXACT_K_RECURSION_MAX", 0)
     ppc = posterior_predictive_check(fake_fit(rewards, kind="exact_k"), problem, trajectories, num_draws=400, chunk=7)
     assert (ppc.simulated_pulls == 1).all()
-    indices = np.asarray(whittle_indices(problem.transitions, rewards, problem.discount))
-    scores = indices[np.arange(3), trajectories.states] / TEMPERATURE  # (J, H, N)
-    softmax = np.exp(scores - scores.max(-1, keepdims=True))
-    softmax /= softmax.sum(-1, keepdims=True)
-    for state, decisions, mean in zip(ppc.rates["state"], ppc.rates["decisions"], ppc.rates["predictive_mean"]):
-        cell = softmax[trajectories.states == state]
-        standard_error = np.sqrt((cell * (1 - cell)).sum() / decisions**2 / 400)
-        assert abs(mean - cell.mean()) <= 5 * standard_error + 1e-12
+    assert_softmax_marginals(ppc, problem, trajectories, rewards, num_draws=400)
 
 
 # --- calibration under the truth, and power against a wrong posterior -------------------------------
