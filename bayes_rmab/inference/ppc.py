@@ -38,7 +38,7 @@ import numpy as np
 import pandas as pd
 
 from bayes_rmab.core.data import RMABDataset
-from bayes_rmab.core.files import atomic_path
+from bayes_rmab.core.csv_files import write_csv
 from bayes_rmab.core.likelihood import KINDS, expert_data
 from bayes_rmab.core.problem import RMAB, Trajectories
 from bayes_rmab.inference.modelling import encode_groups
@@ -151,10 +151,10 @@ class PPCResult:
         return ordered[k - 1], ordered[d - k]
 
     def to_csv(self, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
-        """Write ``table`` as CSV, atomically; refuses to overwrite unless asked."""
-        with atomic_path(path, overwrite=overwrite) as temporary:
-            self.table.to_csv(temporary, index=False)
-        return Path(path)
+        """Write ``table`` as CSV, atomically, group and state names safe for a spreadsheet
+        (`bayes_rmab.core.csv_files.write_csv`); refuses to overwrite unless asked."""
+        return write_csv(path, list(self.table.columns), self.table.itertuples(index=False, name=None),
+                         overwrite=overwrite)
 
     def plot(self, ax=None):
         """Observed shares called (points) over their 90% predictive intervals, by state and group.

@@ -12,6 +12,7 @@ from bayes_rmab.core.data import RMABDataset, load_dataset
 from bayes_rmab.core.problem import Trajectories
 from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.fitting import FitResult
+from bayes_rmab.inference.ppc import posterior_predictive_check
 from bayes_rmab.workflow.cli import EXIT_OK, main
 from bayes_rmab.workflow.cohort import demo_cohort, simulate_current_rule, write_demo_csvs
 from bayes_rmab.workflow.ingest import read_logs
@@ -102,8 +103,8 @@ def test_plan_csv_from_formula_ids_through_the_cli(cohort, tmp_path):
 
 @pytest.mark.filterwarnings("ignore:Glyph:UserWarning")  # the report's figures have no glyph for a tab
 def test_tab_and_carriage_return_in_group_and_state_names(tmp_path):
-    """Names built in Python (no stripping) with every trigger: plan.csv and report.csv neutralise them,
-    and a negative number in report.csv stays a number."""
+    """Names built in Python (no stripping) with every trigger: plan.csv, the predictive check's CSV and
+    report.csv neutralise them, and a negative number in report.csv stays a number."""
     cohort = demo_cohort(0, n_per_group=(2, 2, 2), budget=2, weeks=6, current_rule="weighted")
     states, calls = simulate_current_rule(cohort, 1)
     triggers = list(FORMULA_TRIGGERS)  # = + - @ \t \r
@@ -121,6 +122,11 @@ def test_tab_and_carriage_return_in_group_and_state_names(tmp_path):
     assert_neutralised(rows, TEXT_COLUMNS["plan"])
     assert {read_cell(row["state"]) for row in rows} == {"\tno", "\ryes"}
     assert sorted(read_cell(row["id"]) for row in rows) == sorted(dataset.arm_ids.tolist())
+    ppc = posterior_predictive_check(result, dataset, num_draws=10)
+    rows = read_rows(ppc.to_csv(tmp_path / "ppc.csv"))
+    assert_neutralised(rows, ("check", "group", "state"))
+    assert {read_cell(row["group"]) for row in rows} >= set(dataset.risk_groups.tolist())
+    assert {read_cell(row["state"]) for row in rows} >= {"\tno", "\ryes"}
     _, report_csv = write_report(tmp_path / "report.html", result, dataset, plan=plan)
     rows = read_rows(report_csv)
     assert_neutralised(rows, TEXT_COLUMNS["report"])
