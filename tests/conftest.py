@@ -11,13 +11,17 @@ import pytest
 
 jax.config.update("jax_enable_x64", True)
 
-# The suite compiles hundreds of small programs and runs most of them a few times, so LLVM's optimisation
-# passes cost more than they save: at level 0 the suite takes about a seventh less CPU time.  The
-# programs are the same (no fast math at any level); results may differ in the last bits, within every
-# test's stated tolerance.  Set before JAX's first
-# computation, which is when XLA reads it; the child processes of the CLI tests inherit it.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+# The suite compiles hundreds of small programs and runs most of them a few times, so compiling is most
+# of its CPU time.  Two XLA options make compiling cheaper:
+# * LLVM's optimisation passes at level 0: about a seventh less CPU time over the suite;
+# * XLA's older elemental emitters instead of its MLIR "fusion emitters"
+#   (``--xla_cpu_use_fusion_emitters=false``): on the DF-IRL tests about 40% less CPU time again.
+# The programs compute the same operations (no fast math either way); results may differ in the last
+# bits, within every test's stated tolerance.  A user's own setting of either option is kept.  Set before
+# JAX's first computation, which is when XLA reads them; the child processes of the CLI tests inherit them.
+for _option, _value in (("xla_backend_optimization_level", "0"), ("xla_cpu_use_fusion_emitters", "false")):
+    if _option not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_option}={_value}".strip()
 
 # JAX's persistent compilation cache, fresh for each test session (so every run still compiles each
 # program once, as a clean clone does) and inherited by the child processes the CLI and sharding tests
