@@ -162,8 +162,8 @@ def fit(
     chains, n_draws = next(iter(samples.values())).shape[:2]
     if isinstance(method, VI):  # the draws VI did not make count as thinned
         n_draws = method.num_samples
-    plan = storage_plan(shapes, chains=chains, n_draws=n_draws, n_arms=problem.n_arms, kind=kind,
-                        budget=problem.budget, storage=storage, sampled=isinstance(method, VI))
+    plan = storage_plan(shapes, chains=chains, n_draws=n_draws, n_arms=problem.n_arms, storage=storage,
+                        sampled=isinstance(method, VI))
     convert = functools.partial(to_inference_data, spec, data, context, samples, sample_stats=sample_stats,
                                 history=history, dataset=dataset, group_names=group_names, key=key)
     # NUTS's diagnostics read every site at every draw, before the thinning (VI's and MAP's read the loss curve)
@@ -238,8 +238,8 @@ def _check_memory(method, shapes, data, problem, kind, storage):
     """Refuse, before it starts, a fit that would hold more than the machine has (`bayes_rmab.inference.memory`)."""
     chains = method.num_chains if isinstance(method, NUTS) else 1
     draws = 1 if isinstance(method, MAP) else method.num_samples
-    plan = storage_plan(shapes, chains=chains, n_draws=draws, n_arms=problem.n_arms, kind=kind, budget=problem.budget,
-                        storage=storage, sampled=isinstance(method, VI))
+    plan = storage_plan(shapes, chains=chains, n_draws=draws, n_arms=problem.n_arms, storage=storage,
+                        sampled=isinstance(method, VI))
     itemsize = jax.numpy.zeros(()).dtype.itemsize  # 8 with jax_enable_x64
     need = estimate_memory(shapes, chains=chains, draws=draws, data_shape=tuple(data.shape), pointwise=plan.pointwise,
                            predictive=plan.predictive, nuts=isinstance(method, NUTS), kind=kind, itemsize=itemsize)

@@ -16,9 +16,8 @@ inferred them, the transitions of each draw, paired.  So, by `storage_plan`:
   these draws).  VI's draws are independent, so VI simply draws that many (`vi_draws`).
 * **Per-decision arrays for ArviZ**: the pointwise log-likelihood (``az.loo``) and the posterior
   predictive actions (``az.plot_ppc``) are kept up to `Storage.pointwise_max_arms` beneficiaries
-  (10,000), or at any N with ``pointwise=True`` (``bayes-rmab fit --pointwise``).  The predictive
-  actions of an exact-K fit need the K-subset sampler, O(N K) memory, and are left out above
-  `bayes_rmab.core.topk.EXACT_K_RECURSION_MAX` (the report's predictive check simulates its own).
+  (10,000), or at any N with ``pointwise=True`` (``bayes-rmab fit --pointwise``).  An exact-K fit's
+  predictive actions are drawn by `bayes_rmab.core.simulate.sample_actions`, O(N) memory at every N K.
 
 `StoragePlan.notes` says all of it in words; `fit` records them in the posterior's attrs
 (``bayes_rmab_storage``, `storage_notes` reads them back) and the fit's summary prints them.
@@ -40,7 +39,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from bayes_rmab.core.topk import EXACT_K_RECURSION_MAX
 
 __all__ = ["Storage", "StoragePlan", "storage_plan", "vi_draws", "KEPT_ARM_SITES", "as_storage", "storage_notes",
            "write_netcdf", "COMPRESSION"]
@@ -98,7 +96,7 @@ def _per_arm(shape, n_arms) -> bool:
     return len(shape) >= 1 and shape[0] == n_arms
 
 
-def storage_plan(site_shapes: dict, *, chains: int, n_draws: int, n_arms: int, kind: str, budget: int,
+def storage_plan(site_shapes: dict, *, chains: int, n_draws: int, n_arms: int,
                  storage: Storage | None = None, sampled: bool = False) -> StoragePlan:
     """Which sites and draws a fit keeps (module docstring).
 
@@ -118,7 +116,6 @@ def storage_plan(site_shapes: dict, *, chains: int, n_draws: int, n_arms: int, k
     else:
         draws = np.unique(np.linspace(0, n_draws - 1, per_chain).round().astype(int))
     pointwise = bool(storage.pointwise) if storage.pointwise is not None else n_arms <= storage.pointwise_max_arms
-    exact_k_sampler = kind != "exact_k" or n_arms * budget <= EXACT_K_RECURSION_MAX
     notes = []
     if dropped:
         notes.append(f"per-arm sites left out above {storage.arm_sites_max_arms:,} beneficiaries (N = {n_arms:,}): "
@@ -131,11 +128,8 @@ def storage_plan(site_shapes: dict, *, chains: int, n_draws: int, n_arms: int, k
     if not pointwise:
         notes.append(f"no pointwise log-likelihood or posterior predictive actions above {storage.pointwise_max_arms:,} "
                      "beneficiaries (fit with pointwise=True, bayes-rmab fit --pointwise, for az.loo and az.plot_ppc)")
-    elif not exact_k_sampler:
-        notes.append(f"no posterior predictive actions: exact-K sampling of K = {budget:,} among N = {n_arms:,} needs "
-                     "O(N K) memory (the report's predictive check simulates its own)")
     return StoragePlan(draws=draws, n_draws=int(n_draws), dropped=dropped, pointwise=pointwise,
-                       predictive=pointwise and exact_k_sampler, notes=tuple(notes))
+                       predictive=pointwise, notes=tuple(notes))
 
 
 def _kept_per_chain(storage: Storage, values_per_draw: int, chains: int, n_draws: int) -> int:
@@ -146,8 +140,7 @@ def _kept_per_chain(storage: Storage, values_per_draw: int, chains: int, n_draws
 
 def vi_draws(site_shapes: dict, *, n_arms: int, requested: int, storage: Storage | None = None) -> int:
     """How many draws VI needs to make: no more than `storage_plan` would keep of ``requested``."""
-    plan = storage_plan(site_shapes, chains=1, n_draws=requested, n_arms=n_arms, kind="bernoulli", budget=1,
-                        storage=storage, sampled=True)
+    plan = storage_plan(site_shapes, chains=1, n_draws=requested, n_arms=n_arms, storage=storage, sampled=True)
     return int(plan.draws.size)
 
 

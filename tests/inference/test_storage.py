@@ -24,7 +24,7 @@ SMALL = Storage(max_values=30 * 300, min_draws=4, arm_sites_max_arms=10, pointwi
 
 
 def plan(storage=SMALL, **options):
-    settings = dict(chains=2, n_draws=100, n_arms=N, kind="bernoulli", budget=3, storage=storage)
+    settings = dict(chains=2, n_draws=100, n_arms=N, storage=storage)
     return storage_plan(SHAPES, **{**settings, **options})
 
 
@@ -65,9 +65,6 @@ def test_pointwise_by_size_or_when_asked():
     assert asked.pointwise and asked.predictive and not any("pointwise" in note for note in asked.notes)
     assert not plan(Storage(pointwise=False)).pointwise  # refused below the threshold too
     assert plan(Storage(pointwise_max_arms=N)).pointwise
-    # exact-K predictive actions need the K-subset sampler: left out for a large N K, said so
-    large = plan(SMALL._replace(pointwise=True), kind="exact_k", budget=10**6)
-    assert large.pointwise and not large.predictive and any("exact-K" in note for note in large.notes)
 
 
 def test_storage_is_checked():
