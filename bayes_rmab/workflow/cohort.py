@@ -220,7 +220,8 @@ def simulate_current_rule(cohort: DemoCohort, key, weeks: int | None = None) -> 
 
     Each week exactly ``K`` beneficiaries are called.  ``"planner"``: with ``P(A) ∝ exp(sum_{i in A} W_i / T)``,
     ``W`` the Whittle indices (discount ``gamma``) of the current states under rewards ``(0, 1)`` for every
-    arm, ``T = 0.1`` (`bayes_rmab.core.simulate.sample_k_subset`, the fit's ``kind="exact_k"`` law).
+    arm, ``T = 0.1`` (the fit's ``kind="exact_k"`` law: `bayes_rmab.core.simulate.sample_k_subset`, and
+    above ``N K = EXACT_K_RECURSION_MAX`` its O(N)-memory twin `~bayes_rmab.core.simulate.sample_k_subset_split`).
     ``"weighted"``: drawn without replacement with weight ``non_adherent_weight`` for state 0 and 1 for
     state 1.  The first week's states come from each arm's passive stationary distribution.
     """
@@ -239,12 +240,16 @@ def simulate_current_rule(cohort: DemoCohort, key, weeks: int | None = None) -> 
     if cohort.current_rule == "planner":
         import jax
 
-        from bayes_rmab.core.simulate import sample_k_subset
+        from bayes_rmab.core.simulate import sample_k_subset, sample_k_subset_split
+        from bayes_rmab.core.topk import EXACT_K_RECURSION_MAX
         from bayes_rmab.core.whittle import whittle_indices
 
         rewards = np.stack([np.zeros(n_arms), np.ones(n_arms)], axis=1)  # every beneficiary alike: adherence is 1
         indices = np.asarray(whittle_indices(transitions, rewards, cohort.problem.discount))  # (N, M)
-        sample = jax.jit(sample_k_subset, static_argnums=2)
+        # the recursion's O(N K) table is 105 s a cohort at N = 100,000, K = 1,000; below the switch the
+        # recursion keeps the demo's logs what they were
+        sampler = sample_k_subset if n_arms * budget <= EXACT_K_RECURSION_MAX else sample_k_subset_split
+        sample = jax.jit(sampler, static_argnums=2)
         week_keys = jax.random.split(jax.random.key(int(generator.integers(2**31))), weeks)
     for week in range(weeks):
         states[week] = current

@@ -94,13 +94,17 @@ def test_weighted_rule_calls_k_a_week_favouring_non_adherent():
     assert not np.array_equal(a[1], b[1])
 
 
-def test_planner_rule_is_the_soft_whittle_policy_under_equal_rewards():
+@pytest.mark.parametrize("sampler", ["recursion", "split"])
+def test_planner_rule_is_the_soft_whittle_policy_under_equal_rewards(sampler, monkeypatch):
     """Two beneficiaries, one call a week: P(call arm 0) = sigmoid((W_0 - W_1) / 0.1) in the current
     states, W from the brute-force reference (bisection on the subsidy, tests/reference.py) under
     rewards (0, 1).  Each of the four state pairs seen at least 200 times is within 4.5 binomial
-    standard errors: fails with probability < 1e-4 when the code is right."""
+    standard errors: fails with probability < 1e-4 when the code is right.  ``split``: the sampler of
+    large cohorts (above ``N K = EXACT_K_RECURSION_MAX``, lowered here to 1)."""
     from reference import brute_force_whittle
 
+    if sampler == "split":
+        monkeypatch.setattr("bayes_rmab.core.topk.EXACT_K_RECURSION_MAX", 1)
     cohort = demo_cohort(2, n_per_group=(0, 1, 1), budget=1)
     assert cohort.current_rule == "planner"  # the default
     assert "soft Whittle" in cohort.attrs["cohort_current_rule"]
