@@ -6,6 +6,16 @@ correlated (the data mostly see their product, the Whittle index), and a mean-fi
 everything (`AutoMultivariateNormal`) can, at O((N d)^2) memory.  `AutoArmBlockNormal` keeps each
 arm's unconstrained parameters jointly Gaussian with their own Cholesky factor ``(N, d, d)`` and the
 remaining (group-level) sites mean-field: memory and time O(N d^2).
+
+That guide's blocks are independent of the group level, and in a hierarchical model they are not: an
+arm's value is ``mu + sigma z`` with ``z`` non-centred, so given the data ``z_i`` moves with the group's
+``mu`` and ``sigma``.  A guide that cannot say so pays for it in the ELBO by squeezing the group level
+(a spread too small, locations pulled to where the blocks fit), and every arm's interval follows.
+`AutoArmCoupledNormal` adds the missing terms: the group level is one full Gaussian (it has few
+coordinates), and each arm block given the group level is Gaussian with a mean that moves linearly,
+and scales that move log-linearly, with the group-level values of the arm's own group (given a
+spread ``sigma``, a well-identified ``z_i`` sits near ``u_i / sigma`` with a width ``~ 1 / sigma``).
+Still O(N d (d + C)) with C the coordinates of one group.
 """
 
 from __future__ import annotations
@@ -20,7 +30,7 @@ from numpyro.distributions.transforms import Transform
 from numpyro.infer.autoguide import AutoContinuous
 from numpyro.infer.initialization import init_to_median
 
-__all__ = ["AutoArmBlockNormal"]
+__all__ = ["AutoArmBlockNormal", "AutoArmCoupledNormal"]
 
 
 class AutoArmBlockNormal(AutoContinuous):
@@ -161,3 +171,175 @@ class _BlockAffine(Transform):
     def tree_flatten(self):
         raise NotImplementedError("_BlockAffine is built inside the guide, never passed through jit")
 
+
+
+# The couplings are stored in units of a tenth, so that Adam's steps on them are a tenth of the others'.
+# Their gradients are the noisiest (each one is an arm's score times a group-level deviation): at unit
+# scale they wandered and the fit's ELBO came out worse than with no coupling at all (699.5 against
+# 694.9 on programme dataset 2, 45 arms); at a tenth, better (689.9).
+_COUPLING_UNIT = 0.1
+
+
+class AutoArmCoupledNormal(AutoArmBlockNormal):
+    """The group level ``g`` full-rank Gaussian, each arm block given ``g`` Gaussian with a mean linear
+    and scales log-linear in its own group's coordinates of ``g``::
+
+        g ~ N(m, L_g L_g^T),    b_i | g ~ N(loc_i + A_i delta_i, S_i L_i L_i^T S_i),
+        delta_i = (g - m)[c(i)],  S_i = diag(exp(B_i delta_i))
+
+    ``c(i)``: the coordinates of the sites in ``group_sites`` (leading axis the group axis) that belong
+    to arm i's group, then every other group-level coordinate (shared by all groups).  The arms are
+    independent given ``g``, as in the posterior of every built-in model.  With ``A = B = 0`` it is
+    `AutoArmBlockNormal` with a full-rank group level; with ``B = 0`` a Gaussian.
+
+    Parameters
+    ----------
+    model : a NumPyro model
+    arm_sites : as for `AutoArmBlockNormal`
+    n_arms : N
+    groups : (N,) int codes of each arm's group (may be traced), or None: every block coupled to every
+        group-level coordinate
+    group_sites : names of the group-level sites whose leading axis is the group axis
+    init_loc_fn, init_scale : as for NumPyro's autoguides; the couplings start at zero
+    """
+
+    def __init__(self, model, *, arm_sites, n_arms, groups=None, group_sites=(), prefix="auto",
+                 init_loc_fn=init_to_median, init_scale=0.1):
+        self.groups = groups
+        self.group_sites = tuple(group_sites)
+        super().__init__(model, arm_sites=arm_sites, n_arms=n_arms, prefix=prefix, init_loc_fn=init_loc_fn,
+                         init_scale=init_scale)
+
+    def _setup_prototype(self, *args, **kwargs):
+        super()._setup_prototype(*args, **kwargs)
+        # which group owns each group-level coordinate (-1: shared), in the order of `_blocks`' globals
+        owners, n_groups = {}, None
+        for name, value in self._init_locs.items():
+            shape = np.shape(value)
+            if name in self.arm_sites:
+                owners[name] = np.full(shape, -2)  # an arm coordinate: dropped below
+            elif name in self.group_sites and self.groups is not None and shape:
+                if n_groups not in (None, shape[0]):
+                    raise ValueError(f"group site {name!r} has {shape[0]} groups on its leading axis, another has {n_groups}")
+                n_groups = shape[0]
+                owners[name] = np.broadcast_to(np.arange(shape[0]).reshape((-1,) + (1,) * (len(shape) - 1)), shape)
+            else:
+                owners[name] = np.full(shape, -1)
+        owner = np.concatenate([np.ravel(leaf) for leaf in jax.tree_util.tree_leaves(owners)]).astype(np.int64)
+        owner = owner[self._order][owner[self._order] != -2]  # (G,), the globals' order
+        self._n_groups = n_groups or 0
+        own = [np.flatnonzero(owner == g) for g in range(self._n_groups)]
+        if len({len(o) for o in own}) > 1:
+            raise ValueError("the group sites do not hold the same number of unconstrained values for every group")
+        self._group_index = np.stack(own) if own else np.zeros((0, 0), np.int64)  # (groups, Cg)
+        self._shared_index = np.flatnonzero(owner == -1)  # (Cs,)
+        self._n_coupled = self._group_index.shape[1] + self._shared_index.size
+
+    def _coupled(self, deviation):
+        """Group-level deviations (..., G) -> each arm's coupled coordinates (..., N, C)."""
+        batch = deviation.shape[:-1]
+        shared = jnp.broadcast_to(deviation[..., None, self._shared_index],
+                                  batch + (self.n_arms, self._shared_index.size))
+        if not self._n_groups:
+            return shared
+        # a one-hot product, not a gather: XLA's CPU gather (and its scatter-add gradient) is slow
+        member = jax.nn.one_hot(jnp.asarray(self.groups), self._n_groups, dtype=deviation.dtype)  # (N, groups)
+        own = jnp.einsum("ng,...gc->...nc", member, deviation[..., self._group_index])
+        return jnp.concatenate([own, shared], axis=-1)
+
+    def _parameters(self):
+        init_blocks, init_globals = self._blocks(self._init_latent)
+        d, size = self._block_size, init_globals.shape[-1]
+        eye = jnp.broadcast_to(jnp.eye(d), (self.n_arms, d, d))
+        zeros = jnp.zeros((self.n_arms, d, self._n_coupled), init_blocks.dtype)
+        return (
+            numpyro.param(f"{self.prefix}_block_loc", init_blocks),
+            numpyro.param(f"{self.prefix}_block_scale_tril", self._init_scale * eye,
+                          constraint=constraints.scaled_unit_lower_cholesky),
+            numpyro.param(f"{self.prefix}_block_loc_coupling", zeros),
+            numpyro.param(f"{self.prefix}_block_scale_coupling", zeros),
+            numpyro.param(f"{self.prefix}_global_loc", init_globals),
+            numpyro.param(f"{self.prefix}_global_scale_tril", self._init_scale * jnp.eye(size, dtype=init_globals.dtype),
+                          constraint=constraints.scaled_unit_lower_cholesky),
+        )
+
+    def _posterior(self, *values):
+        base = dist.Normal(jnp.zeros(self.latent_dim), 1.0).to_event(1)
+        return dist.TransformedDistribution(base, _CoupledAffine(self, *values))
+
+    def _values(self, params):
+        return tuple(params[f"{self.prefix}_{name}"] for name in
+                     ("block_loc", "block_scale_tril", "block_loc_coupling", "block_scale_coupling", "global_loc",
+                      "global_scale_tril"))
+
+    def get_transform(self, params):
+        return _CoupledAffine(self, *self._values(params))
+
+    def median(self, params):
+        values = self._values(params)
+        return self._unpack_and_constrain(self._flat(values[0], values[4]), params)
+
+    def _conditional(self, block_loc, loc_coupling, scale_coupling, global_loc, globals_):
+        """Each block's mean (..., N, d) and log row scales (..., N, d) given group-level values (..., G)."""
+        loc_coupling, scale_coupling = _COUPLING_UNIT * loc_coupling, _COUPLING_UNIT * scale_coupling
+        coupled = self._coupled(globals_ - global_loc)
+        return (block_loc + jnp.einsum("ndc,...nc->...nd", loc_coupling, coupled),
+                jnp.einsum("ndc,...nc->...nd", scale_coupling, coupled))
+
+    def arm_conditionals(self, params, globals_):
+        """Each arm block's Gaussian given the group-level values (..., G): (loc (..., N, d), scale_tril
+        (..., N, d, d))."""
+        block_loc, block_scale_tril, loc_coupling, scale_coupling, global_loc, _ = self._values(params)
+        loc, log_scale = self._conditional(block_loc, loc_coupling, scale_coupling, global_loc, globals_)
+        return loc, jnp.exp(log_scale)[..., None] * block_scale_tril
+
+    def global_log_density(self, params, globals_):
+        *_, global_loc, global_scale_tril = self._values(params)
+        if not global_loc.shape[-1]:
+            return jnp.zeros(globals_.shape[:-1], globals_.dtype)
+        return dist.MultivariateNormal(global_loc, scale_tril=global_scale_tril).log_prob(globals_)
+
+
+class _CoupledAffine(Transform):
+    """Standard normals (L,) -> the latent vector: ``g = m + L_g eps_g``, then each block
+    ``loc_i(g) + S_i(g) L_i eps_i``.  Triangular (g first), so the log-determinant is the diagonals'
+    plus the log row scales."""
+
+    domain = constraints.real_vector
+    codomain = constraints.real_vector
+
+    def __init__(self, guide, block_loc, block_scale_tril, loc_coupling, scale_coupling, global_loc, global_scale_tril):
+        self.guide = guide
+        self.block_loc, self.block_scale_tril = block_loc, block_scale_tril
+        self.loc_coupling, self.scale_coupling = loc_coupling, scale_coupling
+        self.global_loc, self.global_scale_tril = global_loc, global_scale_tril
+
+    def _conditional(self, globals_):
+        return self.guide._conditional(self.block_loc, self.loc_coupling, self.scale_coupling, self.global_loc, globals_)
+
+    def __call__(self, x):
+        blocks, globals_ = self.guide._blocks(x)
+        globals_ = self.global_loc + jnp.einsum("ij,...j->...i", self.global_scale_tril, globals_)
+        loc, log_scale = self._conditional(globals_)
+        blocks = loc + jnp.exp(log_scale) * jnp.einsum("nij,...nj->...ni", self.block_scale_tril, blocks)
+        return self.guide._flat(blocks, globals_)
+
+    def _inverse(self, y):
+        blocks, globals_ = self.guide._blocks(y)
+        centred = (globals_ - self.global_loc)[..., None]
+        tril = jnp.broadcast_to(self.global_scale_tril, centred.shape[:-2] + self.global_scale_tril.shape)
+        standard_globals = jax.scipy.linalg.solve_triangular(tril, centred, lower=True)[..., 0]
+        loc, log_scale = self._conditional(globals_)
+        centred = ((blocks - loc) * jnp.exp(-log_scale))[..., None]
+        tril = jnp.broadcast_to(self.block_scale_tril, centred.shape[:-1] + centred.shape[-2:-1])
+        standard = jax.scipy.linalg.solve_triangular(tril, centred, lower=True)[..., 0]
+        return self.guide._flat(standard, standard_globals)
+
+    def log_abs_det_jacobian(self, x, y, intermediates=None):
+        diagonals = (jnp.diagonal(self.block_scale_tril, axis1=-2, axis2=-1), jnp.diagonal(self.global_scale_tril))
+        constant = sum(jnp.sum(jnp.log(jnp.abs(diagonal))) for diagonal in diagonals)
+        _, log_scale = self._conditional(self.guide._blocks(y)[1])
+        return constant + jnp.sum(log_scale, axis=(-2, -1))
+
+    def tree_flatten(self):
+        raise NotImplementedError("_CoupledAffine is built inside the guide, never passed through jit")

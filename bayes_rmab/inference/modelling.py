@@ -42,6 +42,7 @@ import numpy as np
 from bayes_rmab.core.data import group_order
 from bayes_rmab.core.transition_priors import arm_sites as transition_arm_sites
 from bayes_rmab.core.transition_priors import prior_sites as transition_prior_sites
+from bayes_rmab.core.transition_priors import site_dims as transition_site_dims
 from bayes_rmab.core.transition_priors import spread_prior
 from bayes_rmab.core.transition_priors import start_values as transition_start_values
 
@@ -125,6 +126,12 @@ class ModelSpec(NamedTuple):
         transition prior's (the blocks of ``VI(guide="arm_blocks")``)."""
         sites = tuple(name for name, names in self.dims.items() if names and names[0] == "arm")
         return sites + transition_arm_sites(data.transition_prior)
+
+    def group_sites(self, data) -> tuple:
+        """The latent sites whose leading axis is the risk-group axis: from the model's ``DIMS``, and the
+        transition prior's (what ``VI(guide="coupled")`` couples each arm to, its own group's)."""
+        dims = {**self.dims, **transition_site_dims(data.transition_prior)}
+        return tuple(name for name, names in dims.items() if names and names[0] == "group")
 
     def arm_factors(self, data) -> tuple:
         """The factor sites with one term per arm: the transition prior's (the call logs' counts)."""

@@ -1,8 +1,11 @@
-"""The per-arm block Gaussian guide against a posterior known in closed form.
+"""The per-arm guides: the block Gaussian against a posterior known in closed form, the coupled one
+against its own transform.
 
-Reference: a model whose posterior is exactly Gaussian (per-arm correlated pair, plus a global
+References: a model whose posterior is exactly Gaussian (per-arm correlated pair, plus a global
 site), so the ELBO's optimum in a family that contains it is that Gaussian: the guide's per-arm
-means and covariances must match the closed form (tolerances sized by the optimiser's noise).
+means and covariances must match the closed form (tolerances sized by the optimiser's noise); for
+`AutoArmCoupledNormal`, the change of variables computed with a dense Jacobian, and which blocks move
+when one group's coordinates move.
 """
 
 import jax
@@ -15,6 +18,7 @@ from numpyro.infer import SVI, Trace_ELBO
 from numpyro.optim import Adam
 
 from bayes_rmab.inference.guides import AutoArmBlockNormal
+from bayes_rmab.inference.importance import block_log_density
 
 N = 3
 COVARIANCE = np.array([[1.0, 0.8], [0.8, 1.0]]) * 0.25  # each arm's posterior covariance of (a, b)
@@ -48,3 +52,70 @@ def test_block_guide_recovers_per_arm_correlation():
     np.testing.assert_allclose(np.std(draws["g"]), 1.0, atol=0.1)
     median = guide.median(result.params)
     np.testing.assert_allclose(median["a"], exact_mean[:, 0], atol=0.03)
+
+
+def grouped_model():
+    """Four arms in two groups; ``h`` (2 groups x 2) is per group, ``g`` shared by both."""
+    numpyro.sample("g", dist.Normal(0.0, 1.0))
+    numpyro.sample("h", dist.Normal(0.0, 1.0).expand([2, 2]).to_event(2))
+    with numpyro.plate("arm", 4):
+        numpyro.sample("a", dist.Normal(0.0, 1.0))
+        numpyro.sample("b", dist.Normal(0.0, 1.0).expand([2]).to_event(1))
+
+
+GROUPS = np.array([0, 1, 1, 0])
+
+
+@pytest.fixture(scope="module")
+def coupled():
+    """A coupled guide at random parameters (every coupling non-zero)."""
+    from bayes_rmab.inference.guides import AutoArmCoupledNormal
+
+    guide = AutoArmCoupledNormal(grouped_model, arm_sites=("a", "b"), n_arms=4, groups=GROUPS, group_sites=("h",))
+    svi = SVI(grouped_model, guide, Adam(0.01), Trace_ELBO())
+    params = svi.get_params(svi.init(jax.random.key(0)))
+    rng = np.random.default_rng(1)
+    params = {name: (value + 0.5 * rng.normal(size=value.shape) if not name.endswith("scale_tril") else
+                     value * np.exp(0.3 * rng.normal(size=value.shape[:-1]))[..., None] + np.tril(0.2 * rng.normal(size=value.shape), -1))
+              for name, value in params.items()}
+    return guide, {name: jnp.asarray(value) for name, value in params.items()}
+
+
+def test_coupled_guide_density_is_its_transform_s(coupled):
+    """Reference: the base density of the inverse draw minus the log-determinant of the transform's
+    dense Jacobian (``jax.jacfwd`` and ``slogdet``, not the guide's triangular formula); and the
+    guide's pieces (group level plus each arm given it) add up to the same density.  Float64, 1e-9."""
+    guide, params = coupled
+    transform, posterior = guide.get_transform(params), guide.get_posterior(params)
+    standard = jax.random.normal(jax.random.key(2), (5, guide.latent_dim))
+    draws = transform(standard)
+    np.testing.assert_allclose(transform.inv(draws), standard, atol=1e-10)
+    log_det = np.array([np.linalg.slogdet(np.asarray(jax.jacfwd(transform)(x)))[1] for x in standard])
+    want = dist.Normal(0.0, 1.0).log_prob(standard).sum(-1) - log_det
+    np.testing.assert_allclose(posterior.log_prob(draws), want, rtol=1e-9)
+    blocks, globals_ = guide.split(draws)
+    loc, scale_tril = guide.arm_conditionals(params, globals_)
+    pieces = block_log_density(blocks, loc, scale_tril).sum(-1) + guide.global_log_density(params, globals_)
+    np.testing.assert_allclose(pieces, want, rtol=1e-9)
+
+
+def test_coupled_blocks_move_with_their_own_group_only(coupled):
+    """Moving group 1's coordinates of ``h`` moves the blocks (mean and scale) of arms 1 and 2 only;
+    moving the shared ``g`` moves every block."""
+    from jax.flatten_util import ravel_pytree
+
+    guide, params = coupled
+
+    def marker(name, index):  # a unit vector of the latent at one site's coordinates, raveled as the guide unravels
+        values = {site: np.zeros(np.shape(value)) for site, value in guide._init_locs.items()}
+        values[name][index] = 1.0
+        return guide.split(ravel_pytree(values)[0])[1]
+
+    _, globals_ = guide.split(guide.get_posterior(params).sample(jax.random.key(3)))
+    loc, scale = guide.arm_conditionals(params, globals_)
+    for mask, moved in ((marker("h", 1), GROUPS == 1), (marker("g", ()), np.ones(4, bool))):
+        loc_after, scale_after = guide.arm_conditionals(params, globals_ + 0.7 * mask)
+        changed = np.any(np.abs(loc_after - loc) > 1e-12, -1) & np.any(np.abs(scale_after - scale) > 1e-12, (-2, -1))
+        unchanged = np.all(np.abs(loc_after - loc) < 1e-12, -1) & np.all(np.abs(scale_after - scale) < 1e-12, (-2, -1))
+        np.testing.assert_array_equal(changed, moved)
+        np.testing.assert_array_equal(unchanged, ~moved)
