@@ -39,7 +39,7 @@ from jax import Array
 from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.arm_terms import arm_terms
 
-__all__ = ["ArmWeights", "arm_log_weights", "group_log_weights", "block_log_density", "pareto_k", "unpack"]
+__all__ = ["ArmWeights", "arm_log_weights", "group_log_weights", "group_log_weights_at", "block_log_density", "pareto_k", "unpack"]
 
 
 class ArmWeights(NamedTuple):
@@ -89,35 +89,48 @@ def arm_log_weights(flat: Array, guide, params, model, data, context, *, arm_sit
 
 def group_log_weights(key, guide, params, model, data, context, *, arm_sites: tuple, arm_factors: tuple,
                       num_groups: int, num_blocks: int, batch: int | None = None) -> Array:
-    """The group-level log ratios (num_groups,) ``log p(g_s, y) - log q(g_s)`` of an
-    `AutoArmBlockNormal` guide (its blocks independent of the group level) at ``num_groups`` draws
-    ``g_s`` of its group level, each arm integrated out by importance sampling over the same
-    ``num_blocks`` draws ``b_l`` of the blocks at every ``g_s`` (common draws, so the estimates' error
-    hardly varies with ``g`` and the ratios vary as ``p(g | y) / q(g)`` does)::
+    """The group-level log ratios (num_groups,) ``log p(g_s, y) - log q(g_s)`` of an arm guide at
+    ``num_groups`` draws ``g_s`` of its group level, each arm integrated out by importance sampling
+    over ``num_blocks`` draws of its block from the guide's conditional given ``g_s``
+    (``arm_conditionals``: independent of ``g`` for `AutoArmBlockNormal`, moving with it for
+    `AutoArmCoupledNormal`).  The block draws are common: ``b_{s,l,i} = loc_i(g_s) + L_i(g_s) eps_{l,i}``
+    with the same ``eps_l`` at every ``g_s``, so the estimates' error hardly varies with ``g`` and the
+    ratios vary as ``p(g | y) / q(g)`` does::
 
         log w(g_s) = log p(g_s) - log q(g_s) + mean_l rest(s, l)
-                     + sum_i log mean_l exp(arms_i(g_s, b_l) - log q(b_{l,i}))
+                     + sum_i log mean_l exp(arms_i(g_s, b_{s,l}) - log q(b_{s,l,i} | g_s))
+
+    Each latent vector is built inside the map: memory O(num_blocks N d), not O(num_groups num_blocks N d).
     """
     group_key, block_key = jax.random.split(key)
-    posterior = guide.get_posterior(params)
-    _, globals_ = guide.split(posterior.sample(group_key, (num_groups,)))  # (G, Gdim)
-    blocks, _ = guide.split(posterior.sample(block_key, (num_blocks,)))  # (L, N, d)
-    loc, scale_tril = guide.arm_conditionals(params, globals_[:1])
-    log_q_blocks = block_log_density(blocks, loc, scale_tril)  # (L, N): the blocks do not depend on g
-    flat = guide.join(jnp.broadcast_to(blocks[None], (num_groups,) + blocks.shape),
-                      jnp.broadcast_to(globals_[:, None], (num_groups, num_blocks) + globals_.shape[-1:]))
-    flat = flat.reshape((-1, flat.shape[-1]))  # (G * L, L_latent), group draw major
-    n_arms = data.shape[-1]
+    _, globals_ = guide.split(guide.get_posterior(params).sample(group_key, (num_groups,)))  # (S, G)
+    standard, _ = guide.split(jax.random.normal(block_key, (num_blocks, guide.latent_dim)))  # (L, N, d)
+    return group_log_weights_at(globals_, standard, guide, params, model, data, context, arm_sites=arm_sites,
+                                arm_factors=arm_factors, batch=batch)
+
+
+def group_log_weights_at(globals_: Array, standard: Array, guide, params, model, data, context, *, arm_sites: tuple,
+                         arm_factors: tuple, batch: int | None = None) -> Array:
+    """`group_log_weights` at given group-level draws ``globals_`` (S, G) with the blocks' standard
+    normals ``standard`` (L, N, d).  -> (S,)"""
+    num_groups, num_blocks = globals_.shape[0], standard.shape[0]
+    d, n_arms = standard.shape[-1], data.shape[-1]
     if batch is None:
         batch = max(1, min(16, 100_000 // n_arms))
 
-    def one(latent):
-        terms = arm_terms(model, unpack(guide, latent), data, context, arm_sites=arm_sites, arm_factors=arm_factors)
-        return terms.arms, terms.shared, terms.rest
+    def one(index):
+        group_values, eps = globals_[index // num_blocks], standard[index % num_blocks]
+        loc, scale_tril = guide.arm_conditionals(params, group_values[None])
+        loc, scale_tril = loc[0], jnp.broadcast_to(scale_tril, loc.shape[:1] + scale_tril.shape[-3:])[0]
+        blocks = loc + jnp.einsum("nij,nj->ni", scale_tril, eps)
+        log_det = jnp.sum(jnp.log(jnp.abs(jnp.diagonal(scale_tril, axis1=-2, axis2=-1))), axis=-1)
+        log_q = -0.5 * jnp.sum(eps**2, axis=-1) - log_det - 0.5 * d * jnp.log(2 * jnp.pi)  # (N,) log q(b | g)
+        terms = arm_terms(model, unpack(guide, guide.join(blocks, group_values)), data, context, arm_sites=arm_sites,
+                          arm_factors=arm_factors)
+        return terms.arms - log_q, terms.shared, terms.rest
 
-    arms, shared, rest = jax.lax.map(one, flat, batch_size=batch)
-    arm = arms.reshape(num_groups, num_blocks, n_arms) - log_q_blocks  # (G, L, N)
-    integrated = jax.scipy.special.logsumexp(arm, axis=1) - jnp.log(num_blocks)  # (G, N)
+    arms, shared, rest = jax.lax.map(one, jnp.arange(num_groups * num_blocks), batch_size=batch)  # group draw major
+    integrated = jax.scipy.special.logsumexp(arms.reshape(num_groups, num_blocks, n_arms), axis=1) - jnp.log(num_blocks)
     group = (shared.reshape(num_groups, num_blocks)[:, 0] - guide.global_log_density(params, globals_)
              + rest.reshape(num_groups, num_blocks).mean(1) + integrated.sum(-1))
     return group

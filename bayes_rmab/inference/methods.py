@@ -19,7 +19,7 @@ from typing import Any
 __all__ = ["MAP", "VI", "NUTS", "METHODS", "Method", "as_method", "settings"]
 
 _OPTIMIZERS = ("lbfgs", "adam")
-_GUIDES = ("arm_blocks", "normal", "lowrank")
+_GUIDES = ("coupled", "arm_blocks", "normal", "lowrank")
 
 
 def _check_positive_int(owner, name, value):
@@ -118,18 +118,27 @@ class VI:
     num_samples : posterior draws from the guide
     guide : ``"arm_blocks"`` (default: each arm's parameters, its transition rows included when they
         are uncertain, jointly Gaussian in the unconstrained space with their own covariance, the
-        group-level ones mean-field; `bayes_rmab.inference.guides.AutoArmBlockNormal`, O(N)), ``"normal"``
-        (mean-field Gaussian, `AutoNormal`) or ``"lowrank"`` (`AutoLowRankMultivariateNormal`:
-        correlations through a low-rank factor)
+        group-level ones mean-field; `bayes_rmab.inference.guides.AutoArmBlockNormal`, O(N)),
+        ``"coupled"`` (the group level one full Gaussian, each arm's block given it Gaussian with a
+        mean and scales that move with its own group's values; `~bayes_rmab.inference.guides.AutoArmCoupledNormal`,
+        O(N)), ``"normal"`` (mean-field Gaussian, `AutoNormal`) or ``"lowrank"``
+        (`AutoLowRankMultivariateNormal`: correlations through a low-rank factor)
+    particles : with ``"arm_blocks"`` or ``"coupled"``, more than 1: the objective is each arm's
+        importance-weighted bound with this many draws of its block per group-level draw
+        (`bayes_rmab.inference.arm_elbo`), so the group level fits the arms' marginal likelihood
+        instead of being squeezed where the blocks fit worse; each step costs ``particles`` model
+        evaluations.  1: the ELBO
     """
 
     num_steps: int = 2000
     learning_rate: float = 0.02
     num_samples: int = 500
     guide: str = "arm_blocks"
+    particles: int = 1
 
     def __post_init__(self):
         _check_positive_int("VI", "num_steps", self.num_steps)
+        _check_positive_int("VI", "particles", self.particles)
         _check_positive("VI", "learning_rate", self.learning_rate, optional=False)
         _check_positive_int("VI", "num_samples", self.num_samples)
         if self.guide not in _GUIDES:

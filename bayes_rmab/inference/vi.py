@@ -1,15 +1,18 @@
 """VI as a kernel: ``vi_init`` / ``vi_step`` / ``vi_run``, pure and jittable, on NumPyro's SVI.
 
 The objective is a one-particle ELBO (``Trace_ELBO``) of the model under a Gaussian guide in the
-unconstrained space (``guide``: a name of `VI`'s), optimised by Adam (``learning_rate``, ``b1 = 0.9``).  The state is NumPyro's
-``SVIState``; the guide is rebuilt inside each compiled function (so no tracer outlives its trace),
-and ``svi.init`` there only sets up the guide's sites: the state always comes from the caller.  The
-model, the settings and ``arm_sites`` (the latent sites with a leading arm axis, `ModelSpec.arm_sites`:
-the blocks of ``guide="arm_blocks"``), the guide and the step size are static, and only they: a second
-fit of same-shaped data reuses every compiled program, whatever its ``num_steps``.
+unconstrained space (``guide``: a name of `VI`'s), or, with an arm guide and ``particles`` > 1, each
+arm's importance-weighted bound (`bayes_rmab.inference.arm_elbo`); Adam optimises it
+(``learning_rate``, ``b1 = 0.9``).  The state is NumPyro's ``SVIState``; the guide is rebuilt inside
+each compiled function (so no tracer outlives its trace), and ``svi.init`` there only sets up the
+guide's sites: the state always comes from the caller.  The model, the settings and ``arm_sites``
+(the latent sites with a leading arm axis, `ModelSpec.arm_sites`: the blocks of ``guide="arm_blocks"``
+and ``"coupled"``), ``group_sites`` (a leading group axis: what ``"coupled"`` couples each arm to),
+``arm_factors``, ``particles``, the guide and the step size are static, and only they: a second fit
+of same-shaped data reuses every compiled program, whatever its ``num_steps``.
 
 `run_vi` is what ``fit(method=VI())`` runs: `vi_run` in compiled chunks with a progress bar between
-them, then `vi_samples`, then (``guide="arm_blocks"``) VI's own diagnostic: the per-arm Pareto k of
+them, then `vi_samples`, then (``guide="arm_blocks"`` or ``"coupled"``) VI's own diagnostic: the per-arm Pareto k of
 `vi_log_weights` on a grid of guide draws (`diagnostic_grid`, `bayes_rmab.inference.importance`), kept
 in the history as ``pareto_k`` (one per arm) and ``group_pareto_k`` and judged by
 `bayes_rmab.inference.diagnose`.
@@ -26,8 +29,9 @@ import numpyro
 from numpyro.infer import SVI, Trace_ELBO, init_to_median, init_to_value
 from numpyro.infer.autoguide import AutoLowRankMultivariateNormal, AutoNormal
 
+from bayes_rmab.inference.arm_elbo import ArmImportanceELBO
 from bayes_rmab.inference.arm_terms import ArmSplitError
-from bayes_rmab.inference.guides import AutoArmBlockNormal
+from bayes_rmab.inference.guides import AutoArmBlockNormal, AutoArmCoupledNormal
 from bayes_rmab.inference.importance import arm_log_weights, group_log_weights, pareto_k
 from bayes_rmab.inference.methods import VI
 from bayes_rmab.inference.modelling import ModelSpec, trace_model
@@ -43,6 +47,7 @@ __all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_log_w
 DIAGNOSTIC_DRAWS, DIAGNOSTIC_GROUPS, DIAGNOSTIC_BLOCKS = 1000, 200, 4
 _DIAGNOSTIC_STEPS = 2000
 _GUIDES = {"normal": AutoNormal, "lowrank": AutoLowRankMultivariateNormal}
+_BLOCK_GUIDES = ("coupled", "arm_blocks")  # guides with per-arm pieces, so VI's own check applies
 
 
 def diagnostic_grid(method: VI) -> tuple[int, int, int]:
@@ -56,14 +61,28 @@ def diagnostic_grid(method: VI) -> tuple[int, int, int]:
     return (draws, groups, DIAGNOSTIC_BLOCKS) if groups >= 100 else (draws, 0, 0)
 
 
-def _svi(model, options, data, init_values=None):
-    guide_name, learning_rate, arm_sites = options
+def _svi(model, options, data, context, init_values=None):
+    guide_name, learning_rate, arm_sites, group_sites, arm_factors, particles = options
     init = init_to_value(values=init_values) if init_values is not None else init_to_median
-    if guide_name == "arm_blocks":
+    if guide_name == "coupled":
+        guide = AutoArmCoupledNormal(model, arm_sites=arm_sites, n_arms=data.shape[-1], groups=_group_codes(data, context),
+                                     group_sites=group_sites, init_loc_fn=init)
+    elif guide_name == "arm_blocks":
         guide = AutoArmBlockNormal(model, arm_sites=arm_sites, n_arms=data.shape[-1], init_loc_fn=init)
     else:
         guide = _GUIDES[guide_name](model, init_loc_fn=init)
-    return SVI(model, guide, _adam(learning_rate), Trace_ELBO()), guide
+    if particles > 1 and guide_name in _BLOCK_GUIDES:
+        loss = ArmImportanceELBO(particles, arm_sites=arm_sites, arm_factors=arm_factors)
+    else:
+        loss = Trace_ELBO()
+    return SVI(model, guide, _adam(learning_rate), loss), guide
+
+
+def _group_codes(data, context):
+    """Each arm's risk-group code (N,): the model's, else the transition prior's; None without groups."""
+    if getattr(context, "groups", None) is not None:
+        return context.groups
+    return getattr(data.transition_prior, "groups", None)
 
 
 @functools.lru_cache(maxsize=None)
@@ -74,7 +93,7 @@ def _adam(learning_rate: float):
 
 def _with_sites(model, options, data, context):
     """An SVI whose guide knows its sites (``svi.init``'s state is discarded: the caller holds the state)."""
-    svi, guide = _svi(model, options, data)
+    svi, guide = _svi(model, options, data, context)
     svi.init(jax.random.key(0), data, context)
     return svi, guide
 
@@ -83,33 +102,34 @@ def _median_rewards(model, guide, params, data, context):
     return trace_model(model, guide.median(params), data, context)["rewards"]["value"]
 
 
-_STATIC = ("model", "guide", "learning_rate", "arm_sites")
+_STATIC = ("model", "guide", "learning_rate", "arm_sites", "group_sites", "arm_factors", "particles")
 
 
 @partial(jax.jit, static_argnames=_STATIC)
 def vi_init(key, data, context, init_values=None, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
-            arm_sites: tuple = ()):
+            arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1):
     """The SVI state at the guide's start: centred on ``init_values`` (site -> constrained value), else
     on the prior median."""
-    svi, _ = _svi(model, (guide, learning_rate, arm_sites), data, init_values)
+    svi, _ = _svi(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context, init_values)
     return svi.init(key, data, context)
 
 
 @partial(jax.jit, static_argnames=_STATIC)
 def vi_step(state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
-            arm_sites: tuple = ()):
+            arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1):
     """One Adam step on the ELBO.  -> (state, loss), the loss (negative ELBO) before the step."""
-    svi, _ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
+    svi, _ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
     return svi.update(state, data, context)
 
 
 @partial(jax.jit, static_argnames=_STATIC + ("num_steps",))
 def vi_run(state, data, context, callback=None, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
-           arm_sites: tuple = (), num_steps: int):
+           arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1,
+           num_steps: int):
     """``num_steps`` steps in one ``lax.scan``.  -> (state, (losses (num_steps,), tracked)): ``tracked``
     holds the callback's values (name -> (num_steps, ...), `callback_values`) at the guide's median
     after every step, ``{}`` without a callback."""
-    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
 
     def body(state, _):
         state, loss = svi.update(state, data, context)
@@ -121,23 +141,24 @@ def vi_run(state, data, context, callback=None, *, model, guide: str = "arm_bloc
 
 @partial(jax.jit, static_argnames=_STATIC)
 def vi_rewards(state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
-               arm_sites: tuple = ()):
+               arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1):
     """The reward table at the guide's median.  -> (N, M)"""
-    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
     return _median_rewards(model, guide_, svi.get_params(state), data, context)
 
 
 @partial(jax.jit, static_argnames=_STATIC + ("num_samples",))
 def vi_samples(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
-               arm_sites: tuple = (), num_samples: int) -> dict:
+               arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1,
+               num_samples: int) -> dict:
     """``num_samples`` draws of the latent sites from the guide: site -> (num_samples, ...)."""
-    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
     return guide_.sample_posterior(key, svi.get_params(state), sample_shape=(num_samples,))
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("arm_factors", "grid"))
+@partial(jax.jit, static_argnames=_STATIC + ("grid",))
 def vi_log_weights(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
-                   arm_sites: tuple = (), arm_factors: tuple = (), grid: tuple):
+                   arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1, grid: tuple):
     """Log importance ratios of an ``"arm_blocks"`` guide against the posterior, ``grid`` = (draws,
     group draws, block draws) (`diagnostic_grid`): per arm (draws, N) at independent guide draws, given
     each draw's group-level values (`bayes_rmab.inference.importance.arm_log_weights`), and the group
@@ -145,7 +166,7 @@ def vi_log_weights(key, state, data, context, *, model, guide: str = "arm_blocks
     None without group draws or group-level sites)."""
     num_draws, num_groups, num_blocks = grid
     arm_key, group_key = jax.random.split(key)
-    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
     params = svi.get_params(state)
     flat = guide_.get_posterior(params).sample(arm_key, (num_draws,))
     arm = arm_log_weights(flat, guide_, params, model, data, context, arm_sites=arm_sites,
@@ -168,7 +189,8 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
     init_values = spec.start_values(data, context)
     data, (context, init_values) = shard_inputs(data, (context, init_values), mesh)
     init_key, sample_key, check_key = jax.random.split(key, 3)
-    static = dict(model=spec.model, guide=method.guide, learning_rate=method.learning_rate, arm_sites=spec.arm_sites(data))
+    static = dict(model=spec.model, guide=method.guide, learning_rate=method.learning_rate, arm_sites=spec.arm_sites(data),
+                  group_sites=spec.group_sites(data), arm_factors=spec.arm_factors(data), particles=method.particles)
     state = shard_leading_arms(vi_init(init_key, data, context, init_values, **static), mesh, data.shape[-1])
     losses, tracked = [], []
     if callback is not None:
@@ -186,11 +208,10 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
     samples = {name: np.asarray(value)[None] for name, value in samples.items()}
     history = {"loss": np.concatenate(losses), "attrs": dict(num_steps=method.num_steps, guide=method.guide)}
     grid = diagnostic_grid(method)
-    if method.guide == "arm_blocks" and grid[0]:
+    if method.guide in _BLOCK_GUIDES and grid[0]:
         try:  # a stage of its own: at 10^5 arms it outlasts the steps, and a log must not go silent meanwhile
             with Progress(1, progress_bar, "vi's own check") as bar:
-                arm, group = vi_log_weights(check_key, state, data, context, arm_factors=spec.arm_factors(data),
-                                            grid=grid, **static)
+                arm, group = vi_log_weights(check_key, state, data, context, grid=grid, **static)
                 bar.update(1)
         except ArmSplitError:  # a model whose density does not split by arm: no check
             arm = None

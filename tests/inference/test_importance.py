@@ -218,3 +218,50 @@ def test_the_check_is_sized_by_the_fit():
     assert diagnostic_grid(br.VI(num_steps=1000)) == (500, 100, 4)
     assert diagnostic_grid(br.VI(num_steps=500)) == (250, 0, 0)
     assert diagnostic_grid(br.VI(num_steps=100)) == (0, 0, 0)
+
+
+def test_coupled_guide_ratios_with_one_block_are_the_joint_ratio(logged):
+    """With blocks that move with the group level (`AutoArmCoupledNormal` at random couplings), the
+    group-level ratio with one block draw, and the per-arm importance bound with one particle, are the
+    joint ratio ``log p(theta) - log q(theta)`` at the same draw.  Reference: NumPyro's
+    ``potential_energy`` and the guide's own density, at the draw made by its transform from the same
+    standard normals (the bound with that particle twice: the same).  The hierarchical reward model with
+its transitions known: its group level is the group's reward location and spread."""
+    from jax.scipy.linalg import solve_triangular
+    from numpyro.optim import Adam
+
+    from bayes_rmab.inference.arm_elbo import arm_importance_bound
+    from bayes_rmab.inference.guides import AutoArmCoupledNormal
+    from bayes_rmab.inference.importance import group_log_weights_at, unpack
+
+    spec, data, context = setup(logged, "hierarchical", "fixed", "bernoulli")
+    sites = dict(arm_sites=spec.arm_sites(data), arm_factors=spec.arm_factors(data))
+    guide = AutoArmCoupledNormal(spec.model, arm_sites=sites["arm_sites"], n_arms=N_ARMS, groups=context.groups,
+                                 group_sites=spec.group_sites(data), init_loc_fn=init_to_median)
+    svi = SVI(spec.model, guide, Adam(0.01), Trace_ELBO())
+    params = svi.get_params(svi.init(jax.random.key(0), data, context))
+    rng = np.random.default_rng(4)
+    params = {name: value + (0.5 * rng.normal(size=value.shape) if name.endswith("coupling") else 0)
+              for name, value in params.items()}
+    posterior, transform = guide.get_posterior(params), guide.get_transform(params)
+    _, globals_ = guide.split(posterior.sample(jax.random.key(1), (3,)))
+    standard, _ = guide.split(jax.random.normal(jax.random.key(2), (1, guide.latent_dim)))
+    got = jax.jit(lambda g, e: group_log_weights_at(g, e, guide, params, spec.model, data, context, **sites))(
+        globals_, standard)
+    eps = solve_triangular(params["auto_global_scale_tril"], (globals_ - params["auto_global_loc"]).T, lower=True).T
+    draws = transform(guide.join(jnp.broadcast_to(standard, (3,) + standard.shape[1:]), eps))
+    joint = jax.jit(jax.vmap(lambda draw: -potential_energy(spec.model, (data, context), {}, unpack(guide, draw))))
+    want = np.asarray(joint(draws) - posterior.log_prob(draws))
+    np.testing.assert_allclose(got, want, rtol=1e-7)
+    bound = jax.jit(lambda g, e: arm_importance_bound(g, e, guide, params, spec.model, data, context, **sites))
+    np.testing.assert_allclose(bound(globals_[0], jnp.concatenate([standard, standard])), want[0], rtol=1e-7)
+
+
+def test_vi_with_the_coupled_guide_and_arm_particles_runs(logged):
+    """``VI(guide="coupled", particles=2)`` reaches the guide (its group level a full Gaussian) and the
+    per-arm importance-weighted objective through `fit`."""
+    result = br.fit(logged, method=br.VI(num_steps=100, num_samples=10, guide="coupled", particles=2),
+                    progress_bar=False)
+    assert result.idata.posterior["rewards"].shape[:3] == (1, 10, N_ARMS)
+    assert np.isfinite(result.idata.fit_history["loss"].values).all()
+    assert result.idata.fit_history.attrs["guide"] == "coupled"
