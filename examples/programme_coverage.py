@@ -75,6 +75,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--concentration", type=float, default=30.0, help="arms' Beta concentration around the group")
     parser.add_argument("--configs", nargs="+", choices=tuple(CONFIGS), default=list(CONFIGS))
     parser.add_argument("--methods", nargs="+", choices=("nuts", "vi"), default=["nuts"])
+    parser.add_argument("--vi-guide", choices=("coupled", "arm_blocks", "normal", "lowrank"), default=None,
+                        help="VI's guide (default: VI()'s own); VI other than the default is recorded as method 'vi:<guide>/<particles>'")
+    parser.add_argument("--vi-particles", type=int, default=None,
+                        help="VI's per-arm importance particles (default: VI()'s own); recorded in the method as '<guide>/<particles>'")
     parser.add_argument("--chains", type=int, default=2, help="NUTS chains")
     parser.add_argument("--warmup", type=int, default=500)
     parser.add_argument("--samples", type=int, default=500, help="NUTS draws per chain (NUTS()'s own: 4 x (500 + 1000))")
@@ -175,8 +179,21 @@ def method_for(name, config, args):
     import bayes_rmab as br
 
     if name == "vi":
-        return br.VI()
+        options = {name: value for name, value in (("guide", args.vi_guide), ("particles", args.vi_particles))
+                   if value is not None}
+        return br.VI(**options)
     return br.NUTS(num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples)
+
+
+def method_label(name, args) -> str:
+    """The runs' method column: ``vi:<guide>`` for VI with a guide other than `VI`'s default."""
+    import bayes_rmab as br
+
+    default = br.VI()
+    guide, particles = getattr(args, "vi_guide", None), getattr(args, "vi_particles", None)
+    if name != "vi" or (guide in (None, default.guide) and particles in (None, default.particles)):
+        return name
+    return f"vi:{guide or default.guide}/{particles or default.particles}"
 
 
 def _done(path: Path) -> set:
@@ -218,7 +235,7 @@ def run_study(args, runs: Path) -> None:
     for dataset_seed in range(args.first, args.first + args.datasets):
         if dataset_seed % args.workers != args.worker:
             continue
-        todo = [(m, c) for m in args.methods for c in args.configs if (dataset_seed, m, c) not in done]
+        todo = [(m, c) for m in args.methods for c in args.configs if (dataset_seed, method_label(m, args), c) not in done]
         if not todo:
             continue
         logs, experts, truth, _, budget = simulate_programme(
@@ -239,7 +256,7 @@ def run_study(args, runs: Path) -> None:
             posterior = result.idata.posterior
             max_rhat = (float(az.rhat(posterior[["rewards"]])["rewards"].max())
                         if posterior.sizes["chain"] > 1 else float("nan"))
-            row = dict(dataset=dataset_seed, method=method_name, config=config, transitions=mode, calls_help=helps,
+            row = dict(dataset=dataset_seed, method=method_label(method_name, args), config=config, transitions=mode, calls_help=helps,
                        kind=kind, **coverage_row(result, dataset, truth),
                        divergences=int(stats["diverging"].sum()) if stats is not None else 0,
                        max_rhat=round(max_rhat, 4), problems=";".join(p.code for p in result.problems),
