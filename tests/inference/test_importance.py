@@ -4,7 +4,10 @@ References: (a) NumPyro's log joint (``-potential_energy``) at random unconstrai
 split must add up to; (b) importance weights whose tail is known in closed form (exact generalised
 Pareto weights of shape k; a Gaussian proposal against a wider or narrower Gaussian target); (c) the
 guide's own density, which its per-arm pieces must add up to; (d) a fitted guide against the same
-guide with its arm scales shrunk to a fifth (far too narrow: its k must be large and fire the code).
+guide with its arm scales shrunk to a fifth (far too narrow: its k must be large and fire the code);
+(e) for a guide whose blocks move with the group level, the joint ratio at one draw (NumPyro's
+``potential_energy`` and the guide's density), which the group-level ratio and the per-arm
+importance bound reduce to with one block draw.
 """
 
 from __future__ import annotations
