@@ -90,7 +90,7 @@ def test_coupled_guide_density_is_its_transform_s(coupled):
     standard = jax.random.normal(jax.random.key(2), (5, guide.latent_dim))
     draws = transform(standard)
     np.testing.assert_allclose(transform.inv(draws), standard, atol=1e-10)
-    log_det = np.array([np.linalg.slogdet(np.asarray(jax.jacfwd(transform)(x)))[1] for x in standard])
+    log_det = np.linalg.slogdet(np.asarray(jax.jit(jax.vmap(jax.jacfwd(transform)))(standard)))[1]
     want = dist.Normal(0.0, 1.0).log_prob(standard).sum(-1) - log_det
     np.testing.assert_allclose(posterior.log_prob(draws), want, rtol=1e-9)
     blocks, globals_ = guide.split(draws)
