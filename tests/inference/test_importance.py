@@ -260,6 +260,7 @@ its transitions known: its group level is the group's reward location and spread
     np.testing.assert_allclose(bound(globals_[0], jnp.concatenate([standard, standard])), want[0], rtol=1e-7)
 
 
+@pytest.mark.slow  # about 15 s of compiling for an option that is not the default
 def test_vi_with_the_coupled_guide_and_arm_particles_runs(logged):
     """``VI(guide="coupled", particles=2)`` reaches the guide (its group level a full Gaussian) and the
     per-arm importance-weighted objective through `fit`."""
