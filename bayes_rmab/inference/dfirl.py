@@ -1,6 +1,6 @@
 """DF-IRL as a kernel: ``dfirl_init`` / ``dfirl_step`` / ``dfirl_run``, pure and jittable.
 
-The objective is the one ``fit(method=MAP())`` minimises: the loss of NumPyro's ``Trace_ELBO`` with
+The objective is the one ``fit(method=MAP())`` minimises: the loss of NumPyro's ``Trace_ELBO`` (its terms in a fixed order, `bayes_rmab.inference.elbo`) with
 an ``AutoDelta`` guide, which is the negative log joint density ``-log p(theta, actions)`` of the
 model with its parameters in their constrained space (increments positive, ...), optimised over the
 unconstrained parameters (each site's support mapped by ``biject_to``).  The optimiser is an Optax
@@ -57,12 +57,13 @@ import numpy as np
 import numpyro
 import optax
 from jax import Array
-from numpyro.infer import SVI, Trace_ELBO, init_to_median, init_to_value
+from numpyro.infer import SVI, init_to_median, init_to_value
 from numpyro.infer.autoguide import AutoDelta
 
+from bayes_rmab.inference.elbo import OrderedTraceELBO
 from bayes_rmab.inference.methods import MAP, settings
 from bayes_rmab.inference.modelling import ModelSpec, trace_model
-from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms
+from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms, to_host
 from bayes_rmab.inference.tracking import Progress, callback_values
 
 __all__ = ["DFIRLState", "DFIRLInfo", "RUNNING", "STOP_REASONS", "dfirl_init", "dfirl_step", "dfirl_run",
@@ -104,13 +105,13 @@ def _guide(model, init_values):
 def _objective(model, data, context, key=None, init_values=None):
     """(start params, loss of unconstrained params, the SVI whose guide knows its sites)."""
     guide = _guide(model, init_values)
-    svi = SVI(model, guide, numpyro.optim.SGD(1.0), Trace_ELBO())  # the optimiser here is never used
+    svi = SVI(model, guide, numpyro.optim.SGD(1.0), OrderedTraceELBO())  # the optimiser here is never used
     svi_state = svi.init(jax.random.key(0) if key is None else key, data, context)
     params = svi.optim.get_params(svi_state.optim_state)
     loss_key = jax.random.key(0)  # AutoDelta draws nothing: the loss is deterministic
 
     def loss(params):
-        return Trace_ELBO().loss(loss_key, svi.constrain_fn(params), model, guide, data, context)
+        return OrderedTraceELBO().loss(loss_key, svi.constrain_fn(params), model, guide, data, context)
 
     return params, loss, svi
 
@@ -289,12 +290,13 @@ _CHUNK = 10
 def run_map(spec: ModelSpec, data, context, key, method: MAP, *, progress_bar: bool, callback=None, mesh=None):
     """MAP by DF-IRL to its stopping rule.  Returns (latent sites, name -> (1, 1, ...) arrays; history:
     ``loss`` and ``gradient_norm`` per epoch, the callback's values at the start and after every
-    update in ``tracked``, the stopping rule's record in ``attrs``)."""
+    update in ``tracked``, the stopping rule's record in ``attrs``).  Every result is read through
+    `to_host`: whole on every process, also when the arms are split over several."""
     init_values = spec.start_values(data, context)
     data, (context, init_values) = shard_inputs(data, (context, init_values), mesh)
     state = dfirl_init(data, context, model=spec.model, method=method, init_values=init_values, key=key)
     state = shard_leading_arms(state, mesh, data.shape[-1])
-    start = _tracked_at(state, data, context, callback, model=spec.model) if callback is not None else {}
+    start = to_host(_tracked_at(state, data, context, callback, model=spec.model)) if callback is not None else {}
     tracker = None if callback is None else jax.tree_util.Partial(callback_values, callback)  # values as a dict
     even = spec.even_sites(context)
     infos = []
@@ -302,7 +304,7 @@ def run_map(spec: ModelSpec, data, context, key, method: MAP, *, progress_bar: b
         while True:
             state, info = dfirl_run(state, data, context, tracker, model=spec.model, method=method,
                                     num_steps=min(_CHUNK, method.max_epochs), even=even)
-            infos.append(jax.device_get(info))
+            infos.append(to_host(info))
             bar.update(int(state.step) - bar.n)
             if int(state.stop) != RUNNING:
                 break
@@ -314,12 +316,13 @@ def run_map(spec: ModelSpec, data, context, key, method: MAP, *, progress_bar: b
     history = {"loss": loss, "gradient_norm": gradient, "attrs": _attrs(method, STOP_REASONS[stop], updates, gradient)}
     if _projects(method, even):
         # how many coordinates ended on the kink (increments exactly zero in the monotone model)
-        history["attrs"]["held_at_zero"] = int(sum(np.sum(np.asarray(state.params[f"{name}_auto_loc"]) == 0)
+        params = to_host(state.params)
+        history["attrs"]["held_at_zero"] = int(sum(np.sum(params[f"{name}_auto_loc"] == 0)
                                                    for name in even if f"{name}_auto_loc" in state.params))
     if STOP_REASONS[stop] == "max_epochs" and method.tolerance is not None:
         # where the largest component is, for the problem's sentence: "z[978, 0]"
-        components = _gradient_components(state, data, context, model=spec.model,
-                                          even=even if _projects(method, even) else ())
+        components = to_host(_gradient_components(state, data, context, model=spec.model,
+                                                   even=even if _projects(method, even) else ()))
         name, values = max(((n, np.abs(np.asarray(v))) for n, v in components.items()), key=lambda nv: nv[1].max())
         index = np.unravel_index(int(np.argmax(values)), values.shape)
         history["attrs"]["largest_gradient_at"] = f"{name.removesuffix('_auto_loc')}[{', '.join(map(str, index))}]"
@@ -329,7 +332,7 @@ def run_map(spec: ModelSpec, data, context, key, method: MAP, *, progress_bar: b
             name: np.concatenate([np.asarray(value)[None]] + [np.asarray(i.tracked[name]) for i in infos])[: 1 + updates]
             for name, value in start.items()
         }
-    latents = dfirl_latents(state, data, context, model=spec.model)
+    latents = to_host(dfirl_latents(state, data, context, model=spec.model))
     return {name: np.asarray(value)[None, None] for name, value in latents.items()}, history
 
 

@@ -8,6 +8,10 @@ into cross-device reductions.
 
 `fit` does this itself (``shard_arms=None``: whenever more than one device is present); the functions
 here are for users of the lower-level API (`expert_data` + `log_likelihood`).
+
+Several processes (`jax.distributed.initialize`, one per host or several on one machine): the mesh
+spans every process's devices, each process places only its own arms, and a result split over them
+is read through `to_host`, which gathers it, so that every process holds the whole of it.
 """
 
 from __future__ import annotations
@@ -16,11 +20,13 @@ import dataclasses
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from bayes_rmab.core.likelihood import ExpertData
 
-__all__ = ["ARM_AXIS", "arm_mesh", "shard_along_arms", "shard_expert_data", "shard_leading_arms", "shard_inputs"]
+__all__ = ["ARM_AXIS", "arm_mesh", "shard_along_arms", "shard_expert_data", "shard_leading_arms", "shard_inputs",
+           "to_host"]
 
 ARM_AXIS = "arm"
 
@@ -89,3 +95,21 @@ def shard_inputs(data: ExpertData, tree, mesh: Mesh | None):
     """A fit's inputs on the mesh: the data (`shard_expert_data`) and a tree of per-arm or shared
     values such as the context and the start (`shard_leading_arms`); unchanged without a mesh."""
     return shard_expert_data(data, mesh), shard_leading_arms(tree, mesh, data.shape[-1])
+
+
+def to_host(tree):
+    """Every array of ``tree`` as a NumPy array, whole on every process (`jax.device_get` otherwise).
+
+    On several processes an array split over devices that are not all this process's cannot be
+    read here (``np.asarray`` raises); it is gathered first
+    (`jax.experimental.multihost_utils.process_allgather`).  That is a collective: every process
+    must call `to_host` on the same tree at the same point, as they do when they run the same fit.
+    Replicated arrays are read from this process's own copy.
+    """
+
+    def whole(leaf):
+        if isinstance(leaf, jax.Array) and not (leaf.is_fully_addressable or leaf.is_fully_replicated):
+            return np.asarray(multihost_utils.process_allgather(leaf, tiled=True))
+        return jax.device_get(leaf)
+
+    return jax.tree_util.tree_map(whole, tree)

@@ -1,6 +1,6 @@
 """VI as a kernel: ``vi_init`` / ``vi_step`` / ``vi_run``, pure and jittable, on NumPyro's SVI.
 
-The objective is a one-particle ELBO (``Trace_ELBO``) of the model under a Gaussian guide in the
+The objective is a one-particle ELBO (NumPyro's ``Trace_ELBO``, its terms in a fixed order: `bayes_rmab.inference.elbo`) of the model under a Gaussian guide in the
 unconstrained space (``guide``: a name of `VI`'s), optimised by Adam (``learning_rate``, ``b1 = 0.9``).  The state is NumPyro's
 ``SVIState``; the guide is rebuilt inside each compiled function (so no tracer outlives its trace),
 and ``svi.init`` there only sets up the guide's sites: the state always comes from the caller.  The
@@ -23,15 +23,16 @@ from functools import partial
 import jax
 import numpy as np
 import numpyro
-from numpyro.infer import SVI, Trace_ELBO, init_to_median, init_to_value
+from numpyro.infer import SVI, init_to_median, init_to_value
 from numpyro.infer.autoguide import AutoLowRankMultivariateNormal, AutoNormal
 
 from bayes_rmab.inference.arm_terms import ArmSplitError
 from bayes_rmab.inference.guides import AutoArmBlockNormal
 from bayes_rmab.inference.importance import arm_log_weights, group_log_weights, pareto_k
+from bayes_rmab.inference.elbo import OrderedTraceELBO
 from bayes_rmab.inference.methods import VI
 from bayes_rmab.inference.modelling import ModelSpec, trace_model
-from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms
+from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms, to_host
 from bayes_rmab.inference.tracking import Progress, callback_values
 
 __all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_log_weights", "run_vi",
@@ -63,7 +64,7 @@ def _svi(model, options, data, init_values=None):
         guide = AutoArmBlockNormal(model, arm_sites=arm_sites, n_arms=data.shape[-1], init_loc_fn=init)
     else:
         guide = _GUIDES[guide_name](model, init_loc_fn=init)
-    return SVI(model, guide, _adam(learning_rate), Trace_ELBO()), guide
+    return SVI(model, guide, _adam(learning_rate), OrderedTraceELBO()), guide
 
 
 @functools.lru_cache(maxsize=None)
@@ -164,7 +165,8 @@ _CHUNK = 250  # equal chunks: one compilation, a moving bar
 def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: bool, callback=None, mesh=None):
     """VI: ``method.num_steps`` steps, then ``method.num_samples`` draws.  Returns (latent sites, name ->
     (1, num_samples, ...) arrays; history: ``loss`` per step, the callback's values at the start and
-    after every step in ``tracked``, the settings in ``attrs``)."""
+    after every step in ``tracked``, the settings in ``attrs``).  Every result is read through `to_host`:
+    whole on every process, also when the arms are split over several."""
     init_values = spec.start_values(data, context)
     data, (context, init_values) = shard_inputs(data, (context, init_values), mesh)
     init_key, sample_key, check_key = jax.random.split(key, 3)
@@ -173,17 +175,17 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
     losses, tracked = [], []
     if callback is not None:
         tracked.append({name: np.asarray(value)[None] for name, value in
-                        callback_values(callback, vi_rewards(state, data, context, **static)).items()})
+                        to_host(callback_values(callback, vi_rewards(state, data, context, **static))).items()})
     chunk = min(method.num_steps, _CHUNK)
     with Progress(method.num_steps, progress_bar, "vi") as bar:
         for done in range(0, method.num_steps, chunk):
             size = min(chunk, method.num_steps - done)
             state, (chunk_losses, values) = vi_run(state, data, context, callback, num_steps=size, **static)
-            losses.append(np.asarray(chunk_losses))
-            tracked.append(jax.device_get(values))
+            losses.append(to_host(chunk_losses))
+            tracked.append(to_host(values))
             bar.update(size)
     samples = vi_samples(sample_key, state, data, context, num_samples=method.num_samples, **static)
-    samples = {name: np.asarray(value)[None] for name, value in samples.items()}
+    samples = {name: np.asarray(value)[None] for name, value in to_host(samples).items()}
     history = {"loss": np.concatenate(losses), "attrs": dict(num_steps=method.num_steps, guide=method.guide)}
     grid = diagnostic_grid(method)
     if method.guide == "arm_blocks" and grid[0]:
@@ -191,6 +193,7 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
             with Progress(1, progress_bar, "vi's own check") as bar:
                 arm, group = vi_log_weights(check_key, state, data, context, arm_factors=spec.arm_factors(data),
                                             grid=grid, **static)
+                arm, group = to_host((arm, group))
                 bar.update(1)
         except ArmSplitError:  # a model whose density does not split by arm: no check
             arm = None
