@@ -90,7 +90,10 @@ def fit(
         `bayes_rmab.inference.heartbeat`); False: nothing
     shard_arms : MAP and VI: split the arm axis of the data and of the per-arm parameters over the
         devices (`bayes_rmab.inference.sharding`); None (default) does so whenever more than one device is
-        present, False never.  NUTS instead runs its chains in parallel, one per device.
+        present, False never.  NUTS instead runs its chains in parallel, one per device.  With several
+        processes (`jax.distributed.initialize`, called by each before anything else touches JAX) the
+        devices are every process's, and every process gets the whole posterior back
+        (``examples/two_processes.py``).
     callback : MAP and VI: a jittable function of the reward table (N, M) returning a dict of name ->
         array, evaluated inside the compiled loop at the start and after every step (VI: at the
         guide's median); its values go to ``fit_history`` along ``epoch_with_start``.  Give a
