@@ -30,6 +30,7 @@ import socket
 import subprocess
 import sys
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -95,21 +96,19 @@ def worker(args) -> dict:
     jax.config.update("jax_enable_x64", True)
     jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.processes,
                                process_id=args.process_id, initialization_timeout=120)
-    try:
-        from bayes_rmab.inference.sharding import arm_mesh
+    from bayes_rmab.inference.sharding import arm_mesh
 
-        mesh = arm_mesh(args.arms)
-        spans = sorted({device.process_index for device in mesh.devices.flat}) if mesh is not None else [0]
-        draws, seconds = _fits(args, shard_arms=None)
-        args.out.mkdir(parents=True, exist_ok=True)
-        np.savez(args.out / f"process{args.process_id}.npz", **draws)
-        report = dict(process=args.process_id, processes=jax.process_count(), devices=jax.device_count(),
-                      local_devices=jax.local_device_count(), mesh_processes=spans,
-                      mesh_devices=0 if mesh is None else int(mesh.devices.size), seconds=seconds)
-        (args.out / f"process{args.process_id}.json").write_text(json.dumps(report))
-        return report
-    finally:
-        jax.distributed.shutdown()
+    mesh = arm_mesh(args.arms)
+    spans = sorted({device.process_index for device in mesh.devices.flat}) if mesh is not None else [0]
+    draws, seconds = _fits(args, shard_arms=None)
+    args.out.mkdir(parents=True, exist_ok=True)
+    np.savez(args.out / f"process{args.process_id}.npz", **draws)
+    report = dict(process=args.process_id, processes=jax.process_count(), devices=jax.device_count(),
+                  local_devices=jax.local_device_count(), mesh_processes=spans,
+                  mesh_devices=0 if mesh is None else int(mesh.devices.size), seconds=seconds)
+    (args.out / f"process{args.process_id}.json").write_text(json.dumps(report))
+    jax.distributed.shutdown()
+    return report
 
 
 def _free_port() -> int:
@@ -194,7 +193,14 @@ def _tail(path: Path, lines: int = 25) -> str:
 
 def main(args: argparse.Namespace) -> dict:
     if args.process_id is not None:
-        return worker(args)
+        try:
+            return worker(args)
+        except BaseException:
+            # at once, with the traceback in the log: a normal exit would wait at JAX's shutdown
+            # barrier for peers that wait on this process in a collective
+            traceback.print_exc()
+            sys.stdout.flush()
+            os._exit(1)
     summary = launch(args)
     print(json.dumps(summary, indent=2))
     return summary
