@@ -268,4 +268,12 @@ def _mesh(n_arms, method, shard_arms):
     mesh = arm_mesh(n_arms)
     if shard_arms and mesh is None and jax.device_count() > 1:
         raise ValueError(f"shard_arms=True, but no device count from 2 to {jax.device_count()} divides N={n_arms} arms")
+    if mesh is not None and jax.process_count() > 1:
+        # a process with none of the mesh's devices could neither run the fit nor read its result
+        spanned = {device.process_index for device in mesh.devices.flat}
+        if len(spanned) < jax.process_count():
+            raise ValueError(
+                f"N={n_arms} arms split over the {mesh.devices.size} devices that divide it leave out "
+                f"{jax.process_count() - len(spanned)} of the {jax.process_count()} processes; choose N divisible by "
+                f"more devices ({jax.device_count()} in all), or shard_arms=False (each process fits alone)")
     return mesh

@@ -84,3 +84,17 @@ def test_nuts_refuses_sharded_arms():
     with pytest.raises(ValueError, match="NUTS runs its chains in parallel"):
         _mesh(16, NUTS(), True)
     assert _mesh(16, NUTS(), None) is None and _mesh(16, MAP(), False) is None
+
+
+def test_a_mesh_must_span_every_process(monkeypatch):
+    """Several processes: a mesh that leaves one out is refused (that process could not run the fit)."""
+    from types import SimpleNamespace
+
+    from bayes_rmab.inference import fitting
+    from bayes_rmab.inference.methods import MAP
+
+    devices = np.array([SimpleNamespace(process_index=0)] * 2)  # both of the mesh's devices on process 0
+    monkeypatch.setattr(fitting, "arm_mesh", lambda n_arms: SimpleNamespace(devices=devices))
+    monkeypatch.setattr(fitting.jax, "process_count", lambda: 2)
+    with pytest.raises(ValueError, match="leave out 1 of the 2 processes"):
+        fitting._mesh(4, MAP(), None)
