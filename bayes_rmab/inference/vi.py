@@ -1,7 +1,7 @@
 """VI as a kernel: ``vi_init`` / ``vi_step`` / ``vi_run``, pure and jittable, on NumPyro's SVI.
 
-The objective is a one-particle ELBO (NumPyro's ``Trace_ELBO``, its terms in a fixed order: `bayes_rmab.inference.elbo`) of the model under a Gaussian guide in the
-unconstrained space (``guide``: a name of `VI`'s), optimised by Adam (``learning_rate``, ``b1 = 0.9``).  The state is NumPyro's
+The objective is a one-particle ELBO (NumPyro's ``Trace_ELBO``, its terms added in a fixed order:
+`bayes_rmab.inference.elbo`) of the model under a Gaussian guide in the unconstrained space (``guide``: a name of `VI`'s), optimised by Adam (``learning_rate``, ``b1 = 0.9``).  The state is NumPyro's
 ``SVIState``; the guide is rebuilt inside each compiled function (so no tracer outlives its trace),
 and ``svi.init`` there only sets up the guide's sites: the state always comes from the caller.  The
 model, the settings and ``arm_sites`` (the latent sites with a leading arm axis, `ModelSpec.arm_sites`:
@@ -27,9 +27,9 @@ from numpyro.infer import SVI, init_to_median, init_to_value
 from numpyro.infer.autoguide import AutoLowRankMultivariateNormal, AutoNormal
 
 from bayes_rmab.inference.arm_terms import ArmSplitError
+from bayes_rmab.inference.elbo import OrderedTraceELBO
 from bayes_rmab.inference.guides import AutoArmBlockNormal
 from bayes_rmab.inference.importance import arm_log_weights, group_log_weights, pareto_k
-from bayes_rmab.inference.elbo import OrderedTraceELBO
 from bayes_rmab.inference.methods import VI
 from bayes_rmab.inference.modelling import ModelSpec, trace_model
 from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms, to_host
