@@ -1,10 +1,11 @@
 """DF-IRL as a kernel: ``dfirl_init`` / ``dfirl_step`` / ``dfirl_run``, pure and jittable.
 
 The objective is the one ``fit(method=MAP())`` minimises: the loss of NumPyro's ``Trace_ELBO`` (its
-terms added in a fixed order: `bayes_rmab.inference.elbo`) with an ``AutoDelta`` guide, which is the negative log joint density ``-log p(theta, actions)`` of the
-model with its parameters in their constrained space (increments positive, ...), optimised over the
-unconstrained parameters (each site's support mapped by ``biject_to``).  The optimiser is an Optax
-transformation chosen by the `MAP` settings; L-BFGS gets the loss function for its line search.
+terms added in a fixed order: `bayes_rmab.inference.elbo`) with an ``AutoDelta`` guide, which is the
+negative log joint density ``-log p(theta, actions)`` of the model with its parameters in their
+constrained space (increments positive, ...), optimised over the unconstrained parameters (each site's
+support mapped by ``biject_to``). The optimiser is an Optax transformation chosen by the `MAP` settings;
+L-BFGS gets the loss function for its line search.
 
 Kinks at zero: a model may name sites its density depends on only through ``|value|`` (the
 monotone model's ``z``, whose increments are ``scale * |z|``; ``even`` below, from the model file's

@@ -1,12 +1,13 @@
 """VI as a kernel: ``vi_init`` / ``vi_step`` / ``vi_run``, pure and jittable, on NumPyro's SVI.
 
 The objective is a one-particle ELBO (NumPyro's ``Trace_ELBO``, its terms added in a fixed order:
-`bayes_rmab.inference.elbo`) of the model under a Gaussian guide in the unconstrained space (``guide``: a name of `VI`'s), optimised by Adam (``learning_rate``, ``b1 = 0.9``).  The state is NumPyro's
-``SVIState``; the guide is rebuilt inside each compiled function (so no tracer outlives its trace),
-and ``svi.init`` there only sets up the guide's sites: the state always comes from the caller.  The
-model, the settings and ``arm_sites`` (the latent sites with a leading arm axis, `ModelSpec.arm_sites`:
-the blocks of ``guide="arm_blocks"``), the guide and the step size are static, and only they: a second
-fit of same-shaped data reuses every compiled program, whatever its ``num_steps``.
+`bayes_rmab.inference.elbo`) of the model under a Gaussian guide in the unconstrained space (``guide``:
+a name of `VI`'s), optimised by Adam (``learning_rate``, ``b1 = 0.9``). The state is NumPyro's
+``SVIState``; the guide is rebuilt inside each compiled function (so no tracer outlives its trace), and
+``svi.init`` there only sets up the guide's sites: the state always comes from the caller. The model,
+the settings and ``arm_sites`` (the latent sites with a leading arm axis, `ModelSpec.arm_sites`: the
+blocks of ``guide="arm_blocks"``), the guide and the step size are static, and only they: a second fit
+of same-shaped data reuses every compiled program, whatever its ``num_steps``.
 
 `run_vi` is what ``fit(method=VI())`` runs: `vi_run` in compiled chunks with a progress bar between
 them, then `vi_samples`, then (``guide="arm_blocks"``) VI's own diagnostic: the per-arm Pareto k of
