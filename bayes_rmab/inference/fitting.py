@@ -90,7 +90,10 @@ def fit(
         `bayes_rmab.inference.heartbeat`); False: nothing
     shard_arms : MAP and VI: split the arm axis of the data and of the per-arm parameters over the
         devices (`bayes_rmab.inference.sharding`); None (default) does so whenever more than one device is
-        present, False never.  NUTS instead runs its chains in parallel, one per device.
+        present, False never.  NUTS instead runs its chains in parallel, one per device.  With several
+        processes (`jax.distributed.initialize`, called by each before anything else touches JAX) the
+        devices are every process's, and every process gets the whole posterior back
+        (``examples/two_processes.py``).
     callback : MAP and VI: a jittable function of the reward table (N, M) returning a dict of name ->
         array, evaluated inside the compiled loop at the start and after every step (VI: at the
         guide's median); its values go to ``fit_history`` along ``epoch_with_start``.  Give a
@@ -265,4 +268,12 @@ def _mesh(n_arms, method, shard_arms):
     mesh = arm_mesh(n_arms)
     if shard_arms and mesh is None and jax.device_count() > 1:
         raise ValueError(f"shard_arms=True, but no device count from 2 to {jax.device_count()} divides N={n_arms} arms")
+    if mesh is not None and jax.process_count() > 1:
+        # a process with none of the mesh's devices could neither run the fit nor read its result
+        spanned = {device.process_index for device in mesh.devices.flat}
+        if len(spanned) < jax.process_count():
+            raise ValueError(
+                f"N={n_arms} arms split over the {mesh.devices.size} devices that divide it leave out "
+                f"{jax.process_count() - len(spanned)} of the {jax.process_count()} processes; choose N divisible by "
+                f"more devices ({jax.device_count()} in all), or shard_arms=False (each process fits alone)")
     return mesh
