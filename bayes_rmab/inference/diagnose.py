@@ -53,15 +53,18 @@ def diagnose(idata, method: str, *, skip=()) -> list[Problem]:
     if "pareto_k" in history:
         arms = [str(a) for a in history["pareto_k"]["arm"].values] if "arm" in history["pareto_k"].coords else None
         group = float(history["group_pareto_k"]) if "group_pareto_k" in history else None
-        problems += khat_problems(np.asarray(history["pareto_k"]), arms, group)
+        problems += khat_problems(np.asarray(history["pareto_k"]), arms, group,
+                                  of_arms=history.attrs.get("pareto_arms_total"))
     return problems
 
 
-def khat_problems(khat, arms=None, group_khat=None) -> list[Problem]:
+def khat_problems(khat, arms=None, group_khat=None, *, of_arms: int | None = None) -> list[Problem]:
     """A ``"vi_khat"`` problem when more than `KHAT_SHARE` of the arms' Pareto k (VI's per-arm
     importance ratios given the group level, `bayes_rmab.inference.importance`) exceed `KHAT_BAD`
     (quantity: the worst arm), or when the group level's does (quantity ``"group_pareto_k"``); a k that
-    is not finite counts as above.  khat: (N,); group_khat: a number or None (not checked)."""
+    is not finite counts as above.  khat: (N,), or (m,) of a random subset of ``of_arms`` arms
+    (`bayes_rmab.inference.vi.diagnostic_arms`, said in the sentence); group_khat: a number or None (not
+    checked)."""
     khat = np.asarray(khat, dtype=float)
     bad = ~(khat <= KHAT_BAD)
     problems = []
@@ -73,9 +76,12 @@ def khat_problems(khat, arms=None, group_khat=None) -> list[Problem]:
     if khat.size and bad.mean() > KHAT_SHARE:
         worst = int(np.argmax(np.where(np.isnan(khat), np.inf, khat)))
         label = f"pareto_k[{arms[worst] if arms is not None else worst}]"
+        checked = f"{khat.size:,} arms"
+        if of_arms is not None and of_arms > khat.size:
+            checked += f" checked at random among {int(of_arms):,}"
         problems.append(Problem(
             "vi_khat",
-            f"VI's approximation fails its own check for {int(bad.sum())} of {khat.size} arms (Pareto k above "
+            f"VI's approximation fails its own check for {int(bad.sum())} of {checked} (Pareto k above "
             f"{KHAT_BAD} in {100 * bad.mean():.0f}% of them, > {100 * KHAT_SHARE:.0f}% allowed; up to "
             f"{np.max(khat):.2f}): its intervals are not to be trusted; fit with NUTS", label))
     return problems

@@ -25,10 +25,20 @@ guide block.  `bayes_rmab.inference.diagnose.khat_problems` judges both.
 
 The arm guides (`bayes_rmab.inference.guides`) provide ``split``, ``join``, ``arm_conditionals`` and
 ``global_log_density`` on flat latent vectors; `arm_log_weights` needs nothing else.
+
+Bounded in N.  Every model evaluation above costs O(N), so the check of a large cohort is built to
+cost what a fixed number of arms costs where it can.  `subset_log_weights` takes a given set of arms
+(`bayes_rmab.inference.vi` draws 2,000 at random): the model is evaluated on those arms' data alone
+(`subset_arms`), at fixed thresholds of the steps, since the draw's own soft top-k thresholds would
+need every arm's index (`draw_thresholds` measures how little they move from draw to draw at large N).
+The group level's ratio sums every arm and cannot be subset; `group_log_weights` streams it: one
+group-level draw at a time, the block draws one at a time within it, each arm's log-mean over the
+block draws accumulated as it goes, so memory is that of a few model evaluations at any N.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -39,7 +49,8 @@ from jax import Array
 from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.arm_terms import arm_terms
 
-__all__ = ["ArmWeights", "arm_log_weights", "group_log_weights", "block_log_density", "pareto_k", "unpack"]
+__all__ = ["ArmWeights", "arm_log_weights", "subset_log_weights", "draw_thresholds", "subset_arms",
+           "group_log_weights", "block_log_density", "pareto_k", "unpack"]
 
 
 class ArmWeights(NamedTuple):
@@ -65,16 +76,29 @@ def unpack(guide, flat: Array) -> dict:
     return guide._unpack_latent(flat)
 
 
+def _map(function, xs, batch: int):
+    """``lax.map`` ``batch`` at a time; one at a time without ``vmap`` when ``batch`` is 1: a vmapped model
+    evaluation of one draw (its while loops and gathers batched) took 3 times as long as the plain one
+    at N = 100,000 (0.58 s against 0.18 s a draw)."""
+    return jax.lax.map(function, xs, batch_size=batch if batch > 1 else None)
+
+
+def _batch(n_arms: int, batch: int | None) -> int:
+    """Draws per vectorised model evaluation: 16 for small cohorts, fewer above N = 6,000, one (no
+    ``vmap``) above 50,000, so that memory stays that of a few model evaluations."""
+    return max(1, min(16, 100_000 // n_arms)) if batch is None else batch
+
+
 def arm_log_weights(flat: Array, guide, params, model, data, context, *, arm_sites: tuple, arm_factors: tuple,
-                    batch: int | None = None) -> ArmWeights:
+                    batch: int | None = None, thresholds: Array | None = None) -> ArmWeights:
     """The ratios at guide draws ``flat`` (S, L) (unconstrained latent vectors in the model's order),
-    ``batch`` draws at a time (None: 16, fewer above N = 6,000 so that memory stays that of a few
-    model evaluations)."""
-    if batch is None:
-        batch = max(1, min(16, 100_000 // data.shape[-1]))
+    ``batch`` draws at a time (`_batch`), each at its own soft top-k thresholds, or at ``thresholds``
+    (J, H) when given (`subset_log_weights`' reference)."""
+    batch = _batch(data.shape[-1], batch)
 
     def one(latent):
-        terms = arm_terms(model, unpack(guide, latent), data, context, arm_sites=arm_sites, arm_factors=arm_factors)
+        terms = arm_terms(model, unpack(guide, latent), data, context, arm_sites=arm_sites, arm_factors=arm_factors,
+                          thresholds=thresholds)
         # each draw's block densities inside the map: all S at once held S x N x d x d conditional
         # scales (20 GB at N = 100,000 with S = 1,000, the default fit's check)
         blocks, globals_ = guide.split(latent[None])
@@ -83,44 +107,126 @@ def arm_log_weights(flat: Array, guide, params, model, data, context, *, arm_sit
         log_q_shared = guide.global_log_density(params, globals_)[0]
         return terms.arms - log_q_arms, terms.shared - log_q_shared, terms.rest
 
-    arms, shared, rest = jax.lax.map(one, flat, batch_size=batch)
+    arms, shared, rest = _map(one, flat, batch)
     return ArmWeights(arms, shared, rest)
+
+
+def subset_arms(data, context, arms: Array):
+    """The data and context of the arms ``arms`` (m,) alone, for their own terms of the log joint density.
+
+    Every per-arm array is taken at ``arms``: the trajectories' arm axis (last), the transitions, index
+    tables and the transition prior's per-arm arrays (leading axis N), the risk groups and features.
+    The model's own expert factor on the subset is not any part of the arms' terms (`arm_terms` takes
+    the decisions' Bernoulli terms at given thresholds, and the factor only enters ``rest``), so it is
+    computed as the cheap Bernoulli kind, at a budget the subset can hold; every pulled (K = N) stays
+    every pulled, whose terms are zero.  -> (data, context) with N = m.
+    """
+    n_arms, m = data.shape[-1], arms.shape[0]
+
+    def first(value):
+        return jnp.take(value, arms, axis=0) if jnp.ndim(value) and jnp.shape(value)[0] == n_arms else value
+
+    def last(value):
+        return None if value is None else jnp.take(value, arms, axis=-1)
+
+    budget = m if data.budget >= n_arms else min(data.budget, m - 1)
+    prior = None if data.transition_prior is None else jax.tree_util.tree_map(first, data.transition_prior)
+    sub = dataclasses.replace(
+        data, transitions=first(data.transitions), tables=None if data.tables is None else first(data.tables),
+        states=last(data.states), actions=last(data.actions), observed=last(data.observed), transition_prior=prior,
+        budget=budget, exactly_k=False)
+    sub_context = context._replace(
+        kind="bernoulli",
+        groups=None if context.groups is None else jnp.take(jnp.asarray(context.groups), arms, axis=0),
+        features=None if context.features is None else jnp.take(jnp.asarray(context.features), arms, axis=0))
+    return sub, sub_context
+
+
+def subset_log_weights(key, guide, params, model, data, context, *, arms: Array, num_draws: int, thresholds: Array,
+                       arm_sites: tuple, arm_factors: tuple) -> Array:
+    """The per-arm log ratios (num_draws, m) of the arms ``arms`` (m,) at ``num_draws`` guide draws (one
+    each of ``jax.random.split(key, num_draws)``), their decisions' terms at ``thresholds`` (J, H).
+
+    The model is evaluated on the subset alone (`subset_arms`: O(m) a draw); drawing each guide sample
+    in full and reading its subset is O(N d^2) arithmetic, a few milliseconds at N = 100,000.  Equal to
+    `arm_log_weights` at the same draws and ``thresholds``, columns ``arms`` (tested).
+    """
+    posterior = guide.get_posterior(params)
+    sub_data, sub_context = subset_arms(data, context, arms)
+
+    def one(draw_key):
+        latent = posterior.sample(draw_key)
+        sites = unpack(guide, latent)
+        sites = {name: value[arms] if name in arm_sites else value for name, value in sites.items()}
+        terms = arm_terms(model, sites, sub_data, sub_context, arm_sites=arm_sites, arm_factors=arm_factors,
+                          thresholds=thresholds)
+        blocks, globals_ = guide.split(latent[None])
+        loc, scale_tril = guide.arm_conditionals(params, globals_)
+        log_q = block_log_density(blocks[:, arms], loc[:, arms], scale_tril[..., arms, :, :])[0]  # (m,)
+        return terms.arms - log_q
+
+    return _map(one, jax.random.split(key, num_draws), 1)
+
+
+def draw_thresholds(key, guide, params, model, data, context, *, num_draws: int, arm_sites: tuple,
+                    arm_factors: tuple) -> Array:
+    """The steps' soft top-k thresholds at ``num_draws`` guide draws, a full model evaluation each.
+    -> (num_draws, J, H)"""
+    posterior = guide.get_posterior(params)
+
+    def one(draw_key):
+        sites = unpack(guide, posterior.sample(draw_key))
+        return arm_terms(model, sites, data, context, arm_sites=arm_sites, arm_factors=arm_factors).thresholds
+
+    return _map(one, jax.random.split(key, num_draws), 1)
 
 
 def group_log_weights(key, guide, params, model, data, context, *, arm_sites: tuple, arm_factors: tuple,
                       num_groups: int, num_blocks: int, batch: int | None = None) -> Array:
     """The group-level log ratios (num_groups,) ``log p(g_s, y) - log q(g_s)`` of an
     `AutoArmBlockNormal` guide (its blocks independent of the group level) at ``num_groups`` draws
-    ``g_s`` of its group level, each arm integrated out by importance sampling over the same
-    ``num_blocks`` draws ``b_l`` of the blocks at every ``g_s`` (common draws, so the estimates' error
-    hardly varies with ``g`` and the ratios vary as ``p(g | y) / q(g)`` does)::
+    ``g_s`` of its group level (one guide draw each of ``jax.random.split(group_key, num_groups)``), each
+    arm integrated out by importance sampling over the same ``num_blocks`` draws ``b_l`` of the blocks
+    at every ``g_s`` (common draws, so the estimates' error hardly varies with ``g`` and the ratios vary
+    as ``p(g | y) / q(g)`` does)::
 
         log w(g_s) = log p(g_s) - log q(g_s) + mean_l rest(s, l)
                      + sum_i log mean_l exp(arms_i(g_s, b_l) - log q(b_{l,i}))
+
+    Streamed: the group-level draws one at a time (``batch`` of them vectorised, `_batch`), and within
+    each the block draws one at a time, each arm's ``log sum_l`` kept as a running ``logaddexp`` (N,).
+    At no time are more than the ``num_blocks`` block draws (L, N, d) and one latent vector held: the
+    one-shot form held (G L, latent) draws and (G, L, N) terms, 2 GB at N = 100,000 with the default
+    200 x 4 (20 GB at 10^6).  Equal to it at the same draws (tested).
     """
     group_key, block_key = jax.random.split(key)
     posterior = guide.get_posterior(params)
-    _, globals_ = guide.split(posterior.sample(group_key, (num_groups,)))  # (G, Gdim)
     blocks, _ = guide.split(posterior.sample(block_key, (num_blocks,)))  # (L, N, d)
+    n_arms = data.shape[-1]
+
+    def group_draw(draw_key):
+        return guide.split(posterior.sample(draw_key))[1]  # (Gdim,): only the group-level values are kept
+
+    globals_ = _map(group_draw, jax.random.split(group_key, num_groups), 1)  # (G, Gdim)
     loc, scale_tril = guide.arm_conditionals(params, globals_[:1])
     log_q_blocks = block_log_density(blocks, loc, scale_tril)  # (L, N): the blocks do not depend on g
-    flat = guide.join(jnp.broadcast_to(blocks[None], (num_groups,) + blocks.shape),
-                      jnp.broadcast_to(globals_[:, None], (num_groups, num_blocks) + globals_.shape[-1:]))
-    flat = flat.reshape((-1, flat.shape[-1]))  # (G * L, L_latent), group draw major
-    n_arms = data.shape[-1]
-    if batch is None:
-        batch = max(1, min(16, 100_000 // n_arms))
 
-    def one(latent):
-        terms = arm_terms(model, unpack(guide, latent), data, context, arm_sites=arm_sites, arm_factors=arm_factors)
-        return terms.arms, terms.shared, terms.rest
+    def one_group(group_values):
+        def one_block(carry, inputs):
+            running, rest, _ = carry
+            block, log_q = inputs
+            terms = arm_terms(model, unpack(guide, guide.join(block, group_values)), data, context,
+                              arm_sites=arm_sites, arm_factors=arm_factors)
+            return (jnp.logaddexp(running, terms.arms - log_q), rest + terms.rest, terms.shared), None
 
-    arms, shared, rest = jax.lax.map(one, flat, batch_size=batch)
-    arm = arms.reshape(num_groups, num_blocks, n_arms) - log_q_blocks  # (G, L, N)
-    integrated = jax.scipy.special.logsumexp(arm, axis=1) - jnp.log(num_blocks)  # (G, N)
-    group = (shared.reshape(num_groups, num_blocks)[:, 0] - guide.global_log_density(params, globals_)
-             + rest.reshape(num_groups, num_blocks).mean(1) + integrated.sum(-1))
-    return group
+        start = (jnp.full(n_arms, -jnp.inf, log_q_blocks.dtype), jnp.zeros((), log_q_blocks.dtype),
+                 jnp.zeros((), log_q_blocks.dtype))
+        (running, rest, shared), _ = jax.lax.scan(one_block, start, (blocks, log_q_blocks))
+        integrated = running - jnp.log(num_blocks)  # (N,): each arm's log mean over the block draws
+        # shared (log p(g)) is the same at every block draw: the last one's
+        return shared - guide.global_log_density(params, group_values) + rest / num_blocks + integrated.sum()
+
+    return _map(one_group, globals_, _batch(n_arms, batch))
 
 
 def pareto_k(log_weights) -> np.ndarray:

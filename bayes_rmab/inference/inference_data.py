@@ -216,7 +216,9 @@ def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, 
     if history is not None:
         variables = {name: ("epoch", history[name]) for name in ("loss", "gradient_norm") if name in history}
         if "pareto_k" in history:  # VI's per-arm diagnostic (`bayes_rmab.inference.importance`)
-            variables["pareto_k"] = xr.DataArray(np.asarray(history["pareto_k"]), dims=["arm"], coords={"arm": labels["arm"]})
+            # above `vi.DIAGNOSTIC_ARMS` arms, those of a random subset (`fit_history.attrs["pareto_subset"]`)
+            checked = labels["arm"] if "pareto_arms" not in history else np.asarray(labels["arm"])[history["pareto_arms"]]
+            variables["pareto_k"] = xr.DataArray(np.asarray(history["pareto_k"]), dims=["arm"], coords={"arm": checked})
         if "group_pareto_k" in history:
             variables["group_pareto_k"] = ((), float(history["group_pareto_k"]))
         for name, values in history.get("tracked", {}).items():

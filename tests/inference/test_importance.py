@@ -4,7 +4,9 @@ References: (a) NumPyro's log joint (``-potential_energy``) at random unconstrai
 split must add up to; (b) importance weights whose tail is known in closed form (exact generalised
 Pareto weights of shape k; a Gaussian proposal against a wider or narrower Gaussian target); (c) the
 guide's own density, which its per-arm pieces must add up to; (d) a fitted guide against the same
-guide with its arm scales shrunk to a fifth (far too narrow: its k must be large and fire the code).
+guide with its arm scales shrunk to a fifth (far too narrow: its k must be large and fire the code);
+(e) the bounded forms (a subset of arms, the group level streamed) against the one-shot forms at the
+same draws, written out here with every draw held at once.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ from bayes_rmab.inference.arm_terms import arm_terms
 from bayes_rmab.inference.diagnose import KHAT_BAD, diagnose, khat_problems
 from bayes_rmab.inference.diagnostics import verdict
 from bayes_rmab.inference.guides import AutoArmBlockNormal
-from bayes_rmab.inference.importance import arm_log_weights, block_log_density, group_log_weights, pareto_k
+from bayes_rmab.inference.importance import (arm_log_weights, block_log_density, draw_thresholds, group_log_weights,
+                                             pareto_k, subset_log_weights, unpack)
 from bayes_rmab.inference.results import FitResult
 from bayes_rmab.inference.modelling import ModelContext, encode_groups, load_model
 from bayes_rmab.workflow.cli import _diagnostics_lines
@@ -218,3 +221,102 @@ def test_the_check_is_sized_by_the_fit():
     assert diagnostic_grid(br.VI(num_steps=1000)) == (500, 100, 4)
     assert diagnostic_grid(br.VI(num_steps=500)) == (250, 0, 0)
     assert diagnostic_grid(br.VI(num_steps=100)) == (0, 0, 0)
+    # a large cohort: the group draws held to 4 x 10^7 arm evaluations, not below 100
+    assert diagnostic_grid(br.VI(), 50_000) == (1000, 200, 4)
+    assert diagnostic_grid(br.VI(), 100_000) == (1000, 100, 4) == diagnostic_grid(br.VI(), 1_000_000)
+    assert diagnostic_grid(br.VI(num_steps=500), 1_000_000) == (250, 0, 0)
+
+
+def test_the_subset_of_arms_follows_the_seed():
+    """Every arm up to DIAGNOSTIC_ARMS; above, that many distinct arms in increasing order, the same
+    for the same key and others for another."""
+    from bayes_rmab.inference.vi import DIAGNOSTIC_ARMS, diagnostic_arms
+
+    assert diagnostic_arms(jax.random.key(0), DIAGNOSTIC_ARMS) is None
+    arms = diagnostic_arms(jax.random.key(0), 100_000)
+    assert arms.shape == (DIAGNOSTIC_ARMS,) and np.all(np.diff(arms) > 0) and 0 <= arms[0] and arms[-1] < 100_000
+    np.testing.assert_array_equal(arms, diagnostic_arms(jax.random.key(0), 100_000))
+    assert not np.array_equal(arms, diagnostic_arms(jax.random.key(1), 100_000))
+    assert diagnostic_arms(jax.random.key(0), 12, max_arms=5).tolist() == sorted(set(diagnostic_arms(
+        jax.random.key(0), 12, max_arms=5).tolist()))
+
+
+def _guide_at_start(spec, data, context):
+    """An arm-block guide at its initial parameters (no fitting: the identities below hold for any)."""
+    guide = AutoArmBlockNormal(spec.model, arm_sites=spec.arm_sites(data), n_arms=N_ARMS, init_loc_fn=init_to_median)
+    svi = SVI(spec.model, guide, numpyro.optim.Adam(0.02), Trace_ELBO())
+    params = svi.get_params(svi.init(jax.random.key(0), data, context))
+    return guide, {**params, "auto_block_scale_tril": 3 * params["auto_block_scale_tril"]}  # spread the draws
+
+
+def test_a_subset_of_arms_equals_the_full_ratios_at_the_same_thresholds(logged):
+    """`subset_log_weights` (the model on 5 of the 12 arms' data alone: exact-K, the logs' Dirichlet
+    rows cut down) = `arm_log_weights` of every arm at the same guide draws and thresholds, those
+    arms' columns; relative tolerance 1e-9 (float64: only the order of the sums differs)."""
+    spec, data, context = setup(logged, "monotone", "joint", "exact_k")
+    guide, params = _guide_at_start(spec, data, context)
+    terms = dict(arm_sites=spec.arm_sites(data), arm_factors=spec.arm_factors(data))
+    thresholds = draw_thresholds(jax.random.key(4), guide, params, spec.model, data, context, num_draws=3, **terms)
+    assert thresholds.shape == (3,) + data.shape[:2]  # (draws, J, H)
+    thresholds = thresholds.mean(0)
+    arms = jnp.asarray([1, 4, 5, 8, 11])
+    key = jax.random.key(5)
+    got = subset_log_weights(key, guide, params, spec.model, data, context, arms=arms, num_draws=20,
+                             thresholds=thresholds, **terms)
+    flat = jax.vmap(guide.get_posterior(params).sample)(jax.random.split(key, 20))  # the same draws, all held
+    want = arm_log_weights(flat, guide, params, spec.model, data, context, thresholds=thresholds, batch=1,
+                           **terms).log_weights
+    assert got.shape == (20, 5) and np.all(np.isfinite(got))
+    np.testing.assert_allclose(got, want[:, arms], rtol=1e-9)
+
+
+def test_streamed_group_ratios_equal_the_one_shot_form(fitted):
+    """`group_log_weights` (one group draw at a time, the block draws accumulated by logaddexp) = the
+    formula with every (G L) latent vector and the (G, L, N) terms held at once, at the same draws,
+    vectorised over group draws or not; relative tolerance 1e-9 (float64)."""
+    spec, data, context, guide, params = fitted
+    terms = dict(arm_sites=spec.arm_sites(data), arm_factors=spec.arm_factors(data))
+    G, L = 8, 3
+    key = jax.random.key(6)
+    group_key, block_key = jax.random.split(key)
+    posterior = guide.get_posterior(params)
+    _, globals_ = guide.split(jax.vmap(posterior.sample)(jax.random.split(group_key, G)))  # (G, Gdim)
+    blocks, _ = guide.split(posterior.sample(block_key, (L,)))  # (L, N, d)
+    loc, scale_tril = guide.arm_conditionals(params, globals_[:1])
+    log_q_blocks = block_log_density(blocks, loc, scale_tril)  # (L, N)
+    flat = guide.join(jnp.broadcast_to(blocks[None], (G,) + blocks.shape),
+                      jnp.broadcast_to(globals_[:, None], (G, L) + globals_.shape[-1:])).reshape(G * L, -1)
+    split = [arm_terms(spec.model, unpack(guide, latent), data, context, **terms) for latent in flat]
+    arms = jnp.stack([t.arms for t in split]).reshape(G, L, N_ARMS) - log_q_blocks
+    shared = jnp.stack([t.shared for t in split]).reshape(G, L)[:, 0]
+    rest = jnp.stack([t.rest for t in split]).reshape(G, L).mean(1)
+    want = (shared - guide.global_log_density(params, globals_) + rest
+            + (jax.scipy.special.logsumexp(arms, axis=1) - jnp.log(L)).sum(-1))
+    for batch in (1, 4):
+        got = group_log_weights(key, guide, params, spec.model, data, context, num_groups=G, num_blocks=L,
+                                batch=batch, **terms)
+        np.testing.assert_allclose(got, want, rtol=1e-9)
+
+
+def test_a_too_narrow_guide_fails_on_a_subset_of_arms(fitted):
+    """The check of a large cohort, shrunk: 6 of the 12 arms (drawn by the seed), 400 draws, at the mean
+    thresholds of 8 draws.  The fitted guide's k stay below 0.7 but for at most one arm; with the arm
+    scales shrunk to a fifth most exceed it and the rule fires, its sentence saying the arms were a
+    random subset."""
+    from bayes_rmab.inference.vi import diagnostic_arms
+
+    spec, data, context, guide, params = fitted
+    terms = dict(arm_sites=spec.arm_sites(data), arm_factors=spec.arm_factors(data))
+    arms = jnp.asarray(diagnostic_arms(jax.random.key(7), N_ARMS, max_arms=6))
+    narrow = {**params, "auto_block_scale_tril": 0.2 * params["auto_block_scale_tril"]}
+
+    def khat(params):
+        thresholds = draw_thresholds(jax.random.key(8), guide, params, spec.model, data, context, num_draws=8, **terms)
+        return pareto_k(subset_log_weights(jax.random.key(9), guide, params, spec.model, data, context, arms=arms,
+                                           num_draws=400, thresholds=thresholds.mean(0), **terms))
+
+    good, bad = khat(params), khat(narrow)
+    assert good.shape == (6,) and np.sum(good > KHAT_BAD) <= 1 and khat_problems(good, of_arms=N_ARMS) == [], good
+    assert np.mean(bad > KHAT_BAD) >= 0.5, bad
+    (problem,) = khat_problems(bad, of_arms=N_ARMS)
+    assert problem.code == "vi_khat" and "of 6 arms checked at random among 12" in problem
