@@ -9,6 +9,8 @@ NUTS runs warm-up and sampling in one compiled program and moves the bar from in
 
 from __future__ import annotations
 
+import sys
+
 import jax
 
 from bayes_rmab.inference.heartbeat import Heartbeat, progress_mode
@@ -55,6 +57,13 @@ class Progress:
             self.bar.update(n)
         if self.heartbeat is not None:
             self.heartbeat.advance_to(self.n)
+
+    def note(self, line: str):
+        """One line on stderr beside the bar or the heartbeats (nothing when the stage shows nothing)."""
+        if self.bar is not None:
+            self.bar.write(line, file=sys.stderr)
+        elif self.mode is not None:
+            print(line, file=sys.stderr, flush=True)
 
     def advance_to(self, done: int):
         """``done`` steps done in all (reports may arrive out of order: the bar never moves back)."""

@@ -18,6 +18,7 @@ in the history as ``pareto_k`` (one per arm) and ``group_pareto_k`` and judged b
 from __future__ import annotations
 
 import functools
+import time
 from functools import partial
 
 import jax
@@ -27,33 +28,60 @@ from numpyro.infer import SVI, Trace_ELBO, init_to_median, init_to_value
 from numpyro.infer.autoguide import AutoLowRankMultivariateNormal, AutoNormal
 
 from bayes_rmab.inference.arm_terms import ArmSplitError
+from bayes_rmab.inference.estimate import TimeEstimate, compile_seconds, peak_resident_bytes, vi_check_work
 from bayes_rmab.inference.guides import AutoArmBlockNormal
-from bayes_rmab.inference.importance import arm_log_weights, group_log_weights, pareto_k
+from bayes_rmab.inference.importance import (arm_log_weights, draw_thresholds, group_log_weights, pareto_k,
+                                             subset_log_weights)
 from bayes_rmab.inference.methods import VI
 from bayes_rmab.inference.modelling import ModelSpec, trace_model
 from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms
 from bayes_rmab.inference.tracking import Progress, callback_values
 
 __all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_log_weights", "run_vi",
-           "diagnostic_grid", "DIAGNOSTIC_DRAWS"]
+           "diagnostic_grid", "diagnostic_arms", "DIAGNOSTIC_DRAWS", "DIAGNOSTIC_ARMS"]
 
 # VI's own check at a default fit (2,000 steps): 1,000 guide draws for the arms' k (each then known to
 # about 0.13: its tail holds the largest 3 sqrt(1000) = 95 ratios), and 200 group-level draws by 4 draws
 # of the blocks for the group level's: 1,800 forward passes, no gradients, under a third of the fit's work
 DIAGNOSTIC_DRAWS, DIAGNOSTIC_GROUPS, DIAGNOSTIC_BLOCKS = 1000, 200, 4
 _DIAGNOSTIC_STEPS = 2000
+# Above this many arms the arms' k is that of this many arms drawn at random (`diagnostic_arms`), the
+# model evaluated on them alone (`importance.subset_log_weights`).  The rule reads the share of arms
+# above 0.7 (`diagnose.KHAT_SHARE`, 20%); from 2,000 random arms that share is known to within 1.1
+# points (its standard error sqrt(0.2 x 0.8 / 2000)), so the verdict moves only for a cohort within
+# 3 points of the line, where it is a coin toss at any size.  Their draws' decisions are taken at the
+# mean thresholds of `THRESHOLD_DRAWS` full guide draws (`fit_history.attrs["pareto_threshold_spread"]`
+# keeps how far those thresholds moved, in temperatures: at N = 100,000 a small fraction of one)
+DIAGNOSTIC_ARMS, THRESHOLD_DRAWS = 2000, 8
+# The group level's ratios sum every arm, a full model evaluation per group draw and block draw: above
+# this many arm evaluations (G x L x N; 800 x 50,000) the group draws are fewer, down to the 100 a
+# 1,000-step fit gets (`diagnostic_grid`), where its k is known to about 0.3 (a tail of 20 ratios)
+_GROUP_WORK, _MIN_GROUPS = 4 * 10**7, 100
 _GUIDES = {"normal": AutoNormal, "lowrank": AutoLowRankMultivariateNormal}
 
 
-def diagnostic_grid(method: VI) -> tuple[int, int, int]:
+def diagnostic_grid(method: VI, n_arms: int | None = None) -> tuple[int, int, int]:
     """(draws, group draws, block draws) of VI's check: the defaults above, scaled down for a fit of
     fewer than 2,000 steps (the check stays a fraction of its work); an arm check needs 100 draws (a
-    fit of 200 steps), a group-level one 100 group draws (1,000 steps), else 0 (not checked)."""
+    fit of 200 steps), a group-level one 100 group draws (1,000 steps), else 0 (not checked).  With
+    ``n_arms``, the group draws are also held to ``_GROUP_WORK`` arm evaluations (not below 100)."""
     share = min(1.0, method.num_steps / _DIAGNOSTIC_STEPS)
     draws, groups = int(DIAGNOSTIC_DRAWS * share), int(DIAGNOSTIC_GROUPS * share)
+    if n_arms is not None and groups >= _MIN_GROUPS:
+        groups = max(_MIN_GROUPS, min(groups, _GROUP_WORK // (DIAGNOSTIC_BLOCKS * n_arms)))
     if draws < 100:
         return 0, 0, 0
     return (draws, groups, DIAGNOSTIC_BLOCKS) if groups >= 100 else (draws, 0, 0)
+
+
+def diagnostic_arms(key, n_arms: int, max_arms: int | None = None) -> np.ndarray | None:
+    """The arms VI's per-arm check evaluates: None (every arm) up to ``max_arms``, else ``max_arms`` of
+    them drawn without replacement by ``key``, in increasing order (the same under the same seed);
+    ``max_arms`` None: `DIAGNOSTIC_ARMS`."""
+    max_arms = DIAGNOSTIC_ARMS if max_arms is None else max_arms
+    if n_arms <= max_arms:
+        return None
+    return np.sort(np.asarray(jax.random.choice(key, n_arms, (max_arms,), replace=False))).astype(np.int32)
 
 
 def _svi(model, options, data, init_values=None):
@@ -136,35 +164,56 @@ def vi_samples(key, state, data, context, *, model, guide: str = "arm_blocks", l
 
 
 @partial(jax.jit, static_argnames=_STATIC + ("arm_factors", "grid"))
-def vi_log_weights(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+def vi_log_weights(key, state, data, context, arms=None, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
                    arm_sites: tuple = (), arm_factors: tuple = (), grid: tuple):
     """Log importance ratios of an ``"arm_blocks"`` guide against the posterior, ``grid`` = (draws,
-    group draws, block draws) (`diagnostic_grid`): per arm (draws, N) at independent guide draws, given
-    each draw's group-level values (`bayes_rmab.inference.importance.arm_log_weights`), and the group
-    level's (group draws,), the arms integrated out (`~bayes_rmab.inference.importance.group_log_weights`;
-    None without group draws or group-level sites)."""
+    group draws, block draws) (`diagnostic_grid`).  -> (arm, group, threshold spread):
+
+    ``arm`` (draws, N) at independent guide draws, each given its group-level values
+    (`bayes_rmab.inference.importance.arm_log_weights`); with ``arms`` (m,) (`diagnostic_arms`) the
+    ratios of those arms alone (draws, m), the model evaluated on them only, at the mean thresholds of
+    `THRESHOLD_DRAWS` full draws (`~bayes_rmab.inference.importance.subset_log_weights`), and the
+    threshold spread: the largest standard deviation over the steps of those draws' thresholds over the
+    temperature (None without ``arms``).  ``group`` (group draws,), the arms integrated out
+    (`~bayes_rmab.inference.importance.group_log_weights`; None without group draws or group-level
+    sites)."""
     num_draws, num_groups, num_blocks = grid
     arm_key, group_key = jax.random.split(key)
     svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites), data, context)
     params = svi.get_params(state)
-    flat = guide_.get_posterior(params).sample(arm_key, (num_draws,))
-    arm = arm_log_weights(flat, guide_, params, model, data, context, arm_sites=arm_sites,
-                          arm_factors=arm_factors).log_weights
+    terms = dict(arm_sites=arm_sites, arm_factors=arm_factors)
+    spread = None
+    if arms is None:
+        flat = guide_.get_posterior(params).sample(arm_key, (num_draws,))
+        arm = arm_log_weights(flat, guide_, params, model, data, context, **terms).log_weights
+    else:
+        threshold_key, arm_key = jax.random.split(arm_key)
+        thresholds = draw_thresholds(threshold_key, guide_, params, model, data, context, num_draws=THRESHOLD_DRAWS,
+                                     **terms)  # (T, J, H)
+        spread = jax.numpy.max(jax.numpy.std(thresholds, axis=0)) / context.temperature
+        arm = subset_log_weights(arm_key, guide_, params, model, data, context, arms=arms, num_draws=num_draws,
+                                 thresholds=thresholds.mean(0), **terms)
     group = None
     if num_groups and guide_.split(guide_._init_latent)[1].shape[-1]:  # a group level to check
-        group = group_log_weights(group_key, guide_, params, model, data, context, arm_sites=arm_sites,
-                                  arm_factors=arm_factors, num_groups=num_groups, num_blocks=num_blocks)
-    return arm, group
+        group = group_log_weights(group_key, guide_, params, model, data, context, num_groups=num_groups,
+                                  num_blocks=num_blocks, **terms)
+    return arm, group, spread
 
 
 # --- the driver of fit(method=VI()) ----------------------------------------------------------------------
 _CHUNK = 250  # equal chunks: one compilation, a moving bar
 
 
-def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: bool, callback=None, mesh=None):
+def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: bool, callback=None, mesh=None,
+           later_bytes: int = 0):
     """VI: ``method.num_steps`` steps, then ``method.num_samples`` draws.  Returns (latent sites, name ->
     (1, num_samples, ...) arrays; history: ``loss`` per step, the callback's values at the start and
-    after every step in ``tracked``, the settings in ``attrs``)."""
+    after every step in ``tracked``, the settings in ``attrs``).
+
+    After the first chunk of steps, a fit with more to do says what is left (`bayes_rmab.inference.estimate`:
+    the time from that chunk's, compiling taken out, and the memory held so far plus ``later_bytes``,
+    what the draws will add), on stderr when ``progress_bar`` shows anything, and keeps it in ``attrs``
+    beside the seconds the steps and the check took."""
     init_values = spec.start_values(data, context)
     data, (context, init_values) = shard_inputs(data, (context, init_values), mesh)
     init_key, sample_key, check_key = jax.random.split(key, 3)
@@ -174,31 +223,59 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
     if callback is not None:
         tracked.append({name: np.asarray(value)[None] for name, value in
                         callback_values(callback, vi_rewards(state, data, context, **static)).items()})
+    n_arms = data.shape[-1]
+    grid = diagnostic_grid(method, n_arms) if method.guide == "arm_blocks" else (0, 0, 0)
     chunk = min(method.num_steps, _CHUNK)
+    estimate = None
+    started = time.perf_counter()
     with Progress(method.num_steps, progress_bar, "vi") as bar:
         for done in range(0, method.num_steps, chunk):
             size = min(chunk, method.num_steps - done)
-            state, (chunk_losses, values) = vi_run(state, data, context, callback, num_steps=size, **static)
-            losses.append(np.asarray(chunk_losses))
+            with compile_seconds() as compiling:
+                chunk_start = time.perf_counter()
+                state, (chunk_losses, values) = vi_run(state, data, context, callback, num_steps=size, **static)
+                losses.append(np.asarray(chunk_losses))  # waits for the chunk
+                chunk_seconds = time.perf_counter() - chunk_start
             tracked.append(jax.device_get(values))
             bar.update(size)
+            if done == 0 and size < method.num_steps:
+                later = vi_check_work(grid, subset=n_arms > DIAGNOSTIC_ARMS, threshold_draws=THRESHOLD_DRAWS)
+                peak = peak_resident_bytes()
+                estimate = TimeEstimate("vi", size, method.num_steps, chunk_seconds, compiling(), later,
+                                        peak + later_bytes, peak)
+                bar.note(estimate.line())
+    steps_seconds = time.perf_counter() - started
     samples = vi_samples(sample_key, state, data, context, num_samples=method.num_samples, **static)
     samples = {name: np.asarray(value)[None] for name, value in samples.items()}
-    history = {"loss": np.concatenate(losses), "attrs": dict(num_steps=method.num_steps, guide=method.guide)}
-    grid = diagnostic_grid(method)
-    if method.guide == "arm_blocks" and grid[0]:
-        try:  # a stage of its own: at 10^5 arms it outlasts the steps, and a log must not go silent meanwhile
+    history = {"loss": np.concatenate(losses), "attrs": dict(num_steps=method.num_steps, guide=method.guide,
+                                                             steps_seconds=round(steps_seconds, 1))}
+    if estimate is not None:  # kept beside the time it took, so that the estimate can be judged
+        history["attrs"].update(estimate=estimate.line(), estimated_seconds_left=round(estimate.seconds_left, 1))
+    if grid[0]:
+        check_key, subset_key = jax.random.split(check_key)
+        arms = diagnostic_arms(subset_key, n_arms)
+        check_start = time.perf_counter()
+        try:  # a stage of its own: at 10^5 arms it took minutes, and a log must not go silent meanwhile
             with Progress(1, progress_bar, "vi's own check") as bar:
-                arm, group = vi_log_weights(check_key, state, data, context, arm_factors=spec.arm_factors(data),
-                                            grid=grid, **static)
+                arm, group, spread = vi_log_weights(check_key, state, data, context, arms,
+                                                    arm_factors=spec.arm_factors(data), grid=grid, **static)
+                arm = np.asarray(arm)  # waits for the check
                 bar.update(1)
         except ArmSplitError:  # a model whose density does not split by arm: no check
             arm = None
+        history["attrs"].update(check_seconds=round(time.perf_counter() - check_start, 1))
         if arm is not None:
             history["pareto_k"] = pareto_k(arm)
             if group is not None:
                 history["group_pareto_k"] = float(pareto_k(np.asarray(group)[:, None])[0])
             history["attrs"].update(pareto_draws=grid[0], pareto_group_draws=grid[1], pareto_block_draws=grid[2])
+            if arms is not None:  # said wherever the k are read: `diagnose.khat_problems`, the file's attrs
+                history["pareto_arms"] = arms
+                history["attrs"].update(
+                    pareto_arms_checked=int(arms.size), pareto_arms_total=int(n_arms),
+                    pareto_subset=(f"k of {arms.size:,} of {n_arms:,} arms, drawn at random; their decisions at the "
+                                   f"mean thresholds of {THRESHOLD_DRAWS} guide draws"),
+                    pareto_threshold_spread=float(spread))
     if callback is not None:
         history["tracked"] = {name: np.concatenate([np.asarray(t[name]) for t in tracked]) for name in tracked[0]}
     return samples, history

@@ -1,8 +1,10 @@
 """The memory pre-check (`bayes_rmab.inference.memory`): the estimate's arithmetic, a refusal in words
-with a small fake limit (through `fit` and the command line), and no refusal where the memory is there."""
+with a small fake limit (through `fit` and the command line), and no refusal where the memory is there;
+and the time estimate of a VI fit (`bayes_rmab.inference.estimate`)."""
 
 from __future__ import annotations
 
+import re
 import warnings
 
 import jax
@@ -87,3 +89,25 @@ def test_cli_fit_refuses_in_words(small, tmp_path, monkeypatch, capsys):
     assert "bayes-rmab fit: error: this VI fit would hold about" in err and "24.4 KiB" in err
     assert "1 chain(s) x 100 draws x" in err and "what would fit: --samples" in err
     assert not (tmp_path / "p.nc").exists()
+
+
+def test_cli_fit_says_how_long_the_rest_will_take(small, tmp_path, capsys):
+    """Off a terminal, after its first chunk of 250 steps a VI fit says in one line how long the rest
+    will take (compiling taken out) and what it will hold, and its file keeps that line beside the
+    seconds the steps and the check took."""
+    from bayes_rmab.inference.results import load_fit
+    from bayes_rmab.workflow.cli import EXIT_OK, main
+
+    data = tmp_path / "data.nc"
+    save_dataset(small, data)
+    code = main(["fit", str(data), "--out", str(tmp_path / "p.nc"), "--method", "vi", "--steps", "500",
+                 "--samples", "20"])
+    err = capsys.readouterr().err
+    assert code == EXIT_OK
+    (line,) = [line for line in err.splitlines() if line.startswith("vi: estimated")]
+    assert re.search(r"more: 250 steps at [0-9.e-]+ s each, then VI's own check \(about the work of 250 steps, "
+                     r"and its compiling\) "
+                     r"\(the first 250 took \d+ s, \d+ s of it compiling\); about [0-9.]+ [MG]iB held", line), line
+    attrs = load_fit(tmp_path / "p.nc").idata.fit_history.attrs
+    assert attrs["estimate"] == line and attrs["estimated_seconds_left"] >= 0
+    assert attrs["steps_seconds"] > 0 and attrs["check_seconds"] > 0
