@@ -11,7 +11,9 @@ command with its defaults::
 
 Each command runs in its own process; its wall time, its CPU time (user and system, all threads: on
 a busy machine the wall time grows and this does not, much) and its peak resident memory
-(``ru_maxrss`` of that child, from ``os.wait4``) are measured, and after it the size of every file it wrote.  A command
+(``ru_maxrss`` of that child, from ``os.wait4``) are measured, and after it the size of every file it wrote
+(and, for a VI fit, from its file, the seconds of the steps and of VI's own check and what the fit
+estimated after its first chunk: the ``detail`` column).  A command
 that fails is recorded with its exit code and its last line of error (a refusal in words, or a
 signal: ``-9`` is the kernel's out-of-memory killer or the timeout), and the commands that need its
 output are skipped.  The logs are generated before the clock starts (its time and memory are
@@ -42,7 +44,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 COMMANDS = ("ingest", "fit", "report", "plan")
 TARGET_MINUTES, TARGET_GIB = 15.0, 8.0  # issue 23 at N = 100,000: the whole path, and every command's peak
-COLUMNS = ("n_arms", "budget", "command", "seconds", "cpu_seconds", "peak_mib", "exit_code", "outcome")
+COLUMNS = ("n_arms", "budget", "command", "seconds", "cpu_seconds", "peak_mib", "exit_code", "outcome", "detail")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -110,7 +112,8 @@ def _one_size(n_arms: int, commands, folder: Path, args) -> tuple[list, list]:
             continue
         before = {path.name for path in folder.iterdir()}
         outcome = _run(cli + arguments[command], folder, args.timeout)
-        rows.append(dict(n_arms=n_arms, budget=budget, command=command, **outcome))
+        rows.append(dict(n_arms=n_arms, budget=budget, command=command, **outcome,
+                         detail=_fit_detail(folder / "posterior.nc") if command == "fit" and not outcome["exit_code"] else ""))
         files += _new_files(folder, before, n_arms, command)
         failed = failed or outcome["exit_code"] != 0
         print(f"  N={n_arms:,} {command}: {outcome['seconds']:.1f} s, peak {outcome['peak_mib']:,.0f} MiB, "
@@ -148,6 +151,25 @@ def _run(command: list[str], folder: Path, timeout: float) -> dict:
                 exit_code=child.returncode, outcome=outcome)
 
 
+def _fit_detail(posterior: Path) -> str:
+    """Where a VI fit's time went, from its file (`fit_history.attrs`): the steps, VI's own check, and
+    what the fit estimated after its first chunk of steps; "" for another method."""
+    try:
+        import xarray as xr
+
+        with xr.open_dataset(posterior, group="fit_history") as history:
+            attrs = dict(history.attrs)
+    except Exception:  # noqa: BLE001: no fit_history (NUTS), or no reader here
+        return ""
+    parts = [f"{name} {_seconds(float(attrs[key]))}" for name, key in (("steps", "steps_seconds"),
+                                                                          ("check", "check_seconds")) if key in attrs]
+    if "estimated_seconds_left" in attrs:
+        parts.append(f"estimated after the first chunk: {_seconds(float(attrs['estimated_seconds_left']))} more")
+    if "pareto_subset" in attrs:
+        parts.append(str(attrs["pareto_subset"]))
+    return "; ".join(parts)
+
+
 def _new_files(folder: Path, before: set, n_arms: int, command: str) -> list[dict]:
     return [dict(n_arms=n_arms, command=command, file=path.name, bytes=path.stat().st_size)
             for path in sorted(folder.iterdir()) if path.is_file() and path.name not in before
@@ -181,8 +203,9 @@ def _print_table(results: dict) -> None:
     print("| N | command | wall time | CPU time | peak memory | outcome |")
     print("|---|---|---|---|---|---|")
     for row in results["rows"]:
+        detail = f" ({row['detail']})" if row.get("detail") else ""
         print(f"| {row['n_arms']:,} | {row['command']} | {_seconds(row['seconds'])} | {_seconds(row['cpu_seconds'])} | "
-              f"{_mib(row['peak_mib'])} | {row['outcome']} |")
+              f"{_mib(row['peak_mib'])} | {row['outcome']}{detail} |")
     by_size = {}
     for row in results["rows"]:
         if row["command"] in COMMANDS:

@@ -148,7 +148,8 @@ def subset_log_weights(key, guide, params, model, data, context, *, arms: Array,
     each of ``jax.random.split(key, num_draws)``), their decisions' terms at ``thresholds`` (J, H).
 
     The model is evaluated on the subset alone (`subset_arms`: O(m) a draw); drawing each guide sample
-    in full and reading its subset is O(N d^2) arithmetic, a few milliseconds at N = 100,000.  Equal to
+    in full and reading its subset is O(N d^2) arithmetic (at N = 100,000 and m = 2,000 the whole of a
+    draw took 20 ms on a loaded machine, a tenth of a full model evaluation).  Equal to
     `arm_log_weights` at the same draws and ``thresholds``, columns ``arms`` (tested).
     """
     posterior = guide.get_posterior(params)

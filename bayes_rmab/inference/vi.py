@@ -11,8 +11,10 @@ fit of same-shaped data reuses every compiled program, whatever its ``num_steps`
 `run_vi` is what ``fit(method=VI())`` runs: `vi_run` in compiled chunks with a progress bar between
 them, then `vi_samples`, then (``guide="arm_blocks"``) VI's own diagnostic: the per-arm Pareto k of
 `vi_log_weights` on a grid of guide draws (`diagnostic_grid`, `bayes_rmab.inference.importance`), kept
-in the history as ``pareto_k`` (one per arm) and ``group_pareto_k`` and judged by
-`bayes_rmab.inference.diagnose`.
+in the history as ``pareto_k`` (one per arm: above `DIAGNOSTIC_ARMS` arms, one per arm of a random subset,
+``fit_history.attrs["pareto_subset"]``) and ``group_pareto_k`` and judged by
+`bayes_rmab.inference.diagnose`.  After its first chunk of steps it says how long the rest will take
+(`bayes_rmab.inference.estimate`).
 """
 
 from __future__ import annotations

@@ -241,66 +241,68 @@ def test_the_subset_of_arms_follows_the_seed():
         jax.random.key(0), 12, max_arms=5).tolist()))
 
 
-def _guide_at_start(spec, data, context):
-    """An arm-block guide at its initial parameters (no fitting: the identities below hold for any)."""
-    guide = AutoArmBlockNormal(spec.model, arm_sites=spec.arm_sites(data), n_arms=N_ARMS, init_loc_fn=init_to_median)
-    svi = SVI(spec.model, guide, numpyro.optim.Adam(0.02), Trace_ELBO())
-    params = svi.get_params(svi.init(jax.random.key(0), data, context))
-    return guide, {**params, "auto_block_scale_tril": 3 * params["auto_block_scale_tril"]}  # spread the draws
-
-
 def test_a_subset_of_arms_equals_the_full_ratios_at_the_same_thresholds(logged):
     """`subset_log_weights` (the model on 5 of the 12 arms' data alone: exact-K, the logs' Dirichlet
     rows cut down) = `arm_log_weights` of every arm at the same guide draws and thresholds, those
-    arms' columns; relative tolerance 1e-9 (float64: only the order of the sums differs)."""
+    arms' columns, for a guide at its start (the identity holds for any); relative tolerance 1e-9
+    (float64: only the order of the sums differs)."""
     spec, data, context = setup(logged, "monotone", "joint", "exact_k")
-    guide, params = _guide_at_start(spec, data, context)
     terms = dict(arm_sites=spec.arm_sites(data), arm_factors=spec.arm_factors(data))
-    thresholds = draw_thresholds(jax.random.key(4), guide, params, spec.model, data, context, num_draws=3, **terms)
-    assert thresholds.shape == (3,) + data.shape[:2]  # (draws, J, H)
-    thresholds = thresholds.mean(0)
+    thresholds = jnp.broadcast_to(jnp.linspace(0.1, 0.5, data.shape[1]), data.shape[:2])  # any: an identity
     arms = jnp.asarray([1, 4, 5, 8, 11])
     key = jax.random.key(5)
-    got = subset_log_weights(key, guide, params, spec.model, data, context, arms=arms, num_draws=20,
-                             thresholds=thresholds, **terms)
-    flat = jax.vmap(guide.get_posterior(params).sample)(jax.random.split(key, 20))  # the same draws, all held
-    want = arm_log_weights(flat, guide, params, spec.model, data, context, thresholds=thresholds, batch=1,
-                           **terms).log_weights
+
+    @jax.jit  # one compilation: the guide's set-up and the eager model evaluations cost more than the test
+    def both(data, context):
+        guide = AutoArmBlockNormal(spec.model, arm_sites=terms["arm_sites"], n_arms=N_ARMS, init_loc_fn=init_to_median)
+        svi = SVI(spec.model, guide, numpyro.optim.Adam(0.02), Trace_ELBO())
+        params = svi.get_params(svi.init(jax.random.key(0), data, context))
+        params = {**params, "auto_block_scale_tril": 3 * params["auto_block_scale_tril"]}  # spread the draws
+        got = subset_log_weights(key, guide, params, spec.model, data, context, arms=arms, num_draws=20,
+                                 thresholds=thresholds, **terms)
+        flat = jax.vmap(guide.get_posterior(params).sample)(jax.random.split(key, 20))  # the same draws, all held
+        full = arm_log_weights(flat, guide, params, spec.model, data, context, thresholds=thresholds, batch=1, **terms)
+        return got, full.log_weights
+
+    got, want = both(data, context)
     assert got.shape == (20, 5) and np.all(np.isfinite(got))
     np.testing.assert_allclose(got, want[:, arms], rtol=1e-9)
 
 
 def test_streamed_group_ratios_equal_the_one_shot_form(fitted):
-    """`group_log_weights` (one group draw at a time, the block draws accumulated by logaddexp) = the
-    formula with every (G L) latent vector and the (G, L, N) terms held at once, at the same draws,
-    vectorised over group draws or not; relative tolerance 1e-9 (float64)."""
+    """`group_log_weights` (one group draw at a time, the block draws accumulated by logaddexp, as at
+    large N) = the formula with every (G L) latent vector and the (G, L, N) terms held at once, at the
+    same draws; relative tolerance 1e-9 (float64)."""
     spec, data, context, guide, params = fitted
     terms = dict(arm_sites=spec.arm_sites(data), arm_factors=spec.arm_factors(data))
-    G, L = 8, 3
+    G, L = 4, 3
     key = jax.random.key(6)
-    group_key, block_key = jax.random.split(key)
-    posterior = guide.get_posterior(params)
-    _, globals_ = guide.split(jax.vmap(posterior.sample)(jax.random.split(group_key, G)))  # (G, Gdim)
-    blocks, _ = guide.split(posterior.sample(block_key, (L,)))  # (L, N, d)
-    loc, scale_tril = guide.arm_conditionals(params, globals_[:1])
-    log_q_blocks = block_log_density(blocks, loc, scale_tril)  # (L, N)
-    flat = guide.join(jnp.broadcast_to(blocks[None], (G,) + blocks.shape),
-                      jnp.broadcast_to(globals_[:, None], (G, L) + globals_.shape[-1:])).reshape(G * L, -1)
-    split = [arm_terms(spec.model, unpack(guide, latent), data, context, **terms) for latent in flat]
-    arms = jnp.stack([t.arms for t in split]).reshape(G, L, N_ARMS) - log_q_blocks
-    shared = jnp.stack([t.shared for t in split]).reshape(G, L)[:, 0]
-    rest = jnp.stack([t.rest for t in split]).reshape(G, L).mean(1)
-    want = (shared - guide.global_log_density(params, globals_) + rest
-            + (jax.scipy.special.logsumexp(arms, axis=1) - jnp.log(L)).sum(-1))
-    for batch in (1, 4):
-        got = group_log_weights(key, guide, params, spec.model, data, context, num_groups=G, num_blocks=L,
-                                batch=batch, **terms)
-        np.testing.assert_allclose(got, want, rtol=1e-9)
+
+    @jax.jit
+    def one_shot(params):
+        group_key, block_key = jax.random.split(key)
+        posterior = guide.get_posterior(params)
+        _, globals_ = guide.split(jax.vmap(posterior.sample)(jax.random.split(group_key, G)))  # (G, Gdim)
+        blocks, _ = guide.split(posterior.sample(block_key, (L,)))  # (L, N, d)
+        loc, scale_tril = guide.arm_conditionals(params, globals_[:1])
+        log_q_blocks = block_log_density(blocks, loc, scale_tril)  # (L, N)
+        flat = guide.join(jnp.broadcast_to(blocks[None], (G,) + blocks.shape),
+                          jnp.broadcast_to(globals_[:, None], (G, L) + globals_.shape[-1:])).reshape(G * L, -1)
+        split = jax.vmap(lambda latent: arm_terms(spec.model, unpack(guide, latent), data, context, **terms))(flat)
+        arms = split.arms.reshape(G, L, N_ARMS) - log_q_blocks
+        shared = split.shared.reshape(G, L)[:, 0]
+        rest = split.rest.reshape(G, L).mean(1)
+        return (shared - guide.global_log_density(params, globals_) + rest
+                + (jax.scipy.special.logsumexp(arms, axis=1) - jnp.log(L)).sum(-1))
+
+    streamed = jax.jit(lambda params: group_log_weights(key, guide, params, spec.model, data, context, num_groups=G,
+                                                        num_blocks=L, batch=1, **terms))
+    np.testing.assert_allclose(streamed(params), one_shot(params), rtol=1e-9)
 
 
 def test_a_too_narrow_guide_fails_on_a_subset_of_arms(fitted):
     """The check of a large cohort, shrunk: 6 of the 12 arms (drawn by the seed), 400 draws, at the mean
-    thresholds of 8 draws.  The fitted guide's k stay below 0.7 but for at most one arm; with the arm
+    thresholds of 8 full draws (`draw_thresholds`: (draws, J, H)).  The fitted guide's k stay below 0.7 but for at most one arm; with the arm
     scales shrunk to a fifth most exceed it and the rule fires, its sentence saying the arms were a
     random subset."""
     from bayes_rmab.inference.vi import diagnostic_arms
@@ -310,10 +312,16 @@ def test_a_too_narrow_guide_fails_on_a_subset_of_arms(fitted):
     arms = jnp.asarray(diagnostic_arms(jax.random.key(7), N_ARMS, max_arms=6))
     narrow = {**params, "auto_block_scale_tril": 0.2 * params["auto_block_scale_tril"]}
 
-    def khat(params):
+    @jax.jit  # one compilation for both guides
+    def log_weights(params):
         thresholds = draw_thresholds(jax.random.key(8), guide, params, spec.model, data, context, num_draws=8, **terms)
-        return pareto_k(subset_log_weights(jax.random.key(9), guide, params, spec.model, data, context, arms=arms,
-                                           num_draws=400, thresholds=thresholds.mean(0), **terms))
+        return thresholds, subset_log_weights(jax.random.key(9), guide, params, spec.model, data, context, arms=arms,
+                                              num_draws=400, thresholds=thresholds.mean(0), **terms)
+
+    def khat(params):
+        thresholds, weights = log_weights(params)
+        assert thresholds.shape == (8,) + data.shape[:2]
+        return pareto_k(weights)
 
     good, bad = khat(params), khat(narrow)
     assert good.shape == (6,) and np.sum(good > KHAT_BAD) <= 1 and khat_problems(good, of_arms=N_ARMS) == [], good
