@@ -49,11 +49,12 @@ DIAGNOSTIC_DRAWS, DIAGNOSTIC_GROUPS, DIAGNOSTIC_BLOCKS = 1000, 200, 4
 _DIAGNOSTIC_STEPS = 2000
 # Above this many arms the arms' k is that of this many arms drawn at random (`diagnostic_arms`), the
 # model evaluated on them alone (`importance.subset_log_weights`).  The rule reads the share of arms
-# above 0.7 (`diagnose.KHAT_SHARE`, 20%); from 2,000 random arms that share is known to within 1.1
-# points (its standard error sqrt(0.2 x 0.8 / 2000)), so the verdict moves only for a cohort within
-# 3 points of the line, where it is a coin toss at any size.  Their draws' decisions are taken at the
-# mean thresholds of `THRESHOLD_DRAWS` full guide draws (`fit_history.attrs["pareto_threshold_spread"]`
-# keeps how far those thresholds moved, in temperatures: at N = 100,000 a small fraction of one)
+# above 0.7 (`diagnose.KHAT_SHARE`, 20%); from 2,000 random arms that share is known to within 0.9
+# points (its standard error sqrt(0.2 x 0.8 / 2000)), so the subset changes the verdict of all arms
+# only for a cohort within about 3 points (3 standard errors) of the line.  Their draws' decisions are
+# taken at the mean thresholds of `THRESHOLD_DRAWS` full guide draws (a draw's own thresholds need
+# every arm; `fit_history.attrs["pareto_threshold_spread"]` keeps how far they moved between those
+# draws, in temperatures: 0.024 after the default fit at N = 100,000, `benchmarks/bench_cli_scale.py`)
 DIAGNOSTIC_ARMS, THRESHOLD_DRAWS = 2000, 8
 # The group level's ratios sum every arm, a full model evaluation per group draw and block draw: above
 # this many arm evaluations (G x L x N; 800 x 50,000) the group draws are fewer, down to the 100 a
