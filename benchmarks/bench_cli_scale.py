@@ -18,8 +18,8 @@ that fails is recorded with its exit code and its last line of error (a refusal 
 signal: ``-9`` is the kernel's out-of-memory killer or the timeout), and the commands that need its
 output are skipped.  The logs are generated before the clock starts (its time and memory are
 reported as ``generate``, not a command).  For N in ``--fit-only-arms`` only ingest and fit run;
-there the current rule is ``weighted`` (random calls), since the planner rule's exact-K draw of the
-logs costs O(N K) per week.
+there the current rule is ``weighted`` (random calls): chosen when the planner rule's exact-K draw of
+the logs cost O(N K) a week; it is O(N) now (`bayes_rmab.workflow.cohort.simulate_current_rule`).
 
     python benchmarks/bench_cli_scale.py                                   # N = 1e4 and 1e5, then 1e6 ingest + fit
     python benchmarks/bench_cli_scale.py --arms 10000 --fit-only-arms      # one size

@@ -277,7 +277,7 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
     samples = vi_samples(sample_key, state, data, context, num_samples=method.num_samples, **static)
     samples = {name: np.asarray(value)[None] for name, value in to_host(samples).items()}
     history = {"loss": np.concatenate(losses), "attrs": dict(num_steps=method.num_steps, guide=method.guide,
-                                                             steps_seconds=round(steps_seconds, 1))}
+                                                             steps_seconds=round(steps_seconds, 3))}
     if estimate is not None:  # kept beside the time it took, so that the estimate can be judged
         history["attrs"].update(estimate=estimate.line(), estimated_seconds_left=round(estimate.seconds_left, 1))
     if grid[0]:
@@ -291,7 +291,7 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
                 bar.update(1)
         except ArmSplitError:  # a model whose density does not split by arm: no check
             arm = None
-        history["attrs"].update(check_seconds=round(time.perf_counter() - check_start, 1))
+        history["attrs"].update(check_seconds=round(time.perf_counter() - check_start, 3))
         if arm is not None:
             history["pareto_k"] = pareto_k(arm)
             if group is not None:

@@ -110,4 +110,4 @@ def test_cli_fit_says_how_long_the_rest_will_take(small, tmp_path, capsys):
                      r"\(the first 250 took \d+ s, \d+ s of it compiling\); about [0-9.]+ [MG]iB held", line), line
     attrs = load_fit(tmp_path / "p.nc").idata.fit_history.attrs
     assert attrs["estimate"] == line and attrs["estimated_seconds_left"] >= 0
-    assert attrs["steps_seconds"] > 0 and attrs["check_seconds"] >= 0  # 0.0 s when the check was compiled before
+    assert attrs["steps_seconds"] > 0 and attrs["check_seconds"] > 0  # to the millisecond: never 0 for 500 steps and a check
