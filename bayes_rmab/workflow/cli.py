@@ -784,7 +784,7 @@ def _command_demo(args) -> int:
     out = Path(args.out)  # checked by _preflight
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    progress = _Progress(args.quiet, total=8)
+    progress = _Progress(args.quiet, total=9)
     sizes, weeks = ((10, 14, 10), 12) if args.quick else ((30, 40, 30), 26)
     progress.step(f"writing the demo cohort's call logs ({sum(sizes)} beneficiaries, {weeks} weeks)")
     cohort = demo_cohort(args.seed, n_per_group=sizes, weeks=weeks, current_rule=args.current_rule,
@@ -934,7 +934,7 @@ def _command_report(args) -> int:
     out = Path(args.out)
     dataset = load_dataset(args.dataset)
     result = _load_posterior(args.posterior)
-    progress = _Progress(args.quiet, total=3)
+    progress = _Progress(args.quiet, total=4)
     outputs = _write_report(args, dataset, result, out, progress, draws=args.draws, force=args.force)
     _say(args, f"wrote {outputs.html} (open in a browser) and {outputs.csv}\n"
          + "\n".join(_diagnostics_lines(result, outputs.ppc)))

@@ -290,7 +290,12 @@ def write_outputs(
     say("planning next week's calls")
     plan = plan_next_week(dataset, result, seed=seed)
     questions = None
-    if reviews and np.asarray(result.reward_draws()).shape[0] > 1:
+    # every stage is announced, skipped or not, so that the CLI's "[k/n]" counts add up
+    if not reviews:
+        say("no questions for the experts (none asked for)")
+    elif np.asarray(result.reward_draws()).shape[0] < 2:
+        say("no questions for the experts: a point estimate has no uncertainty for their answers to reduce")
+    else:
         from bayes_rmab.workflow.review import next_reviews
 
         say(f"choosing the first {reviews} questions for the experts")

@@ -150,6 +150,16 @@ def test_outputs_need_force(csvs, path_run, capsys):
     assert main(args + restore) == EXIT_OK  # as it was, for the other tests
 
 
+def test_report_stages_count_up_to_their_total(path_run, tmp_path, capsys):
+    """Every stage of ``report`` is numbered out of the right total (it once printed "[4/3]")."""
+    _, paths = path_run
+    capsys.readouterr()
+    assert main(["report", str(paths["data.nc"]), str(paths["posterior.nc"]), "--out", str(tmp_path / "r.html"),
+                 "--draws", "50"]) == EXIT_OK
+    stages = re.findall(r"^\[(\d+)/(\d+)\]", capsys.readouterr().err, flags=re.MULTILINE)
+    assert stages == [(str(k), "4") for k in range(1, 5)], stages
+
+
 def test_bad_csv_names_file_row_column(csvs, tmp_path, capsys):
     logs, beneficiaries = csvs
     lines = logs.read_text().splitlines()
