@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from numpyro.infer.elbo import ELBO
 
 from bayes_rmab.inference.arm_terms import arm_terms
-from bayes_rmab.inference.importance import unpack
+from bayes_rmab.inference.importance import conditional_blocks, unpack
 
 __all__ = ["ArmImportanceELBO", "arm_importance_elbo", "arm_importance_bound"]
 
@@ -49,11 +49,7 @@ def arm_importance_bound(globals_, standard, guide, params, model, data, context
                          arm_factors: tuple):
     """The bound at the group-level values ``globals_`` (G,), every arm's block drawn from the guide
     given them with the standard normals ``standard`` (K, N, d).  -> a scalar"""
-    loc, scale_tril = guide.arm_conditionals(params, globals_[None])
-    loc, scale_tril = loc[0], jnp.broadcast_to(scale_tril, (1,) + scale_tril.shape[-3:])[0]
-    draws = loc + jnp.einsum("nij,knj->kni", scale_tril, standard)
-    log_det = jnp.sum(jnp.log(jnp.abs(jnp.diagonal(scale_tril, axis1=-2, axis2=-1))), axis=-1)  # (N,)
-    log_q = -0.5 * jnp.sum(standard**2, axis=-1) - log_det - 0.5 * standard.shape[-1] * jnp.log(2 * jnp.pi)  # (K, N)
+    draws, log_q = conditional_blocks(guide, params, globals_, standard)  # (K, N, d), (K, N)
 
     def one(draw):
         terms = arm_terms(model, unpack(guide, guide.join(draw, globals_)), data, context, arm_sites=arm_sites,

@@ -50,7 +50,7 @@ from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.arm_terms import arm_terms
 
 __all__ = ["ArmWeights", "arm_log_weights", "subset_log_weights", "draw_thresholds", "subset_arms",
-           "group_log_weights", "group_log_weights_at", "block_log_density", "pareto_k", "unpack"]
+           "group_log_weights", "group_log_weights_at", "conditional_blocks", "block_log_density", "pareto_k", "unpack"]
 
 
 class ArmWeights(NamedTuple):
@@ -211,6 +211,18 @@ def group_log_weights(key, guide, params, model, data, context, *, arm_sites: tu
                                 arm_factors=arm_factors, batch=batch)
 
 
+def conditional_blocks(guide, params, group_values: Array, standard: Array) -> tuple[Array, Array]:
+    """Arm blocks drawn from the guide's conditional given the group-level values ``group_values`` (G,),
+    ``b_i = loc_i(g) + L_i(g) eps_i`` for standard normals ``standard`` (..., N, d), and their log
+    density in it.  -> (blocks (..., N, d), log q(b | g) (..., N))"""
+    loc, scale_tril = guide.arm_conditionals(params, group_values[None])
+    loc, scale_tril = loc[0], jnp.broadcast_to(scale_tril, loc.shape[:1] + scale_tril.shape[-3:])[0]
+    blocks = loc + jnp.einsum("nij,...nj->...ni", scale_tril, standard)
+    log_det = jnp.sum(jnp.log(jnp.abs(jnp.diagonal(scale_tril, axis1=-2, axis2=-1))), axis=-1)  # (N,)
+    d = standard.shape[-1]
+    return blocks, -0.5 * jnp.sum(standard**2, axis=-1) - log_det - 0.5 * d * jnp.log(2 * jnp.pi)
+
+
 def group_log_weights_at(globals_: Array, standard: Array, guide, params, model, data, context, *, arm_sites: tuple,
                          arm_factors: tuple, batch: int | None = None) -> Array:
     """`group_log_weights` at given group-level draws ``globals_`` (S, G) with the blocks' standard
@@ -218,23 +230,20 @@ def group_log_weights_at(globals_: Array, standard: Array, guide, params, model,
 
     One group draw at a time (``batch`` of them vectorised, `_batch`), and within each the block draws
     one at a time, each arm's ``log sum_l`` kept as a running ``logaddexp`` (N,)."""
-    num_blocks, d, n_arms = standard.shape[0], standard.shape[-1], data.shape[-1]
+    num_blocks, n_arms = standard.shape[0], data.shape[-1]
 
     def one_group(group_values):
-        loc, scale_tril = guide.arm_conditionals(params, group_values[None])
-        loc, scale_tril = loc[0], jnp.broadcast_to(scale_tril, loc.shape[:1] + scale_tril.shape[-3:])[0]
-        log_det = jnp.sum(jnp.log(jnp.abs(jnp.diagonal(scale_tril, axis1=-2, axis2=-1))), axis=-1)  # (N,)
+        blocks, log_q = conditional_blocks(guide, params, group_values, standard)  # (L, N, d), (L, N)
 
-        def one_block(carry, eps):
+        def one_block(carry, inputs):
             running, rest, _ = carry
-            blocks = loc + jnp.einsum("nij,nj->ni", scale_tril, eps)
-            log_q = -0.5 * jnp.sum(eps**2, axis=-1) - log_det - 0.5 * d * jnp.log(2 * jnp.pi)  # (N,) log q(b | g)
-            terms = arm_terms(model, unpack(guide, guide.join(blocks, group_values)), data, context,
+            block, block_log_q = inputs
+            terms = arm_terms(model, unpack(guide, guide.join(block, group_values)), data, context,
                               arm_sites=arm_sites, arm_factors=arm_factors)
-            return (jnp.logaddexp(running, terms.arms - log_q), rest + terms.rest, terms.shared), None
+            return (jnp.logaddexp(running, terms.arms - block_log_q), rest + terms.rest, terms.shared), None
 
-        start = (jnp.full(n_arms, -jnp.inf, loc.dtype), jnp.zeros((), loc.dtype), jnp.zeros((), loc.dtype))
-        (running, rest, shared), _ = jax.lax.scan(one_block, start, standard)
+        start = (jnp.full(n_arms, -jnp.inf, blocks.dtype), jnp.zeros((), blocks.dtype), jnp.zeros((), blocks.dtype))
+        (running, rest, shared), _ = jax.lax.scan(one_block, start, (blocks, log_q))
         integrated = running - jnp.log(num_blocks)  # (N,): each arm's log mean over the block draws
         # shared (log p(g)) is the same at every block draw: the last one's
         return shared - guide.global_log_density(params, group_values) + rest / num_blocks + integrated.sum()
