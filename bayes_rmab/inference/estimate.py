@@ -52,11 +52,15 @@ class TimeEstimate(NamedTuple):
         return max(self.seconds - self.compiling, 0.0) / max(self.steps_done, 1)
 
     @property
+    def later_seconds(self) -> float:
+        """The later work at the chunk's pace, and its compiling, counted as long as the chunk's (the check
+        compiles the model a few times over, without gradients)."""
+        return self.later_work * self.seconds_per_step + self.compiling if self.later_work else 0.0
+
+    @property
     def seconds_left(self) -> float:
-        """The steps left and the later work at the chunk's pace, and that later work's compiling, counted
-        as long as the chunk's (the check compiles the model a few times over, without gradients)."""
-        later = self.compiling if self.later_work else 0.0
-        return (self.steps_total - self.steps_done + self.later_work) * self.seconds_per_step + later
+        """The steps left at the chunk's pace, then the later work (`later_seconds`)."""
+        return (self.steps_total - self.steps_done) * self.seconds_per_step + self.later_seconds
 
     def line(self) -> str:
         later = (f", then VI's own check (about the work of {self.later_work:,.0f} steps, and its compiling)"

@@ -75,8 +75,10 @@ class Heartbeat:
     open: percent done, elapsed, estimated time left.  ``advance_to(done)`` moves it; thread-safe
     enough for reports from JAX's callback thread (one int written, read by the timer)."""
 
-    def __init__(self, total: int, description: str, *, every: float | None = None, stream=None, clock=time.monotonic):
+    def __init__(self, total: int, description: str, *, every: float | None = None, stream=None, clock=time.monotonic,
+                 expected_seconds: float | None = None):
         self.total, self.description, self.done = max(int(total), 0), description, 0
+        self.expected_seconds = expected_seconds  # a one-step stage's duration foreseen elsewhere (VI's check)
         self.every = interval() if every is None else float(every)
         self.stream, self.clock = stream, clock
         self.started = clock()
@@ -98,16 +100,25 @@ class Heartbeat:
         self._stop.set()
         self._thread.join()
         if self.lines:
-            self._write(f"bayes-rmab {self.description}: {self._counts()}, done in {_duration(self.clock() - self.started)}")
+            counts = "" if self.total == 1 else f"{self._counts()}, "
+            self._write(f"bayes-rmab {self.description}: {counts}done in {_duration(self.clock() - self.started)}")
 
     def line(self) -> str:
         """The heartbeat line now."""
         now = self.clock()
         words = f"bayes-rmab {self.description}: {self._counts()}, {_duration(now - self.started)} elapsed"
         left = self._left(now)
+        if left is None and self.expected_seconds is not None and self.done == 0:
+            expected = self.expected_seconds
+            left = expected - (now - self.started)
+            if left <= 0:
+                return words + f", longer than the {_duration(expected)} foreseen, time left not known"
+            return words + f", about {_duration(left)} left (foreseen: {_duration(expected)} in all)"
         return words + (f", about {_duration(left)} left" if left is not None else ", time left not known yet")
 
     def _counts(self) -> str:
+        if self.total == 1:  # a stage of one piece of work (VI's check): a percentage would only say 0 or 100
+            return "done" if self.done else "running"
         percent = 100.0 * self.done / self.total if self.total else 100.0
         return f"{percent:.0f}% ({self.done:,} of {self.total:,} steps)"
 

@@ -24,11 +24,14 @@ _OPEN: list = []
 class Progress:
     """A stage's progress, a context manager: ``enabled`` True or ``"bar"``: a tqdm bar on stderr;
     ``"heartbeat"``: a line every minute or so (`bayes_rmab.inference.heartbeat.Heartbeat`, every
-    ``every`` seconds if given); False or None: only a counter (``n``).  `progress_mode` picks one."""
+    ``every`` seconds if given; ``expected_seconds``: what a stage of one step is foreseen to take, said
+    in its lines); False or None: only a counter (``n``).  `progress_mode` picks one."""
 
-    def __init__(self, total: int, enabled, description: str, *, every: float | None = None):
+    def __init__(self, total: int, enabled, description: str, *, every: float | None = None,
+                 expected_seconds: float | None = None):
         self.bar, self.heartbeat, self.n = None, None, 0
         self.total, self.description, self.every = total, description, every
+        self.expected_seconds = expected_seconds
         self.mode = "heartbeat" if enabled == "heartbeat" else ("bar" if enabled else None)
 
     def __enter__(self):
@@ -37,7 +40,8 @@ class Progress:
 
             self.bar = tqdm(total=self.total, desc=self.description, unit="step")
         elif self.mode == "heartbeat":
-            self.heartbeat = Heartbeat(self.total, self.description, every=self.every)
+            self.heartbeat = Heartbeat(self.total, self.description, every=self.every,
+                                       expected_seconds=self.expected_seconds)
         _OPEN.append(self)
         return self
 

@@ -285,7 +285,8 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
         arms = diagnostic_arms(subset_key, n_arms)
         check_start = time.perf_counter()
         try:  # a stage of its own: at 10^5 arms it took minutes, and a log must not go silent meanwhile
-            with Progress(1, progress_bar, "vi's own check") as bar:
+            foreseen = estimate.later_seconds if estimate is not None else None
+            with Progress(1, progress_bar, "vi's own check", expected_seconds=foreseen) as bar:
                 arm, group, spread = to_host(vi_log_weights(check_key, state, data, context, arms, grid=grid,
                                                             **static))  # waits for the check
                 bar.update(1)

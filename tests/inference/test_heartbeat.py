@@ -50,6 +50,29 @@ def test_line_says_percent_elapsed_and_time_left():
     assert beat.lines == 0  # no line written (every hour), so no closing line either
 
 
+def test_a_one_step_stage_says_running_and_its_foreseen_time():
+    """VI's check is one compiled call: its lines say "running" and the time foreseen from the steps'
+    pace (`TimeEstimate.later_seconds`), not "0% (0 of 1 steps)" and "time left not known"."""
+    clock = FakeClock()
+    beat = Heartbeat(1, "vi's own check", every=3600, stream=io.StringIO(), clock=clock, expected_seconds=150.0)
+    try:
+        clock.now = 60.0
+        assert beat.line() == ("bayes-rmab vi's own check: running, 1 min 00 s elapsed, about 1 min 30 s left "
+                               "(foreseen: 2 min 30 s in all)")
+        clock.now = 200.0
+        assert beat.line() == ("bayes-rmab vi's own check: running, 3 min 20 s elapsed, longer than the 2 min 30 s "
+                               "foreseen, time left not known")
+        beat.advance_to(1)
+        assert beat.line().startswith("bayes-rmab vi's own check: done, 3 min 20 s elapsed")
+    finally:
+        beat.close()
+    unforeseen = Heartbeat(1, "vi's own check", every=3600, stream=io.StringIO(), clock=FakeClock())
+    try:
+        assert unforeseen.line() == "bayes-rmab vi's own check: running, 0 s elapsed, time left not known yet"
+    finally:
+        unforeseen.close()
+
+
 def test_heartbeat_lines_from_a_stage_with_stderr_redirected(capsys):
     with Progress(50, "heartbeat", "stage", every=0.02) as bar:
         for _ in range(5):
@@ -81,6 +104,9 @@ def test_fit_writes_heartbeats_off_a_terminal(monkeypatch, capsys):
     beats = [line for line in err if LINE.match(line) and LINE.match(line)["stage"] == "vi"]
     assert beats, err
     assert any(line.startswith("bayes-rmab vi: 100% (500 of 500 steps), done in ") for line in err)
+    # VI's check (one compiled call, after the steps): "running" and the time foreseen from the steps' pace
+    assert any(line.startswith("bayes-rmab vi's own check: running, ") and "foreseen" in line for line in err), err
+    assert any(line.startswith("bayes-rmab vi's own check: done in ") for line in err), err
     # progress_bar=False: nothing
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
