@@ -133,6 +133,13 @@ def _check_k(k, n) -> int:
     return int(k)
 
 
+# Above this many arms the solve starts from the threshold of every `_WARM_STRIDE`-th arm (with the
+# budget scaled to them): Newton's first steps from the mean-based guess are the slow ones (the count
+# falls like an exponential in the tail), and on the subsample they cost 1/32 of a pass.  At N = 1e5,
+# K = 1e3 that takes the full passes from 6 to 3-4 (`benchmarks/bench_likelihood.py`).
+_WARM_START_MIN_ARMS, _WARM_STRIDE = 2**14, 32
+
+
 @partial(jax.custom_jvp, nondiff_argnums=(1,))
 def topk_threshold(scores: Array, k: int, temperature) -> Array:
     """The ``lam`` with ``sum_i sigmoid((x_i - lam) / temperature) = k``.  scores: (..., N) -> (...,).
@@ -140,13 +147,28 @@ def topk_threshold(scores: Array, k: int, temperature) -> Array:
     Requires ``0 < k < N``.
     """
     n = scores.shape[-1]
+    temperature = jnp.asarray(temperature, scores.dtype)
+    guess = None
+    if n >= _WARM_START_MIN_ARMS:
+        sample = scores[..., ::_WARM_STRIDE]
+        k_sample = k * sample.shape[-1] / n
+        # the subsample's threshold is only a start: its count is known to about sqrt(k_sample)
+        tolerance = 0.5 * min(k_sample, sample.shape[-1] - k_sample) ** 0.5
+        guess = _newton_threshold(sample, k_sample, temperature, None, tolerance)
+    return _newton_threshold(scores, k, temperature, guess, 8 * jnp.finfo(scores.dtype).eps * n)
+
+
+def _newton_threshold(scores, k, temperature, guess, tolerance):
+    """Safeguarded Newton on ``sum p - k`` from ``guess`` (None: the mean-based one), stopped when
+    ``|sum p - k| <= tolerance`` or the bracket is at rounding.  scores: (..., N) -> (...,)."""
+    n = scores.shape[-1]
     dtype = scores.dtype
-    temperature = jnp.asarray(temperature, dtype)
     # sum p <= N e^{-c} on the right end and >= N (1 - e^{-c'}) on the left: a guaranteed bracket
     low = jnp.min(scores, axis=-1) - temperature * (jnp.log(n / (n - k)) + 1)
     high = jnp.max(scores, axis=-1) + temperature * (jnp.log(n / k) + 1)
-    mean = jnp.mean(scores, axis=-1)
-    guess = jnp.clip(mean - temperature * jnp.log(k / (n - k)), low, high)  # exact when all scores are equal
+    if guess is None:
+        guess = jnp.mean(scores, axis=-1) - temperature * jnp.log(k / (n - k))  # exact when all scores are equal
+    guess = jnp.clip(guess, low, high)
     resolution = 4 * jnp.finfo(dtype).eps * (jnp.abs(low) + jnp.abs(high) + temperature)
 
     def excess(lam):
@@ -164,7 +186,7 @@ def topk_threshold(scores: Array, k: int, temperature) -> Array:
         inside = (newton > low) & (newton < high)
         lam_next = jnp.where(inside, newton, bisection)
         # a row with a NaN score (a non-indexable arm) cannot converge: stop it rather than iterate 200 times
-        converged = (jnp.abs(value) <= 8 * jnp.finfo(dtype).eps * n) | (high - low <= resolution) | ~jnp.isfinite(value)
+        converged = (jnp.abs(value) <= tolerance) | (high - low <= resolution) | ~jnp.isfinite(value)
         lam_next = jnp.where(converged, lam, lam_next)
         return lam_next, low, high, converged, iteration + 1
 

@@ -66,6 +66,8 @@ DIAGNOSTIC_ARMS, THRESHOLD_DRAWS = 2000, 8
 # this many arm evaluations (G x L x N; 800 x 50,000) the group draws are fewer, down to the 100 a
 # 1,000-step fit gets (`diagnostic_grid`), where its k is known to about 0.3 (a tail of 20 ratios)
 _GROUP_WORK, _MIN_GROUPS = 4 * 10**7, 100
+# `vi_samples` draws this many arms' worth of draws at a time (4 draws at N = 10^6)
+_SAMPLE_BATCH_VALUES = 2**22
 _GUIDES = {"normal": AutoNormal, "lowrank": AutoLowRankMultivariateNormal}
 _BLOCK_GUIDES = ("coupled", "arm_blocks")  # guides with per-arm pieces, so VI's own check applies
 
@@ -184,9 +186,14 @@ def vi_rewards(state, data, context, *, model, guide: str = "arm_blocks", learni
 def vi_samples(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
                arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1,
                num_samples: int) -> dict:
-    """``num_samples`` draws of the latent sites from the guide: site -> (num_samples, ...)."""
+    """``num_samples`` draws of the latent sites from the guide: site -> (num_samples, ...).  Draw ``i``
+    comes from the ``i``-th of ``num_samples`` keys split from ``key``, a few draws at a time: drawing
+    all at once held about ten times the draws themselves in temporaries (2 GiB at N = 10^6)."""
     svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
-    return guide_.sample_posterior(key, svi.get_params(state), sample_shape=(num_samples,))
+    params = svi.get_params(state)
+    batch = max(1, min(num_samples, _SAMPLE_BATCH_VALUES // data.shape[-1]))
+    return jax.lax.map(lambda draw_key: guide_.sample_posterior(draw_key, params), jax.random.split(key, num_samples),
+                       batch_size=batch)
 
 
 @partial(jax.jit, static_argnames=_STATIC + ("grid",))

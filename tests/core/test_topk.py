@@ -227,6 +227,23 @@ def test_stable_at_one_hundred_thousand_arms(dtype):
         np.testing.assert_allclose(topk_threshold(scores, k, 0.05), reference_threshold(scores, k, 0.05), atol=1e-10)
 
 
+@pytest.mark.parametrize("shape", ["normal", "cauchy", "two_clusters", "k_near_n"])
+def test_threshold_from_a_subsample_start_is_the_threshold(shape):
+    """Above 2^14 arms the solve starts from every 32nd arm's threshold; the result is still the root
+    (against Brent, 1e-10, float64), on heavy tails, two clusters and K near N as on a normal row."""
+    from bayes_rmab.core.topk import _WARM_START_MIN_ARMS
+
+    n = _WARM_START_MIN_ARMS + 123  # a remainder after the stride
+    rng = np.random.default_rng(7)
+    rows = {"normal": rng.normal(size=(3, n)) * 0.2,
+            "cauchy": np.abs(rng.standard_cauchy(size=(3, n))) * 0.2,
+            "two_clusters": np.where(rng.random((3, n)) < 0.3, 0.6, 0.0) + 0.06 * rng.normal(size=(3, n)),
+            "k_near_n": rng.normal(size=(3, n))}[shape]
+    k = n - 40 if shape == "k_near_n" else n // 100
+    lam = jax.jit(topk_threshold, static_argnums=1)(jnp.asarray(rows), k, 0.1)
+    np.testing.assert_allclose(lam, reference_threshold(rows, k, 0.1), rtol=0, atol=1e-10)
+
+
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_tiny_temperature_converges_to_hard_top_k(dtype):
     """t = 1e-4 with scores 1 apart: the threshold lies between the k-th and (k+1)-th score, p is the hard top-k."""
