@@ -146,9 +146,9 @@ def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, 
     ``plan`` (`bayes_rmab.inference.storage.storage_plan`): only its draws and sites are kept, and the
     pointwise log-likelihood and predictive actions only when it says so; None keeps everything."""
     if plan is not None:
-        samples = {name: np.asarray(value)[:, plan.draws] for name, value in samples.items()}
+        samples = _kept_draws(samples, plan.draws)
         if sample_stats is not None:
-            sample_stats = {name: np.asarray(value)[:, plan.draws] for name, value in sample_stats.items()}
+            sample_stats = _kept_draws(sample_stats, plan.draws)
     deterministic, log_lik, predictive, predictive_draws, level = posterior_extras(
         spec, data, context, samples, key, dropped=() if plan is None else plan.dropped,
         pointwise=plan is None or plan.pointwise, predictive=plan is None or plan.predictive)
@@ -226,6 +226,14 @@ def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, 
             variables[name] = (("epoch_with_start",) + tuple(f"{name}_dim_{i}" for i in range(values.ndim - 1)), values)
         idata.add_groups({"fit_history": xr.Dataset(variables, attrs=history.get("attrs", {}))})
     return idata
+
+
+def _kept_draws(values: dict, draws: np.ndarray) -> dict:
+    """name -> (chain, draw, ...) arrays at ``draws`` only: views when those are the first draws (VI's
+    plan, or every draw kept), so that the fit's draws are not held twice (1.1 GiB at N = 10^6)."""
+    if np.array_equal(draws, np.arange(draws.size)):
+        return {name: np.asarray(value)[:, :draws.size] for name, value in values.items()}
+    return {name: np.asarray(value)[:, draws] for name, value in values.items()}
 
 
 def posterior_extras(spec: ModelSpec, data, context, samples, key, *, dropped=(), pointwise=True, predictive=True):
