@@ -250,14 +250,17 @@ def posterior_extras(spec: ModelSpec, data, context, samples, key, *, dropped=()
     j, h, n = data.shape
     per_arm = _per_decision(context.kind, chains * n_draws, j * h * n)
     batch = int(max(1, min(64, chains * n_draws, _EXTRAS_BATCH_VALUES // (j * h * n))))
+    # sites the draws hold already (a guide's or NUTS's deterministic ones) are not made again: at N = 10^6
+    # VI's rewards and transitions would have been 0.8 GiB more
+    skipped = tuple(sorted(set(dropped) | set(samples)))
     (sites, pointwise_values), factor = _extras(flat, data, context, model=spec.model, per_arm=per_arm, batch=batch,
-                                                dropped=tuple(dropped), pointwise=bool(pointwise))
+                                                dropped=skipped, pointwise=bool(pointwise))
 
     def unflatten(value, draws=n_draws):
         value = np.asarray(value)
         return value.reshape((chains, draws) + value.shape[1:])
 
-    deterministic = {name: unflatten(value) for name, value in sites.items() if name not in samples}
+    deterministic = {name: unflatten(value) for name, value in sites.items()}
     if not pointwise:
         log_lik, level = None, None
     else:
@@ -267,7 +270,8 @@ def posterior_extras(spec: ModelSpec, data, context, samples, key, *, dropped=()
     per_chain = _predictive_per_chain(chains, n_draws, j * h * n)
     draws = np.unique(np.linspace(0, n_draws - 1, per_chain).round().astype(int))
     chosen = (np.arange(chains)[:, None] * n_draws + draws[None, :]).reshape(-1)
-    table = {name: jnp.asarray(np.asarray(sites[name])[chosen]) for name in ("rewards", "transitions") if name in sites}
+    drawn = {**flat, **sites}
+    table = {name: jnp.asarray(np.asarray(drawn[name])[chosen]) for name in ("rewards", "transitions") if name in drawn}
     keys = jax.random.split(jax.random.fold_in(key, 1), chosen.size)
     actions = predicted_actions(table, keys, data, context, batch=int(min(batch, chosen.size)))
     return deterministic, log_lik, {"actions": unflatten(actions, draws.size)}, draws, level
@@ -296,11 +300,11 @@ def _extras(flat, data, context, *, model, per_arm, batch, dropped=(), pointwise
 
     def one(latent):
         traced = trace_model(model, latent, data, context)
-        sites = {name: site["value"] for name, site in traced.items()
-                 if site["type"] == "deterministic" and name not in dropped}
+        every = {name: site["value"] for name, site in traced.items() if site["type"] == "deterministic"}
+        sites = {name: value for name, value in every.items() if name not in dropped}
         if not pointwise:
             return sites, None
-        values = decision_log_likelihood(traced["rewards"]["value"], at_drawn_transitions(data, sites),
+        values = decision_log_likelihood(traced["rewards"]["value"], at_drawn_transitions(data, every),
                                          temperature=context.temperature, kind=context.kind)
         if values.ndim == 3 and not per_arm:
             values = jnp.sum(values, axis=-1)
