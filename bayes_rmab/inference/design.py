@@ -152,7 +152,7 @@ def _scores(p, entropy, in_top_k, log_weights, *, with_decision):
 
 
 def choose_queries(call_probability, in_top_k, *, size: int, objective: str = "information", scenarios: int = 16,
-                   pool: int = 512, seed: int = 0) -> Design:
+                   pool: int = 512, seed: int = 0, exclude=None) -> Design:
     """A batch of ``size`` queries, picked greedily (module docstring).
 
     Parameters
@@ -165,6 +165,9 @@ def choose_queries(call_probability, in_top_k, *, size: int, objective: str = "i
     scenarios : answer sequences the reweighting after each pick is averaged over
     pool : the greedy search runs over the ``pool`` candidates of highest first-pick score (all when Q <= pool)
     seed : the scenarios' answers (and the random objective's choice)
+    exclude : (Q,) bool or None, candidates never to pick (e.g. answered already).  Excluding them,
+        rather than leaving them out of ``call_probability``, keeps the shapes of round after round of
+        queries the same, so the greedy search compiles once; the picks are those of the candidates left.
     """
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}; got {objective!r}")
@@ -175,29 +178,44 @@ def choose_queries(call_probability, in_top_k, *, size: int, objective: str = "i
     if top.ndim != 2 or top.shape[0] != p.shape[0]:
         raise ValueError(f"in_top_k must have shape (D, N) with D={p.shape[0]} draws; got {top.shape}")
     n_candidates = p.shape[1]
-    if not (isinstance(size, (int, np.integer)) and 1 <= size <= n_candidates):
-        raise ValueError(f"size must be a whole number from 1 to the {n_candidates} candidate queries; got {size!r}")
+    excluded = np.zeros(n_candidates, bool) if exclude is None else np.asarray(exclude)
+    if excluded.shape != (n_candidates,) or excluded.dtype != bool:
+        raise ValueError(f"exclude must be a bool array of shape ({n_candidates},); got {excluded.dtype} {excluded.shape}")
+    n_open = int(n_candidates - excluded.sum())
+    if not (isinstance(size, (int, np.integer)) and 1 <= size <= n_open):
+        raise ValueError(f"size must be a whole number from 1 to the {n_open} candidate queries"
+                         + (" not excluded" if excluded.any() else "") + f"; got {size!r}")
     if not (isinstance(scenarios, (int, np.integer)) and scenarios >= 1):
         raise ValueError(f"scenarios must be a positive whole number; got {scenarios!r}")
     # arms on which every draw agrees cannot move: the decision score needs only the others
     varying = (top.min(0) != top.max(0))
-    top = jnp.asarray(top[:, varying], p.dtype)
+    top = jnp.asarray(_padded(top[:, varying]), p.dtype)
     key = jax.random.key(seed)
     pool = int(min(max(pool, size), n_candidates))
     first = _scores(p, _entropy(p), top, jnp.zeros(p.shape[0], p.dtype), with_decision=objective == "decision")
     score = {"information": first.information, "decision": first.decision, "uncertainty": first.uncertainty,
              "random": jax.random.uniform(jax.random.fold_in(key, 1), (n_candidates,))}[objective]
-    kept = jax.lax.top_k(score, pool)[1]
-    picks, values = _greedy(p[:, kept], top, jax.random.fold_in(key, 2), size=int(size), objective=objective,
-                            scenarios=int(scenarios))
+    # excluded candidates rank last and start the search as taken (so the pool keeps its size)
+    kept = jax.lax.top_k(jnp.where(jnp.asarray(excluded), -jnp.inf, score), pool)[1]
+    picks, values = _greedy(p[:, kept], top, jnp.asarray(excluded)[kept], jax.random.fold_in(key, 2), size=int(size),
+                            objective=objective, scenarios=int(scenarios))
     chosen = np.asarray(kept)[np.asarray(picks)]
     information, uncertainty, decision = (np.asarray(v) for v in values)
     return Design(chosen, information, uncertainty, decision, np.asarray(first.call_probability)[chosen])
 
 
+def _padded(top):
+    """``top`` (D, V) with zero columns added up to a power of two: a column every draw agrees on has
+    no covariance with any answer, so the scores are unchanged, and the number of arms the draws
+    disagree on, which changes from one posterior to the next, takes few shapes (few compilations)."""
+    width = 1 << max(int(top.shape[1]) - 1, 0).bit_length()
+    return np.pad(top, ((0, 0), (0, width - top.shape[1])))
+
+
 @partial(jax.jit, static_argnames=("size", "objective", "scenarios"))
-def _greedy(p, top, key, *, size, objective, scenarios):
-    """Greedy picks over the pool: p (D, Q) -> picks (size,), (information, uncertainty, decision) (size,)."""
+def _greedy(p, top, taken, key, *, size, objective, scenarios):
+    """Greedy picks over the pool: p (D, Q), taken (Q,) bool (never picked) -> picks (size,),
+    (information, uncertainty, decision) (size,)."""
     n_draws, n_candidates = p.shape
     entropy = _entropy(p)
     clamped = jnp.clip(p, _CLAMP, 1 - _CLAMP)
@@ -220,6 +238,6 @@ def _greedy(p, top, key, *, size, objective, scenarios):
         out = (query, mean.information[query], mean.uncertainty[query], one.decision.mean())
         return (log_weights, taken.at[query].set(True)), out
 
-    start = (jnp.zeros((scenarios, n_draws), p.dtype), jnp.zeros(n_candidates, bool))
+    start = (jnp.zeros((scenarios, n_draws), p.dtype), taken)
     _, (picks, information, uncertainty, decision) = jax.lax.scan(pick, start, jax.random.split(key, size))
     return picks, (information, uncertainty, decision)

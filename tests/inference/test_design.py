@@ -126,3 +126,34 @@ def test_bad_arguments_raise():
         choose_queries(p, top, size=5)
     with pytest.raises(ValueError, match=r"in_top_k must have shape \(D, N\) with D=3"):
         choose_queries(p, top[:2], size=1)
+
+
+def test_excluded_candidates_are_never_asked_and_keep_one_compilation():
+    """Excluding candidates picks what dropping them picks (the same batch and scores, 1e-12), never an
+    excluded one; round after round with a growing exclusion and a changing number of arms the draws
+    disagree on (3, then 4: one padded width) compiles the greedy search once."""
+    from bayes_rmab.inference import design as module
+
+    rng = np.random.default_rng(5)
+    p = rng.uniform(0.02, 0.98, size=(300, 12))
+    top = (rng.random((300, 6)) < 0.5).astype(float)
+    exclude = np.zeros(12, bool)
+    exclude[[0, 3, 4]] = True
+    for objective in ("information", "decision", "uncertainty"):
+        kept = np.flatnonzero(~exclude)
+        dropped = choose_queries(p[:, kept], top, size=4, objective=objective, seed=3)
+        excluded = choose_queries(p, top, size=4, objective=objective, seed=3, exclude=exclude)
+        np.testing.assert_array_equal(excluded.queries, kept[dropped.queries])
+        np.testing.assert_allclose(excluded.information, dropped.information, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(excluded.decision, dropped.decision, rtol=0, atol=1e-12)
+    module._greedy.clear_cache()
+    asked = np.zeros(12, bool)
+    for round_, agreed in enumerate((3, 2)):  # arms every draw agrees on: 6 - 3 and 6 - 2 arms vary
+        plan = top.copy()
+        plan[:, :agreed] = 1.0
+        design = choose_queries(p, plan, size=3, objective="information", seed=round_, exclude=asked)
+        assert not asked[design.queries].any()
+        asked[design.queries] = True
+    assert module._greedy._cache_size() == 1
+    with pytest.raises(ValueError, match="from 1 to the 3 candidate queries not excluded"):
+        choose_queries(p[:, :4], top, size=4, exclude=np.array([True, False, False, False]))
