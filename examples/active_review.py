@@ -18,13 +18,24 @@ week's plan (the posterior's call list, `plan_calls`) under the true rewards, no
 random choice of K is 0 and the true rewards' plan is 1 (one-step value: the expected true reward of
 next week's states plus the value of each called beneficiary's expected move; see `plan_value`).
 
-The transitions are estimated from the logs (`estimate_transitions`) and held fixed at their posterior
-mean in every fit, the same for every strategy (``--transitions true``: the true ones, to tell the
-design's effect on coverage from the transition estimate's).  Rows go to ``active_review_runs.csv`` as they finish;
-``--summarise`` writes ``active_review.csv`` (mean and standard error over datasets per strategy and
-number of queries) and the figure.
+``--transitions`` says how every fit treats the transitions, the same for every strategy:
 
-    python examples/active_review.py --datasets 10                 # the README's run
+* ``hierarchical``: inferred in the posterior with the rewards (``fit(transition_mode="hierarchical")``,
+  the calls-help prior on), from the dataset ``bayes-rmab ingest`` would write (the logs' counts
+  recorded): what ``fit`` does by default, the situation users are in.  The design and the plan use
+  each draw's own transitions (`FitResult.transition_draws`);
+* ``estimated``: estimated from the logs (`estimate_transitions`) and held fixed at their posterior mean;
+* ``true``: the true ones, to tell the design's effect on coverage from the transition estimate's.
+
+Every round keeps the shapes of the first fit (the same trajectory, only the mask of reviewed
+decisions grows), so NUTS compiles once per process and every later fit reuses the compiled program;
+each row records the seconds spent compiling (``compile_seconds``, from `jax.monitoring`).  Rows go
+to ``active_review_runs.csv`` as they finish; ``--summarise`` writes ``active_review.csv`` (mean and
+standard error over datasets per strategy and number of queries) and the figure.
+
+    python examples/active_review.py --datasets 10                 # the README's fixed-transition run
+    python examples/active_review.py --datasets 20 --transitions hierarchical --chains 2 --warmup 400 \
+        --samples 500 --out docs/results/active_review/hierarchical_transitions   # inferred transitions
     python examples/active_review.py --datasets 2 --rounds 1 --quick
 """
 
@@ -41,25 +52,29 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _shared import save_figure, write_csv  # noqa: E402
-from programme_coverage import GROUPS, TEMPERATURE, simulate_programme  # noqa: E402
+from programme_coverage import DISCOUNT, GROUPS, TEMPERATURE, simulate_programme  # noqa: E402
 
 STRATEGIES = ("design", "uncertainty", "random")
+TRANSITIONS = ("estimated", "true", "hierarchical")
 OUT = Path(__file__).resolve().parents[1] / "docs" / "results" / "active_review"
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--datasets", type=int, default=10)
+    parser.add_argument("--first", type=int, default=0, help="the first dataset's index (to split a study over processes)")
     parser.add_argument("--per-group", type=int, default=5, help="beneficiaries per risk group (3 groups)")
     parser.add_argument("--weeks", type=int, default=20)
     parser.add_argument("--initial-weeks", type=int, default=2, help="weeks the experts review in full first")
     parser.add_argument("--batch", type=int, default=20, help="queries per round")
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--chains", type=int, default=1)
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--samples", type=int, default=400)
     parser.add_argument("--strategies", nargs="+", default=list(STRATEGIES), choices=STRATEGIES)
-    parser.add_argument("--transitions", choices=("estimated", "true"), default="estimated",
-                        help="fit with the transitions estimated from the logs (default) or the true ones")
+    parser.add_argument("--transitions", choices=TRANSITIONS, default="estimated",
+                        help="hierarchical: inferred in the posterior (fit's default); estimated: the logs' "
+                             "estimate held fixed (this study's default); true: the true ones, held fixed")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument("--summarise", action="store_true", help="only summarise the runs file")
@@ -67,29 +82,33 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.quick:
         args.per_group, args.weeks, args.initial_weeks, args.batch = 2, 4, 1, 3
-        args.warmup, args.samples = 50, 50
+        args.chains, args.warmup, args.samples = 1, 50, 50
     return args
 
 
 def build(seed, args):
-    """The programme's dataset with the first weeks reviewed, the experts' answer to every decision, the truth."""
+    """The programme's dataset with the first weeks reviewed, the experts' answer to every decision, and
+    the truth.  -> (RMABDataset, answers (J, H, N), true rewards (N, 2), true transitions (N, 2, 2, 2))."""
     from bayes_rmab.core.data import RMABDataset
     from bayes_rmab.core.problem import RMAB, Trajectories
-    from bayes_rmab.workflow.ingest import estimate_transitions, read_expert_decisions
+    from bayes_rmab.workflow.ingest import estimate_transitions, logs_to_dataset, read_expert_decisions
 
     logs, experts_path, rewards, true_transitions, budget = simulate_programme(seed, per_group=args.per_group,
                                                                                weeks=args.weeks)
     answers = read_expert_decisions(experts_path, logs, budget=budget)  # the experts' decision everywhere
     experts_path.unlink()
-    transitions = true_transitions if args.transitions == "true" else estimate_transitions(logs).transitions
-    problem = RMAB(transitions, budget, 0.95)
     observed = np.zeros(answers.states.shape, bool)
     observed[:, : args.initial_weeks] = True
-    dataset = RMABDataset(problem, Trajectories(answers.states, np.where(observed, answers.actions, 0), 2, budget,
-                                                observed=observed),
-                          arm_ids=logs.arm_ids, risk_groups=logs.risk_groups,
-                          attrs={"last_logged_states": "[" + ",".join(map(str, logs.states[-1])) + "]"})
-    return dataset, np.asarray(answers.actions), rewards
+    reviewed = Trajectories(answers.states, np.where(observed, answers.actions, 0), 2, budget, observed=observed)
+    last = {"last_logged_states": "[" + ",".join(map(str, logs.states[-1])) + "]"}
+    estimate = estimate_transitions(logs)
+    if args.transitions == "hierarchical":  # what `ingest` writes: the logs' counts recorded for the fit to use
+        dataset = logs_to_dataset(logs, estimate, budget=budget, discount=DISCOUNT, trajectories=reviewed, attrs=last)
+    else:
+        transitions = true_transitions if args.transitions == "true" else estimate.transitions
+        dataset = RMABDataset(RMAB(transitions, budget, DISCOUNT), reviewed, arm_ids=logs.arm_ids,
+                              risk_groups=logs.risk_groups, attrs=last)
+    return dataset, np.asarray(answers.actions), rewards, true_transitions
 
 
 def with_reviews(dataset, answers, observed):
@@ -102,14 +121,19 @@ def with_reviews(dataset, answers, observed):
                                                       observed=observed))
 
 
+def fit_mode(args) -> str:
+    """``fit(transition_mode=...)`` of the study's ``--transitions``: inferred, or held fixed."""
+    return "hierarchical" if args.transitions == "hierarchical" else "fixed"
+
+
 def fit_posterior(dataset, args, seed):
     import bayes_rmab as br
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return br.fit(dataset, model="hierarchical", method=br.NUTS(num_chains=1, num_warmup=args.warmup,
+        return br.fit(dataset, model="hierarchical", method=br.NUTS(num_chains=args.chains, num_warmup=args.warmup,
                                                                     num_samples=args.samples),
-                      temperature=TEMPERATURE, transition_mode="fixed", seed=seed, progress_bar=False)
+                      temperature=TEMPERATURE, transition_mode=fit_mode(args), seed=seed, progress_bar=False)
 
 
 def choose(strategy, dataset, result, observed, size, rng, seed):
@@ -117,84 +141,168 @@ def choose(strategy, dataset, result, observed, size, rng, seed):
     from bayes_rmab.core.likelihood import expert_data
     from bayes_rmab.inference.design import call_probabilities, choose_queries, next_week_top_k
 
-    free = np.flatnonzero(~observed)
     if strategy == "random":
-        picked = rng.choice(free, size, replace=False)
+        picked = rng.choice(np.flatnonzero(~observed), size, replace=False)
     else:
-        rewards = result.reward_draws()
+        rewards, transitions = result.reward_draws(), result.transition_draws()  # transitions: None when fixed
         data = expert_data(dataset.problem, dataset.trajectories)
         kind = str(result.idata.posterior.attrs.get("kind", "bernoulli"))
-        p = np.asarray(call_probabilities(rewards, data, temperature=TEMPERATURE, kind=kind))
-        p = p.reshape(len(rewards), -1)[:, free]
+        p = np.asarray(call_probabilities(rewards, data, temperature=TEMPERATURE, kind=kind,
+                                          transition_draws=transitions))
+        p = p.reshape(len(rewards), -1)  # every decision a candidate, the asked ones excluded: same shapes each round
         states = np.asarray(dataset.trajectories.states[-1, -1])
-        top = next_week_top_k(rewards, data, states, budget=dataset.problem.budget)
+        top = next_week_top_k(rewards, data, states, budget=dataset.problem.budget, transition_draws=transitions)
         objective = "information" if strategy == "design" else "uncertainty"
-        picked = free[choose_queries(p, top, size=size, objective=objective, seed=seed).queries]
+        picked = choose_queries(p, top, size=size, objective=objective, seed=seed, exclude=observed.ravel()).queries
     chosen = np.zeros(observed.shape, bool)
     chosen.flat[picked] = True
     return chosen
 
 
-def plan_value(dataset, result, truth) -> float:
-    """Next week's plan under the true rewards: (value of the plan - random K) / (true plan - random K),
-    where a plan's value is the sum over called beneficiaries of the true reward gained by the call's
-    expected move, ``sum_s' (P[i, s, 1, s'] - P[i, s, 0, s']) R[i, s']``: the one-step effect of calling."""
+def plan_value(dataset, result, truth, true_transitions) -> float:
+    """Next week's plan under the truth: (value of the plan - random K) / (true plan - random K), where a
+    plan's value is the sum over called beneficiaries of the true reward gained by the call's expected
+    move, ``sum_s' (P[i, s, 1, s'] - P[i, s, 0, s']) R[i, s']``: the one-step effect of calling.
+
+    ``truth`` (N, M) rewards; ``true_transitions`` (N, M, 2, M), used for ``P`` with inferred transitions
+    (``--transitions hierarchical``); the fixed modes use the fit's own (``dataset.problem``), as in
+    their first runs, which is the truth for ``--transitions true``.  The plan uses the posterior's
+    draws, with each draw's transitions when the fit inferred them."""
     from bayes_rmab.workflow.planning import plan_calls
 
     states = np.asarray(dataset.trajectories.states[-1, -1])
-    transitions = np.asarray(dataset.problem.transitions)
+    inferred = result.transition_draws()
+    transitions = np.asarray(dataset.problem.transitions if inferred is None else true_transitions)
     arms = np.arange(len(states))
     gain = ((transitions[arms, states, 1] - transitions[arms, states, 0]) * truth).sum(-1)  # (N,)
     budget = dataset.problem.budget
-    planned = plan_calls(dataset.problem, result.reward_draws(), states).called
+    planned = plan_calls(dataset.problem, result.reward_draws(), states, transition_draws=inferred).called
     best = np.sort(gain)[::-1][:budget].sum()
     random = gain.mean() * budget
     return float((gain[planned].sum() - random) / (best - random)) if best > random else float("nan")
 
 
 def group_intervals(result, dataset, truth) -> dict:
-    draws = result.reward_draws()
-    difference = draws[:, :, 1] - draws[:, :, 0]
+    """The groups' values (mean reward difference, engaged minus not): mean width of their 90% intervals,
+    the share that cover the truth, and the fewest effective draws of an interval's tails among them
+    (ArviZ's tail ESS over the 5% and 95% quantiles; NaN for VI, whose draws are independent)."""
+    import arviz as az
+
+    draws = result.reward_table().transpose("chain", "draw", ...).values  # (chain, draw, N, M)
+    difference = draws[..., 1] - draws[..., 0]
     true = truth[:, 1] - truth[:, 0]
     groups = np.asarray(dataset.risk_groups)
-    values = np.stack([difference[:, groups == g].mean(1) for g in GROUPS], 1)
+    values = np.stack([difference[..., groups == g].mean(-1) for g in GROUPS], -1)  # (chain, draw, G)
     want = np.array([true[groups == g].mean() for g in GROUPS])
-    low, high = np.quantile(values, [0.05, 0.95], axis=0)
-    return dict(group_width=float(np.mean(high - low)), group_coverage=float(np.mean((low <= want) & (want <= high))))
+    low, high = np.quantile(values.reshape(-1, len(GROUPS)), [0.05, 0.95], axis=0)
+    nuts = "diverging" in result.idata.get("sample_stats", {})
+    ess = min(float(az.ess(values[..., g], method="tail")) for g in range(len(GROUPS))) if nuts else float("nan")
+    return dict(group_width=float(np.mean(high - low)), group_coverage=float(np.mean((low <= want) & (want <= high))),
+                group_ess_tail=round(ess) if np.isfinite(ess) else "")
+
+
+class compile_clock:
+    """Seconds XLA spends compiling inside the block (``.seconds``), from `jax.monitoring`'s events: a
+    program served from the cache adds nothing, so 0 says the fit reused a compiled one."""
+
+    _EVENT = "/jax/core/compile/backend_compile_duration"
+
+    def __enter__(self):
+        import jax
+
+        self.seconds = 0.0
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+        return self
+
+    def _listen(self, event, duration, **kwargs):
+        self.seconds += duration if event == self._EVENT else 0.0
+
+    def __exit__(self, *exc):
+        import jax
+
+        jax.monitoring.unregister_event_duration_listener(self._listen)
+
+
+def fit_columns(result) -> dict:
+    """What the runs file records of a fit's health: NUTS's divergences and the fit's problem codes."""
+    stats = result.idata.get("sample_stats")
+    divergences = int(stats["diverging"].sum()) if stats is not None and "diverging" in stats else 0
+    return dict(divergences=divergences, problems=";".join(sorted({problem.code for problem in result.problems})))
+
+
+def measured(dataset, result, truth, true_transitions) -> dict:
+    return dict(**group_intervals(result, dataset, truth),
+                decision_value=plan_value(dataset, result, truth, true_transitions), **fit_columns(result))
 
 
 def run_dataset(index, args, runs: Path) -> None:
     seed = args.seed * 1000 + index
-    dataset, answers, truth = build(seed, args)
+    dataset, answers, truth, true_transitions = build(seed, args)
     start_observed = dataset.trajectories.observed_mask.copy()
     started = time.perf_counter()
-    initial = fit_posterior(dataset, args, seed)
-    base = dict(dataset=index, queries=0, **group_intervals(initial, dataset, truth),
-                decision_value=plan_value(dataset, initial, truth), seconds=round(time.perf_counter() - started, 1))
+    with compile_clock() as clock:
+        initial = fit_posterior(dataset, args, seed)
+        base = dict(transitions=args.transitions, dataset=index, queries=0,
+                    **measured(dataset, initial, truth, true_transitions))
+    base.update(seconds=round(time.perf_counter() - started, 1), compile_seconds=round(clock.seconds, 1))
     for strategy in args.strategies:
         _append(runs, dict(strategy=strategy, **base))
         observed, result, current = start_observed.copy(), initial, dataset
         rng = np.random.default_rng([seed, STRATEGIES.index(strategy)])
         for round_ in range(1, args.rounds + 1):
             started = time.perf_counter()
-            observed = observed | choose(strategy, current, result, observed, args.batch, rng, seed + round_)
-            current = with_reviews(dataset, answers, observed)
-            result = fit_posterior(current, args, seed + round_)
-            _append(runs, dict(strategy=strategy, dataset=index, queries=round_ * args.batch,
-                               **group_intervals(result, current, truth), decision_value=plan_value(current, result, truth),
-                               seconds=round(time.perf_counter() - started, 1)))
+            with compile_clock() as clock:  # the choice, the refit and the measures of one round
+                observed = observed | choose(strategy, current, result, observed, args.batch, rng, seed + round_)
+                current = with_reviews(dataset, answers, observed)  # same shapes: only the mask grows
+                result = fit_posterior(current, args, seed + round_)
+                row = dict(strategy=strategy, transitions=args.transitions, dataset=index, queries=round_ * args.batch,
+                           **measured(current, result, truth, true_transitions))
+            _append(runs, dict(row, seconds=round(time.perf_counter() - started, 1),
+                               compile_seconds=round(clock.seconds, 1)))
 
 
-FIELDS = ("strategy", "dataset", "queries", "group_width", "group_coverage", "decision_value", "seconds")
+FIELDS = ("strategy", "transitions", "dataset", "queries", "group_width", "group_coverage", "decision_value",
+          "group_ess_tail", "divergences", "problems", "seconds", "compile_seconds")
 
 
 def _append(path: Path, row: dict) -> None:
     new = not path.exists()
+    if not new:  # a file from before a column was added keeps its header (the new columns are left out)
+        with open(path) as handle:
+            fields = next(csv.reader(handle))
     with open(path, "a", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=FIELDS)
+        writer = csv.DictWriter(handle, fieldnames=FIELDS if new else fields, extrasaction="ignore")
         if new:
             writer.writeheader()
         writer.writerow({key: (round(value, 4) if isinstance(value, float) else value) for key, value in row.items()})
+
+
+def finished_datasets(runs: Path, args) -> set:
+    """The datasets whose every strategy reached its last round in ``runs``; the rows of a dataset
+    stopped part-way are dropped from the file (it is run again whole: its strategies share the first fit).
+    A file holding another ``--transitions`` mode is refused, not mixed in (rows before the column: "estimated"
+    or "true", both fixed)."""
+    if not runs.exists():
+        return set()
+    with open(runs) as handle:
+        rows = list(csv.DictReader(handle))
+    modes = {row.get("transitions") or "fixed" for row in rows}
+    if modes - {args.transitions, "fixed"} or ("fixed" in modes and args.transitions == "hierarchical"):
+        raise SystemExit(f"{runs} holds runs with transitions {sorted(modes)}; give --out a folder of its own "
+                         f"for --transitions {args.transitions}")
+    last = args.rounds * args.batch
+    reached = {}  # dataset -> the strategies at their last round
+    for row in rows:
+        if int(row["queries"]) == last:
+            reached.setdefault(int(row["dataset"]), set()).add(row["strategy"])
+    finished = {index for index, strategies in reached.items() if strategies >= set(args.strategies)}
+    kept = [row for row in rows if int(row["dataset"]) in finished]
+    if len(kept) < len(rows):
+        with open(runs, "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(kept)
+    return finished
 
 
 def summarise(rows) -> list[dict]:
@@ -204,7 +312,8 @@ def summarise(rows) -> list[dict]:
             mine = [r for r in rows if r["strategy"] == strategy and int(r["queries"]) == queries]
             if not mine:
                 continue
-            row = dict(strategy=strategy, queries=queries, datasets=len(mine))
+            modes = sorted({r.get("transitions") or "fixed" for r in mine})  # files before the column: "fixed"
+            row = dict(strategy=strategy, transitions="+".join(modes), queries=queries, datasets=len(mine))
             for name in ("group_width", "group_coverage", "decision_value"):
                 values = np.array([float(r[name]) for r in mine])
                 row[name] = round(float(np.nanmean(values)), 4)
@@ -218,6 +327,28 @@ def summarise(rows) -> list[dict]:
                                             if paired.size > 1 else "")
             table.append(row)
     return table
+
+
+def coverage_checks(table, rows, nominal: float = 0.9) -> list[dict]:
+    """Per strategy: the rounds (numbers of queries) whose mean coverage is more than two standard errors
+    from ``nominal``, and the coverage over every round after the first reviews, each dataset's rounds
+    averaged first (its rounds share its data, so the standard error is over datasets)."""
+    checks = []
+    for strategy in STRATEGIES:
+        mine = [r for r in table if r["strategy"] == strategy and r["queries"] > 0]
+        if not mine:
+            continue
+        off = [r["queries"] for r in mine if r["group_coverage_se"] != ""
+               and abs(r["group_coverage"] - nominal) > 2 * r["group_coverage_se"]]
+        per_dataset = {}
+        for r in rows:
+            if r["strategy"] == strategy and int(r["queries"]) > 0:
+                per_dataset.setdefault(r["dataset"], []).append(float(r["group_coverage"]))
+        means = np.array([np.mean(v) for v in per_dataset.values()])
+        se = float(means.std(ddof=1) / np.sqrt(means.size)) if means.size > 1 else float("nan")
+        checks.append(dict(strategy=strategy, rounds_off_by_more_than_2se=off, pooled_coverage=round(float(means.mean()), 4),
+                           pooled_coverage_se=round(se, 4)))
+    return checks
 
 
 def queries_to_reach(table, width: float, strategy: str):
@@ -260,11 +391,8 @@ def main(args: argparse.Namespace) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     runs = args.out / "active_review_runs.csv"
     if not args.summarise:
-        done = set()
-        if runs.exists():
-            with open(runs) as handle:
-                done = {int(r["dataset"]) for r in csv.DictReader(handle) if int(r["queries"]) == args.rounds * args.batch}
-        for index in range(args.datasets):
+        done = finished_datasets(runs, args)
+        for index in range(args.first, args.first + args.datasets):
             if index not in done:
                 run_dataset(index, args, runs)
     with open(runs) as handle:
@@ -276,7 +404,10 @@ def main(args: argparse.Namespace) -> dict:
     random_width = next((r["group_width"] for r in table if r["strategy"] == "random" and r["queries"] == last), None)
     needed = None if random_width is None else queries_to_reach(table, random_width, "design")
     print(f"random's width at {last} queries: {random_width}; the design reaches it at {needed} queries")
-    return dict(table=table, design_queries_for_random_width=needed, random_width=random_width)
+    checks = coverage_checks(table, rows)
+    for check in checks:
+        print(", ".join(f"{key}={value}" for key, value in check.items()))
+    return dict(table=table, design_queries_for_random_width=needed, random_width=random_width, coverage=checks)
 
 
 if __name__ == "__main__":

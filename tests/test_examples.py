@@ -1,6 +1,7 @@
 """Every example runs with its smallest settings, and its outputs are read back and checked."""
 
 import importlib.util
+import csv
 import json
 from pathlib import Path
 
@@ -222,10 +223,13 @@ def test_programme_coverage(tmp_path):
 
 
 @pytest.mark.slow
-def test_active_review(tmp_path):
-    """The review-design study with tiny settings (VI instead of NUTS): a row per (strategy, queries),
-    the design's queries are new decisions each round, a resumed run fits nothing again, the summary and
-    figure.  About 35 s of CPU (85 s on 2 busy cores): ``pytest -m slow tests/test_examples.py -k active_review``."""
+@pytest.mark.parametrize("transitions", ["estimated", "hierarchical"])
+def test_active_review(tmp_path, transitions):
+    """The review-design study with tiny settings (VI instead of NUTS), with the transitions held fixed
+    and inferred: a row per (strategy, queries), the design's queries are new decisions each round, the
+    mode is recorded, a resumed run fits nothing again, the summary and figure; a runs file of another
+    mode is refused.  About 35 s of CPU each (85 s on 2 busy cores):
+    ``pytest -m slow tests/test_examples.py -k active_review``."""
     study = load_example("active_review")
     import bayes_rmab as br
 
@@ -234,10 +238,12 @@ def test_active_review(tmp_path):
     def tiny_fit(dataset, args, seed):
         fits.append(int(dataset.trajectories.observed_mask.sum()))
         return br.fit(dataset, model="hierarchical", method=br.VI(num_steps=20, num_samples=30),
-                      temperature=study.TEMPERATURE, transition_mode="fixed", seed=seed, progress_bar=False)
+                      temperature=study.TEMPERATURE, transition_mode=study.fit_mode(args), seed=seed,
+                      progress_bar=False)
 
     study.fit_posterior = tiny_fit
-    flags = ["--quick", "--datasets", "1", "--rounds", "1", "--strategies", "design", "random", "--out", str(tmp_path)]
+    flags = ["--quick", "--datasets", "1", "--rounds", "1", "--strategies", "design", "random", "--out", str(tmp_path),
+             "--transitions", transitions]
     results = study.main(study.parse_args(flags))
     # initial reviews: 1 week of 6 beneficiaries; each strategy then asks 3 new decisions
     assert fits == [6, 9, 9]
@@ -245,5 +251,12 @@ def test_active_review(tmp_path):
     assert set(table) == {("design", 0), ("design", 3), ("random", 0), ("random", 3)}
     assert all(0 <= row["group_coverage"] <= 1 and row["group_width"] > 0 for row in table.values())
     assert (tmp_path / "active_review.csv").exists() and (tmp_path / "active_review.png").stat().st_size > 0
+    with open(tmp_path / "active_review_runs.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert {row["transitions"] for row in rows} == {transitions}
+    assert all(float(row["compile_seconds"]) >= 0 for row in rows)
     study.main(study.parse_args(flags))
     assert len(fits) == 3  # resumed: nothing fitted twice
+    other = "true" if transitions == "hierarchical" else "hierarchical"
+    with pytest.raises(SystemExit, match="give --out a folder of its own"):
+        study.main(study.parse_args(flags[:-1] + [other]))
