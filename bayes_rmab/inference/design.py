@@ -25,6 +25,13 @@ maximises the score averaged over the scenarios (for the information, the mutual
 next answer given the earlier ones).  So a batch does not ask the same thing twice: once one answer
 is in, a question whose answer it predicts is worth little.  The first pick's score is exact.  To
 keep a batch cheap, the greedy search runs over the ``pool`` queries of highest first-pick score.
+
+`choose_review_queries` is the same batch over every candidate decision of a dataset without holding
+the (D, Q) call probabilities: at N = 100,000 and 26 weeks, Q is 2.6 million and D x Q in float64 was
+1.4 GB, several times over (issue 23).  Each step's probabilities need only that step (its soft top-k
+threshold), so it computes them a fixed-size chunk of steps at a time (padded: one compilation), scores
+the chunk's candidates and keeps only the ``pool`` best with their columns; the pool is then that of
+`choose_queries` and so is the greedy batch over it.
 """
 
 from __future__ import annotations
@@ -42,7 +49,7 @@ from bayes_rmab.core.likelihood import arm_indices, decision_log_likelihood, ind
 from bayes_rmab.core.topk import EXACT_K_RECURSION_MAX, log_elementary_symmetric, top_k_mask
 
 __all__ = ["OBJECTIVES", "QueryScores", "Design", "call_probabilities", "next_week_top_k", "query_scores",
-           "choose_queries"]
+           "choose_queries", "choose_review_queries"]
 
 OBJECTIVES = ("information", "decision", "uncertainty", "random")
 _CLAMP = 1e-10  # the likelihood's own clamp of probabilities
@@ -81,12 +88,24 @@ def call_probabilities(reward_draws, data, *, temperature, transition_draws=None
     likelihood gives a single reviewed decision), by autodiff through the recursion, up to ``N K =
     EXACT_K_RECURSION_MAX``; above it the soft top-k probability, as the likelihood does.
     """
-    called = dataclasses.replace(data, actions=jnp.ones_like(data.actions), observed=None, exactly_k=False)
+    called = _all_called(data, data.states)
     rewards = jnp.asarray(reward_draws)
     transitions = None if transition_draws is None else jnp.asarray(transition_draws, rewards.dtype)
-    exact = kind == "exact_k" and data.shape[-1] * data.budget <= EXACT_K_RECURSION_MAX and data.budget < data.shape[-1]
     return _call_probabilities(rewards, transitions, called, jnp.asarray(temperature, rewards.dtype),
-                               batch=int(max(1, min(batch, rewards.shape[0]))), exact=bool(exact))
+                               batch=int(max(1, min(batch, rewards.shape[0]))), exact=_exact(kind, data))
+
+
+def _all_called(data, states):
+    """``data`` at ``states`` (J', H', N) with every decision a reviewed "called": what `call_probabilities`
+    evaluates the likelihood of."""
+    return dataclasses.replace(data, states=states, actions=jnp.ones(states.shape, jnp.int8), observed=None,
+                               exactly_k=False)
+
+
+def _exact(kind, data) -> bool:
+    """Whether `call_probabilities` uses the K-subset law's inclusion probabilities (its docstring)."""
+    n_arms = data.shape[-1]
+    return bool(kind == "exact_k" and n_arms * data.budget <= EXACT_K_RECURSION_MAX and data.budget < n_arms)
 
 
 @partial(jax.jit, static_argnames=("batch", "exact"))
@@ -166,33 +185,156 @@ def choose_queries(call_probability, in_top_k, *, size: int, objective: str = "i
     pool : the greedy search runs over the ``pool`` candidates of highest first-pick score (all when Q <= pool)
     seed : the scenarios' answers (and the random objective's choice)
     """
-    if objective not in OBJECTIVES:
-        raise ValueError(f"objective must be one of {OBJECTIVES}; got {objective!r}")
     p = jnp.asarray(call_probability)
     if p.ndim != 2:
         raise ValueError(f"call_probability must have shape (D, Q); got {p.shape}")
-    top = np.asarray(in_top_k, dtype=np.float64)
-    if top.ndim != 2 or top.shape[0] != p.shape[0]:
-        raise ValueError(f"in_top_k must have shape (D, N) with D={p.shape[0]} draws; got {top.shape}")
     n_candidates = p.shape[1]
-    if not (isinstance(size, (int, np.integer)) and 1 <= size <= n_candidates):
-        raise ValueError(f"size must be a whole number from 1 to the {n_candidates} candidate queries; got {size!r}")
-    if not (isinstance(scenarios, (int, np.integer)) and scenarios >= 1):
-        raise ValueError(f"scenarios must be a positive whole number; got {scenarios!r}")
-    # arms on which every draw agrees cannot move: the decision score needs only the others
-    varying = (top.min(0) != top.max(0))
-    top = jnp.asarray(top[:, varying], p.dtype)
+    top = _checked_batch(in_top_k, p.shape[0], n_candidates, size, objective, scenarios, p.dtype)
     key = jax.random.key(seed)
     pool = int(min(max(pool, size), n_candidates))
     first = _scores(p, _entropy(p), top, jnp.zeros(p.shape[0], p.dtype), with_decision=objective == "decision")
     score = {"information": first.information, "decision": first.decision, "uncertainty": first.uncertainty,
-             "random": jax.random.uniform(jax.random.fold_in(key, 1), (n_candidates,))}[objective]
+             "random": _random_scores(key, n_candidates) if objective == "random" else None}[objective]
     kept = jax.lax.top_k(score, pool)[1]
-    picks, values = _greedy(p[:, kept], top, jax.random.fold_in(key, 2), size=int(size), objective=objective,
+    return _batch(p[:, kept], np.asarray(kept), np.asarray(first.call_probability)[np.asarray(kept)], top, key,
+                  size=size, objective=objective, scenarios=scenarios)
+
+
+def _checked_batch(in_top_k, n_draws, n_candidates, size, objective, scenarios, dtype) -> Array:
+    """The checks `choose_queries` and `choose_review_queries` share; -> in_top_k's columns that vary
+    across the draws, (D, N'): arms on which every draw agrees cannot move, the decision score needs
+    only the others."""
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}; got {objective!r}")
+    top = np.asarray(in_top_k, dtype=np.float64)
+    if top.ndim != 2 or top.shape[0] != n_draws:
+        raise ValueError(f"in_top_k must have shape (D, N) with D={n_draws} draws; got {top.shape}")
+    if not (isinstance(size, (int, np.integer)) and 1 <= size <= n_candidates):
+        raise ValueError(f"size must be a whole number from 1 to the {n_candidates} candidate queries; got {size!r}")
+    if not (isinstance(scenarios, (int, np.integer)) and scenarios >= 1):
+        raise ValueError(f"scenarios must be a positive whole number; got {scenarios!r}")
+    varying = top.min(0) != top.max(0)
+    return jnp.asarray(top[:, varying], dtype)
+
+
+def _random_scores(key, n_candidates) -> Array:
+    """The random objective's first-pick score of every candidate, (Q,): drawn once for all Q, so a
+    chunked search slices the same values."""
+    return jax.random.uniform(jax.random.fold_in(key, 1), (n_candidates,))
+
+
+def _batch(p, kept, call_probability, top, key, *, size, objective, scenarios) -> Design:
+    """The greedy batch over the pool.  p: (D, P) the pool's columns, in the order of ``kept`` (P,)
+    (their candidate positions, best first-pick score first); call_probability: (P,) their mean."""
+    picks, values = _greedy(p, top, jax.random.fold_in(key, 2), size=int(size), objective=objective,
                             scenarios=int(scenarios))
-    chosen = np.asarray(kept)[np.asarray(picks)]
+    picks = np.asarray(picks)
     information, uncertainty, decision = (np.asarray(v) for v in values)
-    return Design(chosen, information, uncertainty, decision, np.asarray(first.call_probability)[chosen])
+    return Design(kept[picks], information, uncertainty, decision, call_probability[picks])
+
+
+def choose_review_queries(reward_draws, data, candidates, in_top_k, *, temperature, size: int,
+                          transition_draws=None, kind: str = "bernoulli", objective: str = "information",
+                          scenarios: int = 16, pool: int = 512, seed: int = 0, chunk_elements: int = 2**23) -> Design:
+    """`choose_queries` over the candidate decisions of ``data``, in chunks of steps (module docstring).
+
+    The same batch as ``choose_queries(call_probabilities(...)[:, candidates], in_top_k, ...)`` (the
+    candidates in (J, H, N) order; the same pool up to rounding of the scores), holding about
+    ``chunk_elements`` probabilities at a time instead of D x Q; at least one step's D x N.
+
+    Parameters
+    ----------
+    reward_draws : (D, N, M)
+    data : `bayes_rmab.core.likelihood.ExpertData` of the trajectories, (J, H, N)
+    candidates : (J, H, N) bool, the decisions that may be asked about (at least ``size``)
+    in_top_k : (D, N) 0/1, each draw's next-week call list (`next_week_top_k`)
+    temperature, transition_draws, kind : as in `call_probabilities`
+    size, objective, scenarios, pool, seed : as in `choose_queries`
+    chunk_elements : probabilities per chunk (D x steps x N), at least one step
+
+    Returns
+    -------
+    Design whose ``queries`` are positions in the candidate axis: ``np.flatnonzero(candidates)[queries]``
+    are the decisions, flat in (J, H, N).
+    """
+    rewards = jnp.asarray(reward_draws)
+    candidates = np.asarray(candidates, dtype=bool)
+    if candidates.shape != data.shape:
+        raise ValueError(f"candidates must have the trajectories' shape (J, H, N) = {data.shape}; got {candidates.shape}")
+    n_draws, (n_trajectories, horizon, n_arms) = rewards.shape[0], data.shape
+    n_candidates = int(candidates.sum())
+    top = _checked_batch(in_top_k, n_draws, n_candidates, size, objective, scenarios, rewards.dtype)
+    key = jax.random.key(seed)
+    pool = int(min(max(pool, size), n_candidates))
+    transitions = None if transition_draws is None else jnp.asarray(transition_draws, rewards.dtype)
+    temperature = jnp.asarray(temperature, rewards.dtype)
+    random = np.asarray(_random_scores(key, n_candidates)) if objective == "random" else None
+    # fixed-size chunks of steps, the last padded with copies of the first step (never candidates)
+    n_steps = n_trajectories * horizon
+    steps = int(max(1, min(n_steps, chunk_elements // max(1, n_draws * n_arms))))
+    n_chunks = -(-n_steps // steps)
+    states = np.asarray(data.states).reshape(n_steps, n_arms)
+    states = np.concatenate([states, np.repeat(states[:1], n_chunks * steps - n_steps, axis=0)])
+    mask = np.concatenate([candidates.reshape(n_steps, n_arms), np.zeros((n_chunks * steps - n_steps, n_arms), bool)])
+    cells = steps * n_arms
+    block = int(max(1, min(cells, chunk_elements // max(1, n_draws * top.shape[1]))))  # the decision's (B, N') product
+    options = dict(batch=int(min(64, n_draws)), exact=_exact(kind, data), objective=objective,
+                   keep=int(min(pool, cells)), block=block)
+    best = None  # (positions, scores, columns (D, P), mean call probabilities) of the pool so far
+    seen = 0  # candidates in the chunks before this one
+    for chunk in range(n_chunks):
+        rows = slice(chunk * steps, (chunk + 1) * steps)
+        here = mask[rows].reshape(-1)
+        position = seen + np.cumsum(here) - 1  # each cell's position in the candidate axis (where a candidate)
+        noise = np.zeros(cells) if random is None else np.where(here, random[np.clip(position, 0, None)], 0)
+        called = _all_called(data, jnp.asarray(states[rows][None]))
+        where, score, columns, mean = _chunk_pool(rewards, transitions, called, temperature, jnp.asarray(here),
+                                                  jnp.asarray(noise, rewards.dtype), top, **options)
+        where = np.asarray(where)
+        valid = here[where]
+        found = (position[where][valid], np.asarray(score)[valid], np.asarray(columns)[:, valid],
+                 np.asarray(mean)[valid])
+        best = found if best is None else _top(best, found, pool)
+        seen += int(here.sum())
+    best = _top(best, None, pool)
+    return _batch(jnp.asarray(best[2]), best[0], best[3], top, key, size=size, objective=objective,
+                  scenarios=scenarios)
+
+
+def _top(best, found, pool):
+    """The ``pool`` highest scores of two candidate lists (positions, scores, (D, P) columns, means),
+    ties to the lower position: the order `jax.lax.top_k` gives over the whole candidate axis."""
+    if found is not None:
+        best = (np.concatenate([best[0], found[0]]), np.concatenate([best[1], found[1]]),
+                np.concatenate([best[2], found[2]], axis=1), np.concatenate([best[3], found[3]]))
+    order = np.lexsort((best[0], -best[1]))[:pool]
+    return best[0][order], best[1][order], best[2][:, order], best[3][order]
+
+
+@partial(jax.jit, static_argnames=("batch", "exact", "objective", "keep", "block"))
+def _chunk_pool(rewards, transitions, data, temperature, here, noise, top, *, batch, exact, objective, keep, block):
+    """One chunk of steps: its ``keep`` best cells by first-pick score (non-candidates last).  data: the
+    chunk at (1, S, N); here, noise: (S N,) -> cells (keep,), scores (keep,), columns (D, keep), means (keep,)."""
+    p = _call_probabilities(rewards, transitions, data, temperature, batch=batch, exact=exact)
+    p = p.reshape(p.shape[0], -1)  # (D, S N)
+    log_weights = jnp.zeros(p.shape[0], p.dtype)  # uniform: the posterior itself, as in `choose_queries`
+    first = _scores(p, _entropy(p), top, log_weights, with_decision=False)
+    score = {"information": first.information, "uncertainty": first.uncertainty, "random": noise,
+             "decision": _blocked_decision(p, jax.nn.softmax(log_weights), top, block) if objective == "decision" else None}[objective]
+    score = jnp.where(here, score, -jnp.inf)
+    _, cells = jax.lax.top_k(score, keep)
+    return cells, score[cells], p[:, cells], first.call_probability[cells]
+
+
+def _blocked_decision(p, w, top, block):
+    """`_scores`'s decision score, ``block`` candidates at a time: the (Q, D) x (D, N') covariance of
+    a chunk whole would be Q x N'.  p: (D, Q), w: (D,), top: (D, N') -> (Q,)."""
+    n_draws, n_cells = p.shape
+    n_blocks = -(-n_cells // block)
+    centred = (p - w @ p) * w[:, None]
+    centred = jnp.pad(centred, ((0, 0), (0, n_blocks * block - n_cells))).reshape(n_draws, n_blocks, block)
+    moved = jax.lax.map(lambda c: 2 * jnp.sum(jnp.abs(c.T @ top), axis=-1), jnp.moveaxis(centred, 1, 0))
+    return moved.reshape(-1)[:n_cells]
 
 
 @partial(jax.jit, static_argnames=("size", "objective", "scenarios"))

@@ -33,7 +33,7 @@ from bayes_rmab.core.csv_files import read_cell, write_csv
 from bayes_rmab.core.data import RMABDataset
 from bayes_rmab.core.likelihood import expert_data
 from bayes_rmab.core.problem import Trajectories
-from bayes_rmab.inference.design import Design, call_probabilities, choose_queries, next_week_top_k
+from bayes_rmab.inference.design import Design, choose_review_queries, next_week_top_k
 from bayes_rmab.inference.inference_data import logged_weeks, review_sources
 from bayes_rmab.workflow.ingest import InputError
 
@@ -106,11 +106,11 @@ def next_reviews(dataset: RMABDataset, result, *, queries: int = 30, objective: 
     problem, trajectories = dataset.problem, dataset.trajectories
     data = expert_data(problem, trajectories)
     kind = str(result.idata.posterior.attrs.get("kind", "bernoulli"))
-    probability = np.asarray(call_probabilities(rewards, data, temperature=float(temperature),
-                                                transition_draws=transitions, kind=kind))
-    probability = probability.reshape(probability.shape[0], -1)[:, flat]
     top = next_week_top_k(rewards, data, last_states(dataset), budget=problem.budget, transition_draws=transitions)
-    design = choose_queries(probability, top, size=queries, objective=objective, scenarios=scenarios, seed=seed)
+    # in chunks of weeks: the (draws, candidates) probabilities whole were 1.4 GB at N = 100,000 (issue 23)
+    design = choose_review_queries(rewards, data, candidates, top, temperature=float(temperature),
+                                   transition_draws=transitions, kind=kind, size=queries, objective=objective,
+                                   scenarios=scenarios, seed=seed)
     j, h, i = np.unravel_index(flat[design.queries], candidates.shape)
     weeks = logged_weeks(dataset)
     states = trajectories.states[j, h, i]

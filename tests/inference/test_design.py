@@ -13,7 +13,8 @@ import pytest
 
 from bayes_rmab.core.likelihood import expert_data, policy_probabilities
 from bayes_rmab.core.problem import RMAB, Trajectories
-from bayes_rmab.inference.design import call_probabilities, choose_queries, next_week_top_k, query_scores
+from bayes_rmab.inference.design import (call_probabilities, choose_queries, choose_review_queries, next_week_top_k,
+                                         query_scores)
 
 
 def reference_scores(p, top, log_weights):
@@ -126,3 +127,50 @@ def test_bad_arguments_raise():
         choose_queries(p, top, size=5)
     with pytest.raises(ValueError, match=r"in_top_k must have shape \(D, N\) with D=3"):
         choose_queries(p, top[:2], size=1)
+
+
+@pytest.mark.parametrize("objective", ["information", "decision", "uncertainty", "random"])
+@pytest.mark.parametrize("with_transitions", [False, True])
+def test_review_queries_in_chunks_are_the_whole_computation(objective, with_transitions):
+    """`choose_review_queries` against `choose_queries` on the (D, Q) probabilities whole (the path before
+    chunks): 6 steps of 12 arms in chunks of 4, 3, 2 and 1 steps (the last chunks padded), a pool of 7 of
+    the 60 candidates, so that the pool is merged across chunks.  The same picks; the scores to 1e-12
+    (float64; a chunk's sums over draws are the same sums, rounded in another order at most)."""
+    rng = np.random.default_rng(5)
+    n_arms, n_draws = 12, 9
+    transitions = np.zeros((n_arms, 2, 2, 2))
+    transitions[:, :, 0] = [[0.7, 0.3], [0.4, 0.6]]
+    transitions[:, :, 1] = [[0.4, 0.6], [0.2, 0.8]]
+    states = rng.integers(0, 2, size=(2, 3, n_arms))
+    data = expert_data(RMAB(transitions, 3, 0.9), Trajectories(states, np.zeros_like(states), 2, 3))
+    draws = np.concatenate([np.zeros((n_draws, n_arms, 1)), rng.uniform(0.1, 1, (n_draws, n_arms, 1))], axis=-1)
+    drawn = None
+    if with_transitions:
+        drawn = np.broadcast_to(transitions, (n_draws, *transitions.shape)).copy()
+        drawn[:, :, :, 1, 1] = rng.uniform(0.7, 0.95, (n_draws, n_arms, 2))
+        drawn[:, :, :, 1, 0] = 1 - drawn[:, :, :, 1, 1]
+    candidates = rng.random(states.shape) < 0.85
+    flat = np.flatnonzero(candidates)
+    top = np.asarray(next_week_top_k(draws, data, states[-1, -1], budget=3, transition_draws=drawn))
+    probability = np.asarray(call_probabilities(draws, data, temperature=0.1, transition_draws=drawn))
+    want = choose_queries(probability.reshape(n_draws, -1)[:, flat], top, size=4, objective=objective, pool=7,
+                          scenarios=5, seed=3)
+    for steps in (4, 3, 2, 1):
+        got = choose_review_queries(draws, data, candidates, top, temperature=0.1, transition_draws=drawn, size=4,
+                                    objective=objective, pool=7, scenarios=5, seed=3,
+                                    chunk_elements=steps * n_draws * n_arms)
+        np.testing.assert_array_equal(got.queries, want.queries)
+        for name in ("information", "uncertainty", "decision", "call_probability"):
+            np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-12, atol=1e-12, err_msg=name)
+
+
+def test_review_queries_check_their_candidates():
+    states = np.zeros((1, 2, 3), int)
+    transitions = np.zeros((3, 2, 2, 2))
+    transitions[..., 0, :], transitions[..., 1, :] = [0.6, 0.4], [0.3, 0.7]
+    data = expert_data(RMAB(transitions, 1, 0.9), Trajectories(states, np.zeros_like(states), 2, 1))
+    draws, top = np.full((2, 3, 2), 0.5), np.zeros((2, 3))
+    with pytest.raises(ValueError, match=r"candidates must have the trajectories' shape \(J, H, N\) = \(1, 2, 3\)"):
+        choose_review_queries(draws, data, np.ones((1, 3, 3), bool), top, temperature=0.1, size=1)
+    with pytest.raises(ValueError, match="size must be a whole number from 1 to the 2 candidate queries"):
+        choose_review_queries(draws, data, np.eye(2, 3, dtype=bool)[None], top, temperature=0.1, size=3)
