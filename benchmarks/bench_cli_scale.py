@@ -24,6 +24,17 @@ the logs cost O(N K) a week; it is O(N) now (`bayes_rmab.workflow.cohort.simulat
     python benchmarks/bench_cli_scale.py                                   # N = 1e4 and 1e5, then 1e6 ingest + fit
     python benchmarks/bench_cli_scale.py --arms 10000 --fit-only-arms      # one size
     python benchmarks/bench_cli_scale.py --quick                           # N = 300 with MAP: a smoke test
+    python benchmarks/bench_cli_scale.py --arms 100000 --fit-only-arms --folder runs --only report plan
+                                            # report and plan again, on the files an earlier --folder run kept
+
+``--only`` runs the named steps (``generate`` and the commands) on the files already in ``--folder``
+(``n<N>/``, from an earlier run with the same ``--folder``), which it then does not clear.
+``--memory-limit-gib`` caps each command's address space (``RLIMIT_AS``, set in the child before it
+starts), a guard for a shared machine: an allocation beyond it fails in that process only (JAX says
+``RESOURCE_EXHAUSTED``), and the product reads the limit as the memory it has
+(`bayes_rmab.inference.memory.available_bytes`), so a fit that cannot fit under it is refused in words.
+A fit that fails or is stopped keeps, in ``detail``, its own last estimate of time and memory (the line
+``vi: estimated ...`` after its first chunk of steps), if it got that far.
 
 The table is printed and written to ``--out`` (``docs/results/cli_scale/`` by default): ``commands.csv``
 (one row per command) and ``files.csv`` (every file, its size, and the command that wrote it).
@@ -43,6 +54,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 COMMANDS = ("ingest", "fit", "report", "plan")
+STEPS = ("generate", *COMMANDS)
 TARGET_MINUTES, TARGET_GIB = 15.0, 8.0  # issue 23 at N = 100,000: the whole path, and every command's peak
 COLUMNS = ("n_arms", "budget", "command", "seconds", "cpu_seconds", "peak_mib", "exit_code", "outcome", "detail")
 
@@ -58,9 +70,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--fit-args", nargs=argparse.REMAINDER, default=[],
                         help="more arguments for fit, last on the line (e.g. --fit-args --method map); default none")
     parser.add_argument("--quick", action="store_true", help="N = 300, fit --method map, no 1e6: a smoke test")
+    parser.add_argument("--only", nargs="+", choices=STEPS,
+                        help="run only these steps, on the files an earlier run left in --folder (needs --folder)")
+    parser.add_argument("--memory-limit-gib", type=float,
+                        help="each command's address-space limit (RLIMIT_AS), GiB; default none")
     args = parser.parse_args(argv)
     if args.quick:
         args.arms, args.fit_only_arms, args.fit_args = [300], [], ["--method", "map"]
+    if args.only and not args.folder:
+        parser.error("--only runs on the files of an earlier run: give its --folder")
     return args
 
 
@@ -72,9 +90,13 @@ def main(args: argparse.Namespace) -> dict:
     try:
         for n_arms, commands in [(n, COMMANDS) for n in args.arms] + [(n, COMMANDS[:2]) for n in args.fit_only_arms]:
             folder = work / f"n{n_arms}"
-            if folder.exists():
-                shutil.rmtree(folder)
-            folder.mkdir(parents=True)
+            if args.only:
+                if not folder.is_dir():
+                    raise SystemExit(f"--only: {folder} is not there; run the earlier steps with this --folder first")
+            else:
+                if folder.exists():
+                    shutil.rmtree(folder)
+                folder.mkdir(parents=True)
             size_rows, size_files = _one_size(n_arms, commands, folder, args)
             rows += size_rows
             files += size_files
@@ -92,10 +114,17 @@ def _one_size(n_arms: int, commands, folder: Path, args) -> tuple[list, list]:
     budget = max(1, n_arms // 100)
     rule = "planner" if "report" in commands else "weighted"
     rows, files = [], []
-    generate = _run([sys.executable, __file__, "--generate", str(n_arms), str(budget), rule, str(args.seed)],
-                    folder, args.timeout)
-    rows.append(dict(n_arms=n_arms, budget=budget, command=f"generate ({rule} rule)", **generate))
-    files += _new_files(folder, set(), n_arms, "generate")
+    steps = args.only or STEPS
+    limit = None if args.memory_limit_gib is None else int(args.memory_limit_gib * 2**30)
+    if "generate" in steps:
+        generate = _run([sys.executable, __file__, "--generate", str(n_arms), str(budget), rule, str(args.seed)],
+                        folder, args.timeout, limit)
+        generate.pop("estimate")
+        rows.append(dict(n_arms=n_arms, budget=budget, command=f"generate ({rule} rule)", **generate))
+        files += _new_files(folder, set(), n_arms, "generate")
+    else:
+        generate = dict(exit_code=0)
+    commands = [command for command in commands if command in steps]
     cli = [sys.executable, "-m", "bayes_rmab.workflow.cli"]
     arguments = {
         "ingest": ["ingest", "logs.csv", "beneficiaries.csv", "--budget", str(budget), "--out", "data.nc"],
@@ -104,16 +133,23 @@ def _one_size(n_arms: int, commands, folder: Path, args) -> tuple[list, list]:
         "plan": ["plan", "data.nc", "posterior.nc", "--out", "plan.csv"],
     }
     needs = {"ingest": ["logs.csv"], "fit": ["data.nc"], "report": ["posterior.nc"], "plan": ["posterior.nc"]}
+    outputs = {"ingest": ["data.nc"], "fit": ["posterior.nc"], "report": ["report.html", "report.csv"],
+               "plan": ["plan.csv"]}
     failed = generate["exit_code"] != 0
     for command in commands:
         if failed and any(not (folder / name).exists() for name in needs[command]):
             rows.append(dict(n_arms=n_arms, budget=budget, command=command, seconds=None, cpu_seconds=None,
                              peak_mib=None, exit_code=None, outcome="skipped: an earlier command failed"))
             continue
+        for name in outputs[command]:  # --only: the earlier run's outputs of this command (the CLI refuses to overwrite)
+            (folder / name).unlink(missing_ok=True)
         before = {path.name for path in folder.iterdir()}
-        outcome = _run(cli + arguments[command], folder, args.timeout)
-        rows.append(dict(n_arms=n_arms, budget=budget, command=command, **outcome,
-                         detail=_fit_detail(folder / "posterior.nc") if command == "fit" and not outcome["exit_code"] else ""))
+        outcome = _run(cli + arguments[command], folder, args.timeout, limit)
+        estimate = outcome.pop("estimate")
+        detail = ""
+        if command == "fit":
+            detail = _fit_detail(folder / "posterior.nc") if not outcome["exit_code"] else estimate
+        rows.append(dict(n_arms=n_arms, budget=budget, command=command, **outcome, detail=detail))
         files += _new_files(folder, before, n_arms, command)
         failed = failed or outcome["exit_code"] != 0
         print(f"  N={n_arms:,} {command}: {outcome['seconds']:.1f} s, peak {outcome['peak_mib']:,.0f} MiB, "
@@ -121,13 +157,22 @@ def _one_size(n_arms: int, commands, folder: Path, args) -> tuple[list, list]:
     return rows, files
 
 
-def _run(command: list[str], folder: Path, timeout: float) -> dict:
-    """Run ``command`` in ``folder``; its wall time, its own peak resident memory, exit code, last error line."""
+def _run(command: list[str], folder: Path, timeout: float, memory_limit: int | None = None) -> dict:
+    """Run ``command`` in ``folder``, its address space limited to ``memory_limit`` bytes (None: not);
+    its wall time, its own peak resident memory, exit code, last error line, and its last line of
+    ``estimated`` (a fit's estimate after its first chunk; "" if none)."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
     log = folder / f".{Path(command[-1]).stem}_{len(os.listdir(folder))}.log"
+
+    def limit():  # in the child, before it runs: only that process is limited
+        import resource
+
+        resource.setrlimit(resource.RLIMIT_AS, (memory_limit, memory_limit))
+
     with open(log, "w") as output:
         start = time.monotonic()
-        child = subprocess.Popen(command, cwd=folder, stdout=output, stderr=subprocess.STDOUT, env=env)
+        child = subprocess.Popen(command, cwd=folder, stdout=output, stderr=subprocess.STDOUT, env=env,
+                                 preexec_fn=limit if memory_limit else None)
         while True:
             pid, status, usage = os.wait4(child.pid, os.WNOHANG)
             if pid:
@@ -146,9 +191,10 @@ def _run(command: list[str], folder: Path, timeout: float) -> dict:
         outcome = f"killed by signal {-child.returncode}" + (" (timeout)" if seconds > timeout else "")
     else:
         outcome = "failed: " + (lines[-1] if lines else "no output")
+    estimates = [line for line in lines if " estimated " in line and line.split(":")[0] in ("vi", "nuts", "map")]
     log.unlink()
     return dict(seconds=seconds, cpu_seconds=usage.ru_utime + usage.ru_stime, peak_mib=usage.ru_maxrss / 1024,
-                exit_code=child.returncode, outcome=outcome)
+                exit_code=child.returncode, outcome=outcome, estimate=estimates[-1] if estimates else "")
 
 
 def _fit_detail(posterior: Path) -> str:
