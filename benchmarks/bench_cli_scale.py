@@ -34,7 +34,8 @@ starts), a guard for a shared machine: an allocation beyond it fails in that pro
 ``RESOURCE_EXHAUSTED``), and the product reads the limit as the memory it has
 (`bayes_rmab.inference.memory.available_bytes`), so a fit that cannot fit under it is refused in words.
 A fit that fails or is stopped keeps, in ``detail``, its own last estimate of time and memory (the line
-``vi: estimated ...`` after its first chunk of steps), if it got that far.
+``vi: estimated ...`` after its first chunk of steps), if it got that far; ``--stop-after-estimate``
+stops it there (SIGTERM), for a size whose fit would outlast the run.
 
 The table is printed and written to ``--out`` (``docs/results/cli_scale/`` by default): ``commands.csv``
 (one row per command) and ``files.csv`` (every file, its size, and the command that wrote it).
@@ -72,6 +73,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--quick", action="store_true", help="N = 300, fit --method map, no 1e6: a smoke test")
     parser.add_argument("--only", nargs="+", choices=STEPS,
                         help="run only these steps, on the files an earlier run left in --folder (needs --folder)")
+    parser.add_argument("--stop-after-estimate", action="store_true",
+                        help="stop a fit once it has said its own estimate of time and memory (after its first chunk)")
     parser.add_argument("--memory-limit-gib", type=float,
                         help="each command's address-space limit (RLIMIT_AS), GiB; default none")
     args = parser.parse_args(argv)
@@ -144,7 +147,8 @@ def _one_size(n_arms: int, commands, folder: Path, args) -> tuple[list, list]:
         for name in outputs[command]:  # --only: the earlier run's outputs of this command (the CLI refuses to overwrite)
             (folder / name).unlink(missing_ok=True)
         before = {path.name for path in folder.iterdir()}
-        outcome = _run(cli + arguments[command], folder, args.timeout, limit)
+        outcome = _run(cli + arguments[command], folder, args.timeout, limit,
+                       stop_after_estimate=args.stop_after_estimate and command == "fit")
         estimate = outcome.pop("estimate")
         detail = ""
         if command == "fit":
@@ -157,7 +161,8 @@ def _one_size(n_arms: int, commands, folder: Path, args) -> tuple[list, list]:
     return rows, files
 
 
-def _run(command: list[str], folder: Path, timeout: float, memory_limit: int | None = None) -> dict:
+def _run(command: list[str], folder: Path, timeout: float, memory_limit: int | None = None, *,
+         stop_after_estimate: bool = False) -> dict:
     """Run ``command`` in ``folder``, its address space limited to ``memory_limit`` bytes (None: not);
     its wall time, its own peak resident memory, exit code, last error line, and its last line of
     ``estimated`` (a fit's estimate after its first chunk; "" if none)."""
@@ -169,6 +174,7 @@ def _run(command: list[str], folder: Path, timeout: float, memory_limit: int | N
 
         resource.setrlimit(resource.RLIMIT_AS, (memory_limit, memory_limit))
 
+    stopped = 0.0
     with open(log, "w") as output:
         start = time.monotonic()
         child = subprocess.Popen(command, cwd=folder, stdout=output, stderr=subprocess.STDOUT, env=env,
@@ -181,20 +187,32 @@ def _run(command: list[str], folder: Path, timeout: float, memory_limit: int | N
                 child.kill()
                 pid, status, usage = os.wait4(child.pid, 0)
                 break
+            if stop_after_estimate and not stopped and _estimates(log):
+                child.terminate()  # then wait4 collects it; the CLI removes its unfinished output
+                stopped = time.monotonic() - start
             time.sleep(0.2)
         seconds = time.monotonic() - start
     child.returncode = os.waitstatus_to_exitcode(status)
     lines = [line.strip() for line in log.read_text(errors="replace").splitlines() if line.strip()]
     if child.returncode == 0:
         outcome = "ok"
+    elif stopped:
+        outcome = (f"stopped by the bench (--stop-after-estimate) after its own estimate, at {_seconds(stopped)} "
+                   f"(exit {child.returncode})")
     elif child.returncode < 0:
         outcome = f"killed by signal {-child.returncode}" + (" (timeout)" if seconds > timeout else "")
     else:
         outcome = "failed: " + (lines[-1] if lines else "no output")
-    estimates = [line for line in lines if " estimated " in line and line.split(":")[0] in ("vi", "nuts", "map")]
+    estimates = _estimates(log)
     log.unlink()
     return dict(seconds=seconds, cpu_seconds=usage.ru_utime + usage.ru_stime, peak_mib=usage.ru_maxrss / 1024,
                 exit_code=child.returncode, outcome=outcome, estimate=estimates[-1] if estimates else "")
+
+
+def _estimates(log: Path) -> list[str]:
+    """A fit's own estimates in its log so far (`bayes_rmab.inference.estimate`: "vi: estimated ...")."""
+    text = log.read_text(errors="replace")
+    return [line.strip() for line in text.splitlines() if line.startswith(("vi: estimated", "nuts: estimated"))]
 
 
 def _fit_detail(posterior: Path) -> str:

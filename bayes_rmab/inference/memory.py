@@ -4,7 +4,8 @@ more than the machine has (rather than an out-of-memory kill an hour later, or a
 `estimate_memory` counts what the method holds: every site (latent and derived) of every draw of every
 chain, twice for NUTS (the compiled loop's buffer and its copy on the host), plus the pointwise
 log-likelihood and the predictive actions that the storage plan keeps.  `check_memory` compares it with
-``MemAvailable`` of ``/proc/meminfo`` (`available_bytes`; no check where that cannot be read) and
+``MemAvailable`` of ``/proc/meminfo``, or the room left under the process's address-space limit where
+that is less (`available_bytes`; no check where neither can be read), and
 raises `MemoryRefusal` naming the numbers and the settings that would fit.  The sampler's own state
 (one draw's worth per chain and its gradients) is small beside the draws and is not counted.
 """
@@ -53,7 +54,23 @@ def estimate_memory(site_shapes: dict, *, chains: int, draws: int, data_shape: t
 
 
 def available_bytes() -> int | None:
-    """``MemAvailable`` of ``/proc/meminfo`` in bytes, or None where it cannot be read (not Linux)."""
+    """The bytes this process can still take: ``MemAvailable`` of ``/proc/meminfo``, or less where the
+    process's address space is limited (``RLIMIT_AS``, e.g. ``ulimit -v`` or a benchmark's cap: the
+    limit less what the process maps already, ``VmSize``; beyond it an allocation fails, JAX's
+    ``RESOURCE_EXHAUSTED``).  None where neither can be read (not Linux)."""
+    return _available()[0]
+
+
+def _available() -> tuple[int | None, str]:
+    """(bytes, where they come from in words) of `available_bytes`."""
+    free = _meminfo_available()
+    room = _address_space_room()
+    if room is not None and (free is None or room < free):
+        return room, "this process may still map (its address-space limit, RLIMIT_AS, less what it maps)"
+    return free, "this machine has available (MemAvailable)"
+
+
+def _meminfo_available() -> int | None:
     try:
         with open("/proc/meminfo", encoding="ascii") as meminfo:
             for line in meminfo:
@@ -62,6 +79,22 @@ def available_bytes() -> int | None:
     except (OSError, ValueError, IndexError):
         return None
     return None
+
+
+def _address_space_room() -> int | None:
+    """``RLIMIT_AS`` less ``VmSize`` (bytes, at least 0), or None where the address space is not limited
+    or that cannot be read."""
+    try:
+        import resource
+
+        limit = resource.getrlimit(resource.RLIMIT_AS)[0]
+        if limit == resource.RLIM_INFINITY:
+            return None
+        with open("/proc/self/status", encoding="ascii") as status:
+            mapped = next(int(line.split()[1]) * 1024 for line in status if line.startswith("VmSize:"))
+    except (ImportError, OSError, ValueError, IndexError, StopIteration):
+        return None
+    return max(0, limit - mapped)
 
 
 def check_memory(need: MemoryEstimate, *, method: str, chains: int, draws: int, available: int | None = None) -> None:
@@ -91,7 +124,7 @@ def check_memory(need: MemoryEstimate, *, method: str, chains: int, draws: int, 
     advice = "; what would fit: " + ", ".join(fits) if fits else "; nothing would fit on this machine"
     raise MemoryRefusal(
         f"this {method.upper()} fit would hold about {_gib(need.total)} ({'; '.join(parts)}), more than the "
-        f"{_gib(available)} this machine has available (MemAvailable){advice}")
+        f"{_gib(available)} {_available()[1]}{advice}")
 
 
 def _gib(count: int) -> str:

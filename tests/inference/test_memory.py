@@ -54,6 +54,33 @@ def test_available_memory_is_read():
     assert available is None or available > 0
 
 
+def test_an_address_space_limit_is_the_memory_there_is():
+    """Under ``RLIMIT_AS`` (a benchmark's cap, ``ulimit -v``) an allocation beyond the limit fails in the
+    process, whatever the machine has free: the room under it is what `available_bytes` says, and a
+    refusal names it.  In a child process, the limit 2 GiB above what it maps once imported."""
+    code = """if True:
+        import resource
+        from bayes_rmab.inference import memory
+        mapped = next(int(line.split()[1]) * 1024 for line in open("/proc/self/status") if line.startswith("VmSize:"))
+        resource.setrlimit(resource.RLIMIT_AS, (mapped + 2 * 2**30, resource.RLIM_INFINITY))
+        room = memory.available_bytes()
+        assert 1.9 * 2**30 < room <= 2 * 2**30 or room == memory._meminfo_available(), room
+        need = memory.estimate_memory({"x": (2**30,)}, chains=1, draws=3, data_shape=(1, 1, 1), pointwise=False,
+                                      predictive=False, nuts=False, itemsize=1)
+        try:
+            memory.check_memory(need, method="vi", chains=1, draws=3)
+        except memory.MemoryRefusal as refusal:
+            print(refusal)
+    """
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "this VI fit would hold about 3.00 GiB" in out.stdout
+    assert "RLIMIT_AS" in out.stdout or "MemAvailable" in out.stdout  # the latter on a machine with under 2 GiB free
+
+
 @pytest.fixture(scope="module")
 def small():
     problem = random_rmab(jax.random.key(0), 3, 2, budget=1, discount=0.9)
