@@ -94,6 +94,8 @@ def main(args: argparse.Namespace) -> dict:
         for n_arms, commands in [(n, COMMANDS) for n in args.arms] + [(n, COMMANDS[:2]) for n in args.fit_only_arms]:
             folder = work / f"n{n_arms}"
             if args.only:
+                if "generate" in args.only:
+                    folder.mkdir(parents=True, exist_ok=True)
                 if not folder.is_dir():
                     raise SystemExit(f"--only: {folder} is not there; run the earlier steps with this --folder first")
             else:

@@ -379,6 +379,10 @@ def main(argv: list[str] | None = None, *, exit_on_interrupt: bool | None = None
         print("bayes-rmab: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as error:  # noqa: BLE001: the last line of defence, reported as a bug
+        if _out_of_memory(error):  # a limit met (e.g. RLIMIT_AS): said as such, not as a bug
+            print(f"bayes-rmab {args.command}: error: out of memory: {_one_line(error)}; {_memory_words()}",
+                  file=sys.stderr)
+            return EXIT_ERROR
         if args.traceback:
             traceback.print_exc()
         print(
@@ -428,6 +432,22 @@ def _set_cpu_devices(count: int) -> None:
         jax.config.update("jax_num_cpu_devices", int(count))
     except Exception:  # noqa: BLE001: an older JAX, or a backend already running (then chains vectorise)
         pass
+
+
+def _out_of_memory(error: BaseException) -> bool:
+    """Whether ``error`` is an allocation that failed: Python's MemoryError, or XLA's RESOURCE_EXHAUSTED
+    (raised, not killed, where the process's address space is limited)."""
+    return isinstance(error, MemoryError) or str(error).startswith("RESOURCE_EXHAUSTED")
+
+
+def _memory_words() -> str:
+    """What memory there is now, in words, for an out-of-memory error."""
+    from bayes_rmab.inference import memory
+
+    available, where = memory._available()
+    if available is None:
+        return "the memory this process may use could not be read"
+    return f"{available / 2**30:.2f} GiB {where} now; a smaller cohort, or fewer stored draws (--samples), needs less"
 
 
 def _one_line(error: BaseException) -> str:
