@@ -380,7 +380,7 @@ def main(argv: list[str] | None = None, *, exit_on_interrupt: bool | None = None
         return EXIT_INTERRUPTED
     except Exception as error:  # noqa: BLE001: the last line of defence, reported as a bug
         if _out_of_memory(error):  # a limit met (e.g. RLIMIT_AS): said as such, not as a bug
-            print(f"bayes-rmab {args.command}: error: out of memory: {_one_line(error)}; {_memory_words()}",
+            print(f"bayes-rmab {args.command}: error: out of memory: {_one_line(error)}; {_memory_words(args.command)}",
                   file=sys.stderr)
             return EXIT_ERROR
         if args.traceback:
@@ -440,14 +440,15 @@ def _out_of_memory(error: BaseException) -> bool:
     return isinstance(error, MemoryError) or str(error).startswith("RESOURCE_EXHAUSTED")
 
 
-def _memory_words() -> str:
-    """What memory there is now, in words, for an out-of-memory error."""
+def _memory_words(command: str) -> str:
+    """What memory there is now, in words, for an out-of-memory error of ``command``."""
     from bayes_rmab.inference import memory
 
     available, where = memory._available()
     if available is None:
         return "the memory this process may use could not be read"
-    return f"{available / 2**30:.2f} GiB {where} now; a smaller cohort, or fewer stored draws (--samples), needs less"
+    advice = "; fewer stored draws (--samples) or --method map need less" if command == "fit" else ""
+    return f"{available / 2**30:.2f} GiB {where} now{advice}"
 
 
 def _one_line(error: BaseException) -> str:

@@ -650,6 +650,7 @@ def estimate_prior_strength(counts: np.ndarray, prior_rows: np.ndarray, *, fallb
     over a grid.  Rows with fewer than two observations carry no information about ``w``; when no
     row has two, ``fallback`` is returned.
     """
+    import jax.numpy as jnp
     from jax.scipy.special import gammaln  # scipy is not a dependency of the library
 
     counts = np.asarray(counts, dtype=np.float64)
@@ -658,11 +659,11 @@ def estimate_prior_strength(counts: np.ndarray, prior_rows: np.ndarray, *, fallb
     if not informative.any():
         return float(fallback)
     n, m = counts[informative], np.asarray(prior_rows, dtype=np.float64)[informative]  # (R, M)
-    w = _STRENGTH_GRID[:, None, None]
-    log_likelihood = (gammaln(w[..., 0]) - gammaln(w[..., 0] + totals[informative])).sum(-1) + (
-        gammaln(w * m + n) - gammaln(w * m)
-    ).sum((-1, -2))
-    return float(_STRENGTH_GRID[int(np.argmax(np.asarray(log_likelihood)))])
+    n, m, total = jnp.asarray(n), jnp.asarray(m), jnp.asarray(totals[informative])
+    # one grid value at a time: the (grid, R, M) arrays whole were 1 GiB each at N = 10^6 (issue 23)
+    log_likelihood = [float(jnp.sum(gammaln(w) - gammaln(w + total)) + jnp.sum(gammaln(w * m + n) - gammaln(w * m)))
+                      for w in _STRENGTH_GRID]
+    return float(_STRENGTH_GRID[int(np.argmax(log_likelihood))])
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -346,3 +346,24 @@ def test_logs_to_dataset_records_provenance(tmp_path):
     assert loaded.attrs["expert_method"] == "edit_weeks" and loaded.attrs["expert_seed"] == 2
     assert loaded.attrs["source_logs"].endswith("logs.csv")
     assert loaded.attrs["transitions_prior_strength"] == estimate.prior_strength
+
+
+@pytest.mark.parametrize("strength", [1.0, 8.0, 60.0])
+def test_prior_strength_grid_point_by_point_is_the_broadcast_form(strength):
+    """`estimate_prior_strength` evaluates its grid one value at a time (the (grid, rows, M) arrays were
+    1 GiB each at N = 10^6); against the broadcast form it replaced, written here: the same grid value
+    picked, on Dirichlet-multinomial counts of a known strength."""
+    from jax.scipy.special import gammaln
+
+    from bayes_rmab.workflow.ingest import _STRENGTH_GRID, estimate_prior_strength
+
+    rng = np.random.default_rng(int(strength))
+    prior = rng.dirichlet([2.0, 2.0], size=(400, 2, 2))
+    rows = np.stack([rng.dirichlet(strength * p) for p in prior.reshape(-1, 2)]).reshape(prior.shape)
+    counts = np.stack([rng.multinomial(rng.integers(0, 9), r) for r in rows.reshape(-1, 2)]).reshape(prior.shape)
+    totals = counts.sum(-1)
+    keep = totals >= 2
+    n, m, w = counts[keep].astype(float), prior[keep], _STRENGTH_GRID[:, None, None]
+    broadcast = (gammaln(w[..., 0]) - gammaln(w[..., 0] + totals[keep])).sum(-1) + (
+        gammaln(w * m + n) - gammaln(w * m)).sum((-1, -2))
+    assert estimate_prior_strength(counts, prior) == float(_STRENGTH_GRID[int(np.argmax(np.asarray(broadcast)))])
