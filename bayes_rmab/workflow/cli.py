@@ -435,9 +435,12 @@ def _set_cpu_devices(count: int) -> None:
 
 
 def _out_of_memory(error: BaseException) -> bool:
-    """Whether ``error`` is an allocation that failed: Python's MemoryError, or XLA's RESOURCE_EXHAUSTED
-    (raised, not killed, where the process's address space is limited)."""
-    return isinstance(error, MemoryError) or str(error).startswith("RESOURCE_EXHAUSTED")
+    """Whether ``error`` is an allocation that failed: Python's MemoryError, XLA's RESOURCE_EXHAUSTED
+    (raised, not killed, where the process's address space is limited), or a compiled module that
+    could not be mapped into memory by a lazy import (the same limit met: issue 23's ingest at 10^6)."""
+    text = str(error)
+    return (isinstance(error, MemoryError) or text.startswith("RESOURCE_EXHAUSTED")
+            or (isinstance(error, ImportError) and "failed to map segment" in text))
 
 
 def _memory_words(command: str) -> str:

@@ -401,20 +401,22 @@ def test_bad_numbers_found_before_jax(files, tmp_path, flags):
     assert _heavy_modules_after(code) == "[]"
 
 
-@pytest.mark.parametrize("error", ["xla", "python"])
+@pytest.mark.parametrize("error", ["xla", "python", "import"])
 def test_an_allocation_that_fails_is_said_as_out_of_memory(files, tmp_path, monkeypatch, capsys, error):
-    """Under an address-space limit an allocation fails in the process (XLA's RESOURCE_EXHAUSTED, or
-    MemoryError) instead of the kernel killing it: one line saying so and what memory there is, not a bug
+    """Under an address-space limit an allocation fails in the process (XLA's RESOURCE_EXHAUSTED,
+    MemoryError, a library that cannot be mapped) instead of the kernel killing it: one line saying so and what memory there is, not a bug
     report.  The error is raised by the fit itself here (a real limit would depend on this machine)."""
     import jax
 
     def exhausted(*args, **kwargs):
         if error == "xla":
             raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 4000000000 bytes.")
+        if error == "import":  # what scipy's lazy import said at N = 10^6 under a 6 GiB cap
+            raise ImportError("/x/_sparsetools.so: failed to map segment from shared object")
         raise MemoryError()
 
     monkeypatch.setattr("bayes_rmab.inference.fitting.fit", exhausted)
     dataset, _ = files
     assert main(["fit", str(dataset), "--out", str(tmp_path / "p.nc"), "--method", "vi", "--quiet"]) == cli.EXIT_ERROR
     err = one_line_error(capsys, "bayes-rmab fit: error: out of memory", "GiB")
-    assert error == "python" or "allocating 4000000000 bytes" in err
+    assert error != "xla" or "allocating 4000000000 bytes" in err
