@@ -107,7 +107,7 @@ def next_reviews(dataset: RMABDataset, result, *, queries: int = 30, objective: 
     data = expert_data(problem, trajectories)
     kind = str(result.idata.posterior.attrs.get("kind", "bernoulli"))
     top = next_week_top_k(rewards, data, last_states(dataset), budget=problem.budget, transition_draws=transitions)
-    # in chunks of weeks: the (draws, candidates) probabilities whole were 1.4 GB at N = 100,000 (issue 23)
+    # in chunks of weeks: the (draws, candidates) probabilities whole were 0.7 GB, several times over, at N = 100,000
     design = choose_review_queries(rewards, data, candidates, top, temperature=float(temperature),
                                    transition_draws=transitions, kind=kind, size=queries, objective=objective,
                                    scenarios=scenarios, seed=seed)
