@@ -30,9 +30,9 @@ keep a batch cheap, the greedy search runs over the ``pool`` queries of highest 
 the (D, Q) call probabilities: at N = 100,000 and 26 weeks, Q is 2.6 million and D x Q (67 draws)
 was 0.7 GB in float32, several times over (issue 23: the report peaked at 5.2 GiB).  Each step's
 probabilities need only that step (its soft top-k threshold), so it computes them a fixed-size chunk
-of steps at a time (padded: one compilation), scores
-the chunk's candidates and keeps only the ``pool`` best with their columns; the pool is then that of
-`choose_queries` and so is the greedy batch over it.
+of steps at a time (padded: one compilation), scores the chunk's candidates and keeps only the
+``pool`` best with their columns; the pool is then that of `choose_queries` and so is the greedy
+batch over it.
 """
 
 from __future__ import annotations
