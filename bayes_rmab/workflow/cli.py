@@ -379,6 +379,10 @@ def main(argv: list[str] | None = None, *, exit_on_interrupt: bool | None = None
         print("bayes-rmab: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as error:  # noqa: BLE001: the last line of defence, reported as a bug
+        if _out_of_memory(error):  # a limit met (e.g. RLIMIT_AS): said as such, not as a bug
+            print(f"bayes-rmab {args.command}: error: out of memory: {_one_line(error)}; {_memory_words(args.command)}",
+                  file=sys.stderr)
+            return EXIT_ERROR
         if args.traceback:
             traceback.print_exc()
         print(
@@ -428,6 +432,26 @@ def _set_cpu_devices(count: int) -> None:
         jax.config.update("jax_num_cpu_devices", int(count))
     except Exception:  # noqa: BLE001: an older JAX, or a backend already running (then chains vectorise)
         pass
+
+
+def _out_of_memory(error: BaseException) -> bool:
+    """Whether ``error`` is an allocation that failed: Python's MemoryError, XLA's RESOURCE_EXHAUSTED
+    (raised, not killed, where the process's address space is limited), or a compiled module that
+    could not be mapped into memory by a lazy import (the same limit met: issue 23's ingest at 10^6)."""
+    text = str(error)
+    return (isinstance(error, MemoryError) or text.startswith("RESOURCE_EXHAUSTED")
+            or (isinstance(error, ImportError) and "failed to map segment" in text))
+
+
+def _memory_words(command: str) -> str:
+    """What memory there is now, in words, for an out-of-memory error of ``command``."""
+    from bayes_rmab.inference import memory
+
+    available, where = memory._available()
+    if available is None:
+        return "the memory this process may use could not be read"
+    advice = "; fewer stored draws (--samples) or --method map need less" if command == "fit" else ""
+    return f"{available / 2**30:.2f} GiB {where} now{advice}"
 
 
 def _one_line(error: BaseException) -> str:
