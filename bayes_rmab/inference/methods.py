@@ -128,6 +128,16 @@ class VI:
         (`bayes_rmab.inference.arm_elbo`), so the group level fits the arms' marginal likelihood
         instead of being squeezed where the blocks fit worse; each step costs ``particles`` model
         evaluations.  1: the ELBO
+    correction : None (the guide's draws) or ``"importance"`` (with ``"arm_blocks"`` or ``"coupled"``):
+        the group-level values drawn from a Laplace approximation of their marginal posterior (the arms
+        integrated out by importance sampling over the guide's blocks) and resampled by their importance
+        weights, each arm's block resampled given them (`bayes_rmab.inference.group_resample`); the
+        weights' Pareto k replaces the guide's group-level k in VI's check.  Costs about
+        ``correction_draws x correction_blocks`` model evaluations
+    correction_draws, correction_blocks : the correction's group-level proposal draws and block draws per arm
+    correction_refit_steps, correction_rounds : ``"coupled"`` only: the rounds of refitting the arms'
+        conditionals with the group level drawn from the correction's proposal, and Adam steps in each
+        (one model evaluation each; 0 rounds: the guide's conditionals, one Laplace approximation)
     """
 
     num_steps: int = 2000
@@ -135,10 +145,26 @@ class VI:
     num_samples: int = 500
     guide: str = "arm_blocks"
     particles: int = 1
+    correction: str | None = None
+    correction_draws: int = 1000
+    correction_blocks: int = 8
+    correction_refit_steps: int = 500
+    correction_rounds: int = 2
 
     def __post_init__(self):
         _check_positive_int("VI", "num_steps", self.num_steps)
         _check_positive_int("VI", "particles", self.particles)
+        _check_positive_int("VI", "correction_draws", self.correction_draws)
+        _check_positive_int("VI", "correction_blocks", self.correction_blocks)
+        for name in ("correction_refit_steps", "correction_rounds"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"VI({name}=...) must be a non-negative integer; got {value!r}")
+        if self.correction not in (None, "importance"):
+            raise ValueError(f"VI(correction=...) must be None or 'importance'; got {self.correction!r}")
+        if self.correction is not None and self.guide not in ("coupled", "arm_blocks"):
+            raise ValueError(f"VI(correction={self.correction!r}) needs an arm guide ('coupled' or 'arm_blocks'); "
+                             f"got guide={self.guide!r}")
         _check_positive("VI", "learning_rate", self.learning_rate, optional=False)
         _check_positive_int("VI", "num_samples", self.num_samples)
         if self.guide not in _GUIDES:

@@ -37,6 +37,8 @@ from bayes_rmab.inference.arm_elbo import ArmImportanceELBO
 from bayes_rmab.inference.arm_terms import ArmSplitError
 from bayes_rmab.inference.elbo import OrderedTraceELBO
 from bayes_rmab.inference.estimate import TimeEstimate, compile_seconds, peak_resident_bytes, vi_check_work
+from bayes_rmab.inference.group_resample import (laplace, marginal_terms, proposal_terms, refit_conditionals,
+                                                 resample, resampled_latents, t_draws, t_log_density)
 from bayes_rmab.inference.guides import AutoArmBlockNormal, AutoArmCoupledNormal
 from bayes_rmab.inference.importance import (arm_log_weights, draw_thresholds, group_log_weights, pareto_k,
                                              subset_log_weights)
@@ -45,7 +47,8 @@ from bayes_rmab.inference.modelling import ModelSpec, trace_model
 from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms, to_host
 from bayes_rmab.inference.tracking import Progress, callback_values
 
-__all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_log_weights", "run_vi",
+__all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_log_weights", "vi_correction_terms",
+           "vi_corrected_samples", "run_vi",
            "diagnostic_grid", "diagnostic_arms", "DIAGNOSTIC_DRAWS", "DIAGNOSTIC_ARMS"]
 
 # VI's own check at a default fit (2,000 steps): 1,000 guide draws for the arms' k (each then known to
@@ -227,6 +230,96 @@ def vi_log_weights(key, state, data, context, arms=None, *, model, guide: str = 
     return arm, group, spread
 
 
+# The correction's group-level proposal: the Laplace approximation's Gaussian widened into a t with this
+# many degrees of freedom, so that a tail the Laplace approximation puts too low still gets draws
+CORRECTION_DOF = 7.0
+# The conditionals' refit draws the group level from the proposal widened this much (standard deviations),
+# so that they fit wherever the next proposal may reach
+CORRECTION_WIDEN, REFIT_LEARNING_RATE = 2.0, 0.01
+
+
+def _group_moments(guide, params):
+    """The guide's group-level mean (G,) and Cholesky factor (G, G)."""
+    values = guide._values(params)
+    scale = values[-1]
+    return values[-2], scale if isinstance(guide, AutoArmCoupledNormal) else jax.numpy.diag(scale)
+
+
+@partial(jax.jit, static_argnames=_STATIC + ("grid",))
+def vi_correction_terms(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+                        arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1,
+                        grid: tuple) -> dict:
+    """The group-level correction's proposal and weights (`bayes_rmab.inference.group_resample`), ``grid``
+    = (proposal draws S, block draws L, the t's degrees of freedom, refit steps per round, rounds).
+
+    Each round (``"coupled"`` only) refits the conditionals with the group level drawn from the current
+    proposal, widened by `CORRECTION_WIDEN` (the first round's: the guide's ``q(g)``), then takes the
+    Laplace approximation of ``f`` under them as the next.  -> dict: ``draws`` (S, G), ``log_weights``
+    (S,), ``choices`` (S, N), ``standard`` (L, N, d), ``params`` (the guide's, conditionals refitted),
+    the Laplace ``mode`` (G,) and ``covariance`` (G, G), BFGS's ``iterations``, the guide's group mean
+    ``guide_loc`` and standard deviations ``guide_sd`` (G,)."""
+    num_draws, num_blocks, dof, refit_steps, rounds = grid
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
+    params = svi.get_params(state)
+    terms = dict(arm_sites=arm_sites, arm_factors=arm_factors)
+    block_key, draw_key, choice_key, refit_key = jax.random.split(key, 4)
+    standard, _ = guide_.split(jax.random.normal(block_key, (num_blocks, guide_.latent_dim)))
+
+    loc, tril = _group_moments(guide_, params)
+    sd = jax.numpy.sqrt(jax.numpy.sum(tril**2, axis=1))
+    mode, proposal_tril, iterations = loc, tril, 0
+    covariance = tril @ tril.T
+    for round_key in jax.random.split(refit_key, max(rounds, 1)):
+        if rounds and refit_steps and isinstance(guide_, AutoArmCoupledNormal):
+            params = refit_conditionals(round_key, guide_, params, mode, CORRECTION_WIDEN * proposal_tril, dof, model, data,
+                                        context, num_steps=refit_steps, learning_rate=REFIT_LEARNING_RATE, **terms)
+
+        def log_marginal(group_values, params=params):
+            return marginal_terms(group_values, standard, guide_, params, model, data, context, **terms)[0]
+
+        mode, covariance, iterations = laplace(log_marginal, mode, sd)
+        proposal_tril = jax.numpy.linalg.cholesky(covariance)
+    draws = t_draws(draw_key, mode, proposal_tril, dof, num_draws)
+    log_weights, choices = proposal_terms(choice_key, draws, t_log_density(draws, mode, proposal_tril, dof), standard,
+                                          guide_, params, model, data, context, **terms)
+    return dict(draws=draws, log_weights=log_weights, choices=choices, standard=standard, params=params, mode=mode,
+                covariance=covariance, iterations=iterations, guide_loc=loc, guide_sd=sd)
+
+
+@partial(jax.jit, static_argnames=_STATIC)
+def vi_corrected_samples(params, data, context, draws, choices, standard, *, model, guide: str = "arm_blocks",
+                         learning_rate: float = 0.02, arm_sites: tuple = (), group_sites: tuple = (),
+                         arm_factors: tuple = (), particles: int = 1) -> dict:
+    """The latent sites (site -> (D, ...), constrained) of resampled group draws ``draws`` (D, G) with
+    each arm's chosen block draw ``choices`` (D, N) of ``standard`` (L, N, d), the guide at ``params``."""
+    _, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
+    return guide_._unpack_and_constrain(resampled_latents(draws, choices, standard, guide_, params), params)
+
+
+def _correct(key, state, data, context, method: VI, static: dict, progress_bar: bool) -> tuple[dict, dict]:
+    """``method.num_samples`` corrected draws (name -> (1, D, ...)) and what the history keeps of it."""
+    terms_key, resample_key = jax.random.split(key)
+    grid = (method.correction_draws, method.correction_blocks, CORRECTION_DOF, method.correction_refit_steps,
+            method.correction_rounds)
+    start = time.perf_counter()
+    with Progress(1, progress_bar, "vi's group-level correction") as bar:
+        out = to_host(vi_correction_terms(terms_key, state, data, context, grid=grid, **static))
+        bar.update(1)
+    u = float(jax.random.uniform(resample_key))
+    index, k, ess = resample(u, out["log_weights"], method.num_samples)
+    samples = vi_corrected_samples(out["params"], data, context, out["draws"][index], out["choices"][index], out["standard"],
+                                   **static)
+    samples = {name: np.asarray(value)[None] for name, value in to_host(samples).items()}
+    laplace_sd = np.sqrt(np.diag(np.asarray(out["covariance"])))
+    attrs = dict(correction="importance", correction_draws=grid[0], correction_blocks=grid[1], correction_dof=grid[2],
+                 correction_refit_steps=grid[3], correction_rounds=grid[4],
+                 correction_pareto_k=round(k, 4), correction_ess=round(ess, 1),
+                 laplace_iterations=int(out["iterations"]),
+                 laplace_sd_over_guide_median=round(float(np.median(laplace_sd / np.asarray(out["guide_sd"]))), 3),
+                 correction_seconds=round(time.perf_counter() - start, 3))
+    return samples, attrs
+
+
 # --- the driver of fit(method=VI()) ----------------------------------------------------------------------
 _CHUNK = 250  # equal chunks: one compilation, a moving bar
 
@@ -245,6 +338,7 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
     init_values = spec.start_values(data, context)
     data, (context, init_values) = shard_inputs(data, (context, init_values), mesh)
     init_key, sample_key, check_key = jax.random.split(key, 3)
+    correct_key = jax.random.fold_in(key, 3)  # not a fourth split: the other keys stay those of earlier fits
     static = dict(model=spec.model, guide=method.guide, learning_rate=method.learning_rate, arm_sites=spec.arm_sites(data),
                   group_sites=spec.group_sites(data), arm_factors=spec.arm_factors(data), particles=method.particles)
     state = shard_leading_arms(vi_init(init_key, data, context, init_values, **static), mesh, data.shape[-1])
@@ -304,6 +398,12 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
                     pareto_subset=(f"k of {arms.size:,} of {n_arms:,} arms, drawn at random; their decisions at the "
                                    f"mean thresholds of {THRESHOLD_DRAWS} guide draws"),
                     pareto_threshold_spread=float(spread))
+    if method.correction == "importance":  # the guide's draws replaced; its group-level k kept beside the correction's
+        samples, attrs = _correct(correct_key, state, data, context, method, static, progress_bar)
+        history["attrs"].update(attrs)
+        if "group_pareto_k" in history:
+            history["guide_group_pareto_k"] = history["group_pareto_k"]
+        history["group_pareto_k"] = attrs["correction_pareto_k"]
     if callback is not None:
         history["tracked"] = {name: np.concatenate([np.asarray(t[name]) for t in tracked]) for name in tracked[0]}
     return samples, history
