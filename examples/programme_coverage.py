@@ -25,7 +25,8 @@ standard errors are over datasets (arms of one dataset share their data).  Each 
 row to ``coverage_runs.csv`` and a rerun skips the fits already there, so a long study can be stopped
 and resumed, or split over processes (``--worker i --workers n``).  VI rows also hold VI's own
 diagnostic: ``khat_share`` (the share of arms whose Pareto k is above 0.7), ``khat_max`` and
-``group_khat`` (the group level's k).
+``group_khat`` (the group level's k: with ``--vi-correction``, the correction's importance weights' k, the guide's in
+``guide_group_khat``, and ``correction_ess`` their effective sample size).
 
     python examples/programme_coverage.py --datasets 20                  # every configuration, NUTS
     python examples/programme_coverage.py --datasets 20 --methods vi
@@ -62,7 +63,7 @@ CONFIGS = {
 DEFAULT = "hierarchical+help"
 FIELDS = ("dataset", "method", "config", "transitions", "calls_help", "kind", "arm_coverage", "arm_width",
           "group_coverage", "group_width", "group_values", "divergences", "max_rhat", "problems", "seconds", "calls",
-          "calls_engaged", "khat_share", "khat_max", "group_khat")
+          "calls_engaged", "khat_share", "khat_max", "group_khat", "guide_group_khat", "correction_ess")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -79,6 +80,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="VI's guide (default: VI()'s own); VI other than the default is recorded as method 'vi:<guide>/<particles>'")
     parser.add_argument("--vi-particles", type=int, default=None,
                         help="VI's per-arm importance particles (default: VI()'s own); recorded in the method as '<guide>/<particles>'")
+    parser.add_argument("--vi-correction", choices=("importance",), default=None,
+                        help="VI's group-level correction (VI(correction=...)); recorded in the method as '+is(<draws>x<blocks>,r<rounds>)'")
+    parser.add_argument("--vi-correction-draws", type=int, default=None)
+    parser.add_argument("--vi-correction-blocks", type=int, default=None)
+    parser.add_argument("--vi-correction-rounds", type=int, default=None)
     parser.add_argument("--chains", type=int, default=2, help="NUTS chains")
     parser.add_argument("--warmup", type=int, default=500)
     parser.add_argument("--samples", type=int, default=500, help="NUTS draws per chain (NUTS()'s own: 4 x (500 + 1000))")
@@ -168,19 +174,24 @@ def khat_columns(result) -> dict:
     0.7 and the largest k; empty for NUTS."""
     history = result.idata.get("fit_history")
     if history is None or "pareto_k" not in history:
-        return dict(khat_share="", khat_max="", group_khat="")
+        return dict(khat_share="", khat_max="", group_khat="", guide_group_khat="", correction_ess="")
     khat = np.asarray(history["pareto_k"], dtype=float)
     group = float(history["group_pareto_k"]) if "group_pareto_k" in history else float("nan")
+    guide_group = float(history["guide_group_pareto_k"]) if "guide_group_pareto_k" in history else ""
     return dict(khat_share=round(float(np.mean(~(khat <= 0.7))), 3), khat_max=round(float(np.max(khat)), 3),
-                group_khat=round(group, 3))
+                group_khat=round(group, 3), guide_group_khat=guide_group if guide_group == "" else round(guide_group, 3),
+                correction_ess=history.attrs.get("correction_ess", ""))
 
 
 def method_for(name, config, args):
     import bayes_rmab as br
 
     if name == "vi":
-        options = {name: value for name, value in (("guide", args.vi_guide), ("particles", args.vi_particles))
-                   if value is not None}
+        options = {name: value for name, value in (
+            ("guide", args.vi_guide), ("particles", args.vi_particles), ("correction", getattr(args, "vi_correction", None)),
+            ("correction_draws", getattr(args, "vi_correction_draws", None)),
+            ("correction_blocks", getattr(args, "vi_correction_blocks", None)),
+            ("correction_rounds", getattr(args, "vi_correction_rounds", None))) if value is not None}
         return br.VI(**options)
     return br.NUTS(num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples)
 
@@ -191,6 +202,10 @@ def method_label(name, args) -> str:
 
     default = br.VI()
     guide, particles = getattr(args, "vi_guide", None), getattr(args, "vi_particles", None)
+    if getattr(args, "vi_correction", None) is not None and name == "vi":
+        method = method_for(name, None, args)
+        return (f"vi:{method.guide}/{method.particles}+is({method.correction_draws}x{method.correction_blocks},"
+                f"r{method.correction_rounds})")
     if name != "vi" or (guide in (None, default.guide) and particles in (None, default.particles)):
         return name
     return f"vi:{guide or default.guide}/{particles or default.particles}"

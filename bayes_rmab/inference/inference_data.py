@@ -219,8 +219,9 @@ def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, 
             # above `vi.DIAGNOSTIC_ARMS` arms, those of a random subset (`fit_history.attrs["pareto_subset"]`)
             checked = labels["arm"] if "pareto_arms" not in history else np.asarray(labels["arm"])[history["pareto_arms"]]
             variables["pareto_k"] = xr.DataArray(np.asarray(history["pareto_k"]), dims=["arm"], coords={"arm": checked})
-        if "group_pareto_k" in history:
-            variables["group_pareto_k"] = ((), float(history["group_pareto_k"]))
+        for name in ("group_pareto_k", "guide_group_pareto_k"):  # the second: the guide's, when VI corrected it
+            if name in history:
+                variables[name] = ((), float(history[name]))
         for name, values in history.get("tracked", {}).items():
             values = np.asarray(values)
             variables[name] = (("epoch_with_start",) + tuple(f"{name}_dim_{i}" for i in range(values.ndim - 1)), values)

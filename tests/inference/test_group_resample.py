@@ -136,3 +136,67 @@ def test_nested_importance_resampling_recovers_a_closed_form_group_posterior():
     assert abs(good.mean() - mean) < 0.15 * sd and abs(good.std() / sd - 1) < 0.1 and k < 0.7
     poor, _ = resampled(g + 0.2 + 0 * y, 0.9)
     assert abs(poor.mean() - mean) > sd
+
+
+def test_marginal_terms_is_the_streamed_group_ratio_plus_the_guides_density():
+    """`marginal_terms`' f(g) at 3 block draws equals `importance.group_log_weights_at` (the streamed
+    group-level ratio, itself tested against the one-shot form and NumPyro's joint density) plus the
+    guide's group-level log density, to 1e-9 relative; its per-arm ratios are `arm_terms`' at each block
+    draw minus the block's density, written out."""
+    from numpyro.infer import SVI, Trace_ELBO, init_to_median
+    from numpyro.optim import Adam
+    from test_importance import N_ARMS, logged as make_logged, setup
+
+    from bayes_rmab.inference.arm_terms import arm_terms
+    from bayes_rmab.inference.group_resample import marginal_terms
+    from bayes_rmab.inference.guides import AutoArmCoupledNormal
+    from bayes_rmab.inference.importance import conditional_blocks, group_log_weights_at, unpack
+
+    spec, data, context = setup(make_logged.__wrapped__(), "hierarchical", "fixed", "bernoulli")
+    sites = dict(arm_sites=spec.arm_sites(data), arm_factors=spec.arm_factors(data))
+    guide = AutoArmCoupledNormal(spec.model, arm_sites=sites["arm_sites"], n_arms=N_ARMS, groups=context.groups,
+                                 group_sites=spec.group_sites(data), init_loc_fn=init_to_median)
+    svi = SVI(spec.model, guide, Adam(0.01), Trace_ELBO())
+    params = svi.get_params(svi.init(jax.random.key(0), data, context))
+    rng = np.random.default_rng(4)
+    params = {name: value + (0.5 * rng.normal(size=value.shape) if name.endswith("coupling") else 0)
+              for name, value in params.items()}
+    _, globals_ = guide.split(guide.get_posterior(params).sample(jax.random.key(1), (2,)))
+    standard, _ = guide.split(jax.random.normal(jax.random.key(2), (3, guide.latent_dim)))
+    f = jax.jit(lambda g: marginal_terms(g, standard, guide, params, spec.model, data, context, **sites))
+    streamed = group_log_weights_at(globals_, standard, guide, params, spec.model, data, context, **sites)
+    for s in range(2):
+        value, arms = f(globals_[s])
+        np.testing.assert_allclose(value, streamed[s] + guide.global_log_density(params, globals_[s]), rtol=1e-9)
+        blocks, log_q = conditional_blocks(guide, params, globals_[s], standard)
+        for l in range(3):
+            terms = arm_terms(spec.model, unpack(guide, guide.join(blocks[l], globals_[s])), data, context, **sites)
+            np.testing.assert_allclose(arms[l], terms.arms - log_q[l], rtol=1e-9)
+
+
+@pytest.mark.slow  # about 30 s of compiling
+def test_vi_with_the_correction_replaces_the_draws_and_keeps_both_checks():
+    """fit(VI(guide="coupled", correction="importance")) on 12 arms: num_samples draws, the correction's
+    Pareto k in ``group_pareto_k`` (what the check judges), the guide's in ``guide_group_pareto_k``, and
+    the correction's settings and effective sample size in the history's attributes."""
+    import bayes_rmab as br
+    from test_importance import logged as make_logged
+
+    dataset = make_logged.__wrapped__()
+    method = br.VI(num_steps=1000, guide="coupled", num_samples=50, correction="importance", correction_draws=100,
+                   correction_blocks=2, correction_rounds=1, correction_refit_steps=20)
+    result = br.fit(dataset, model="hierarchical", method=method, temperature=0.1, seed=0, progress_bar=False)
+    history = result.idata.fit_history
+    assert result.reward_draws().shape[0] == 50
+    assert history.attrs["correction"] == "importance" and history.attrs["correction_draws"] == 100
+    assert float(history["group_pareto_k"]) == history.attrs["correction_pareto_k"]
+    assert "guide_group_pareto_k" in history and 0 < history.attrs["correction_ess"] <= 100
+
+
+def test_the_correction_needs_an_arm_guide():
+    import bayes_rmab as br
+
+    with pytest.raises(ValueError, match="arm guide"):
+        br.VI(guide="normal", correction="importance")
+    with pytest.raises(ValueError, match="correction"):
+        br.VI(correction="psis")
