@@ -25,8 +25,8 @@ standard errors are over datasets (arms of one dataset share their data).  Each 
 row to ``coverage_runs.csv`` and a rerun skips the fits already there, so a long study can be stopped
 and resumed, or split over processes (``--worker i --workers n``).  VI rows also hold VI's own
 diagnostic: ``khat_share`` (the share of arms whose Pareto k is above 0.7), ``khat_max`` and
-``group_khat`` (the group level's k: with ``--vi-correction``, the correction's importance weights' k, the guide's in
-``guide_group_khat``, and ``correction_ess`` their effective sample size).
+``group_khat`` (the group level's k); with ``--vi-correction``, ``correction_khat`` and
+``correction_ess``: the Pareto k and effective sample size of the correction's importance weights.
 
     python examples/programme_coverage.py --datasets 20                  # every configuration, NUTS
     python examples/programme_coverage.py --datasets 20 --methods vi
@@ -63,7 +63,7 @@ CONFIGS = {
 DEFAULT = "hierarchical+help"
 FIELDS = ("dataset", "method", "config", "transitions", "calls_help", "kind", "arm_coverage", "arm_width",
           "group_coverage", "group_width", "group_values", "divergences", "max_rhat", "problems", "seconds", "calls",
-          "calls_engaged", "khat_share", "khat_max", "group_khat", "guide_group_khat", "correction_ess")
+          "calls_engaged", "khat_share", "khat_max", "group_khat", "correction_khat", "correction_ess")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -174,12 +174,12 @@ def khat_columns(result) -> dict:
     0.7 and the largest k; empty for NUTS."""
     history = result.idata.get("fit_history")
     if history is None or "pareto_k" not in history:
-        return dict(khat_share="", khat_max="", group_khat="", guide_group_khat="", correction_ess="")
+        return dict(khat_share="", khat_max="", group_khat="", correction_khat="", correction_ess="")
     khat = np.asarray(history["pareto_k"], dtype=float)
     group = float(history["group_pareto_k"]) if "group_pareto_k" in history else float("nan")
-    guide_group = float(history["guide_group_pareto_k"]) if "guide_group_pareto_k" in history else ""
+    correction = float(history["correction_pareto_k"]) if "correction_pareto_k" in history else ""
     return dict(khat_share=round(float(np.mean(~(khat <= 0.7))), 3), khat_max=round(float(np.max(khat)), 3),
-                group_khat=round(group, 3), guide_group_khat=guide_group if guide_group == "" else round(guide_group, 3),
+                group_khat=round(group, 3), correction_khat=correction if correction == "" else round(correction, 3),
                 correction_ess=history.attrs.get("correction_ess", ""))
 
 

@@ -37,7 +37,8 @@ def diagnose(idata, method: str, *, skip=()) -> list[Problem]:
     is not finite, or an ELBO whose mean over the last tenth of the steps differs from the tenth
     before by more than its Monte Carlo noise allows (3 standard errors) and by more than 0.1%; or a
     per-arm Pareto k (``fit_history["pareto_k"]``) above 0.7 for more than 20% of the arms, or a
-    group-level one (``group_pareto_k``) above 0.7.
+    group-level one (``group_pareto_k``) above 0.7, or, after ``VI(correction="importance")``, the
+    correction's (``correction_pareto_k``) above 0.7.
     """
     if method == "nuts":
         return _diagnose_nuts(idata, skip)
@@ -55,6 +56,11 @@ def diagnose(idata, method: str, *, skip=()) -> list[Problem]:
         group = float(history["group_pareto_k"]) if "group_pareto_k" in history else None
         problems += khat_problems(np.asarray(history["pareto_k"]), arms, group,
                                   of_arms=history.attrs.get("pareto_arms_total"))
+    if "correction_pareto_k" in history and not float(history["correction_pareto_k"]) <= KHAT_BAD:
+        k = float(history["correction_pareto_k"])
+        problems.append(Problem(
+            "vi_khat", f"VI's group-level correction fails its own check (Pareto k {k:.2f} > {KHAT_BAD}): its "
+            "intervals are not to be trusted; fit with NUTS", "correction_pareto_k"))
     return problems
 
 

@@ -219,7 +219,7 @@ def to_inference_data(spec: ModelSpec, data, context, samples, *, sample_stats, 
             # above `vi.DIAGNOSTIC_ARMS` arms, those of a random subset (`fit_history.attrs["pareto_subset"]`)
             checked = labels["arm"] if "pareto_arms" not in history else np.asarray(labels["arm"])[history["pareto_arms"]]
             variables["pareto_k"] = xr.DataArray(np.asarray(history["pareto_k"]), dims=["arm"], coords={"arm": checked})
-        for name in ("group_pareto_k", "guide_group_pareto_k"):  # the second: the guide's, when VI corrected it
+        for name in ("group_pareto_k", "correction_pareto_k"):  # the second: VI's group-level correction's
             if name in history:
                 variables[name] = ((), float(history[name]))
         for name, values in history.get("tracked", {}).items():

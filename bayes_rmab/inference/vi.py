@@ -398,12 +398,14 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
                     pareto_subset=(f"k of {arms.size:,} of {n_arms:,} arms, drawn at random; their decisions at the "
                                    f"mean thresholds of {THRESHOLD_DRAWS} guide draws"),
                     pareto_threshold_spread=float(spread))
-    if method.correction == "importance":  # the guide's draws replaced; its group-level k kept beside the correction's
+    if method.correction == "importance":
+        # the guide's draws replaced.  Its group-level k stays what the check judges, with the correction's
+        # beside it: the correction's k compares its proposal with the marginal as the guide's conditionals
+        # estimate it, so it cannot see those conditionals' own error (on the programme study it passed
+        # fits that undercovered, where the guide's k failed them)
         samples, attrs = _correct(correct_key, state, data, context, method, static, progress_bar)
         history["attrs"].update(attrs)
-        if "group_pareto_k" in history:
-            history["guide_group_pareto_k"] = history["group_pareto_k"]
-        history["group_pareto_k"] = attrs["correction_pareto_k"]
+        history["correction_pareto_k"] = attrs["correction_pareto_k"]
     if callback is not None:
         history["tracked"] = {name: np.concatenate([np.asarray(t[name]) for t in tracked]) for name in tracked[0]}
     return samples, history

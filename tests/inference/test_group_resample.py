@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.group_resample import (fd_hessian, laplace, resample, systematic_indices, t_draws,
                                                  t_log_density)
 
@@ -176,9 +177,9 @@ def test_marginal_terms_is_the_streamed_group_ratio_plus_the_guides_density():
 
 @pytest.mark.slow  # about 30 s of compiling
 def test_vi_with_the_correction_replaces_the_draws_and_keeps_both_checks():
-    """fit(VI(guide="coupled", correction="importance")) on 12 arms: num_samples draws, the correction's
-    Pareto k in ``group_pareto_k`` (what the check judges), the guide's in ``guide_group_pareto_k``, and
-    the correction's settings and effective sample size in the history's attributes."""
+    """fit(VI(guide="coupled", correction="importance")) on 12 arms: num_samples draws, the guide's
+    group-level Pareto k in ``group_pareto_k``, the correction's in ``correction_pareto_k`` (both judged),
+    and the correction's settings and effective sample size in the history's attributes."""
     import bayes_rmab as br
     from test_importance import logged as make_logged
 
@@ -189,8 +190,8 @@ def test_vi_with_the_correction_replaces_the_draws_and_keeps_both_checks():
     history = result.idata.fit_history
     assert result.reward_draws().shape[0] == 50
     assert history.attrs["correction"] == "importance" and history.attrs["correction_draws"] == 100
-    assert float(history["group_pareto_k"]) == history.attrs["correction_pareto_k"]
-    assert "guide_group_pareto_k" in history and 0 < history.attrs["correction_ess"] <= 100
+    assert float(history["correction_pareto_k"]) == history.attrs["correction_pareto_k"]
+    assert "group_pareto_k" in history and 0 < history.attrs["correction_ess"] <= 100
 
 
 def test_the_correction_needs_an_arm_guide():
@@ -200,3 +201,18 @@ def test_the_correction_needs_an_arm_guide():
         br.VI(guide="normal", correction="importance")
     with pytest.raises(ValueError, match="correction"):
         br.VI(correction="psis")
+
+
+def test_a_failed_correction_is_a_problem():
+    """``correction_pareto_k`` above 0.7 in the history is a ``vi_khat`` problem on that quantity; at or below, none."""
+    import xarray as xr
+
+    from bayes_rmab.inference.diagnose import diagnose
+
+    def problems(k):
+        history = xr.Dataset({"loss": ("epoch", np.linspace(10, 9, 200) ** 0 * 9.0), "correction_pareto_k": ((), k)})
+        idata = az.InferenceData(fit_history=history)
+        return [(p.code, p.quantity) for p in diagnose(idata, "vi")]
+
+    assert problems(0.9) == [("vi_khat", "correction_pareto_k")]
+    assert problems(0.5) == []
