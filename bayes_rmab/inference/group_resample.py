@@ -77,20 +77,23 @@ def fd_hessian(gradient, x: Array, steps: Array) -> Array:
     return 0.5 * (hessian + hessian.T)
 
 
-def laplace(log_density, start: Array, steps: Array, *, max_iter: int = 100,
+def laplace(log_density, start: Array, steps: Array, *, fallback: Array | None = None, max_iter: int = 100,
             max_sd: float = 10.0) -> tuple[Array, Array, Array]:
     """Mode and covariance of a Gaussian fitted to ``log_density`` ((G,) -> ()) at its mode.
 
     The mode by BFGS from ``start`` (G,) (``start`` itself if BFGS ends where the density is not
     finite); the covariance the inverse of the negative Hessian (`fd_hessian`, ``steps`` (G,)), its
     eigenvalues held at or above ``1 / max_sd**2`` (a flat or convex direction gets standard deviation
-    ``max_sd``, the scale of a weak prior in the unconstrained space).  -> (mode (G,), covariance (G, G),
+    ``max_sd``, the scale of a weak prior in the unconstrained space).  An entry of the Hessian that is
+    not finite (a step reached group values where some arm is not indexable: a density of zero) is
+    taken from ``fallback`` (G, G), a precision matrix, else zero.  -> (mode (G,), covariance (G, G),
     BFGS's iterations ())"""
     result = jax.scipy.optimize.minimize(lambda x: -log_density(x), start, method="BFGS",
                                          options=dict(maxiter=max_iter))
     ok = jnp.isfinite(result.fun) & jnp.all(jnp.isfinite(result.x))
     mode = jnp.where(ok, result.x, start)
     precision = -fd_hessian(jax.grad(log_density), mode, steps)
+    precision = jnp.where(jnp.isfinite(precision), precision, 0.0 if fallback is None else fallback)
     values, vectors = jnp.linalg.eigh(precision)
     values = jnp.maximum(jnp.where(jnp.isfinite(values), values, 0.0), 1.0 / max_sd**2)
     return mode, (vectors / values) @ vectors.T, result.nit

@@ -236,6 +236,7 @@ CORRECTION_DOF = 7.0
 # The conditionals' refit draws the group level from the proposal widened this much (standard deviations),
 # so that they fit wherever the next proposal may reach
 CORRECTION_WIDEN, REFIT_LEARNING_RATE = 2.0, 0.01
+CORRECTION_STEP = 0.25  # the Laplace approximation's difference steps, in the guide's standard deviations
 
 
 def _group_moments(guide, params):
@@ -269,6 +270,7 @@ def vi_correction_terms(key, state, data, context, *, model, guide: str = "arm_b
     sd = jax.numpy.sqrt(jax.numpy.sum(tril**2, axis=1))
     mode, proposal_tril, iterations = loc, tril, 0
     covariance = tril @ tril.T
+    guide_precision = jax.numpy.linalg.inv(covariance)
     for round_key in jax.random.split(refit_key, max(rounds, 1)):
         if rounds and refit_steps and isinstance(guide_, AutoArmCoupledNormal):
             params = refit_conditionals(round_key, guide_, params, mode, CORRECTION_WIDEN * proposal_tril, dof, model, data,
@@ -277,7 +279,9 @@ def vi_correction_terms(key, state, data, context, *, model, guide: str = "arm_b
         def log_marginal(group_values, params=params):
             return marginal_terms(group_values, standard, guide_, params, model, data, context, **terms)[0]
 
-        mode, covariance, iterations = laplace(log_marginal, mode, sd)
+        # steps of a quarter of the guide's standard deviations: a whole one reached, at N = 999, group
+        # values where some arm is not indexable (a gradient that is not finite)
+        mode, covariance, iterations = laplace(log_marginal, mode, CORRECTION_STEP * sd, fallback=guide_precision)
         proposal_tril = jax.numpy.linalg.cholesky(covariance)
     draws = t_draws(draw_key, mode, proposal_tril, dof, num_draws)
     log_weights, choices = proposal_terms(choice_key, draws, t_log_density(draws, mode, proposal_tril, dof), standard,
@@ -307,6 +311,9 @@ def _correct(key, state, data, context, method: VI, static: dict, progress_bar: 
         bar.update(1)
     u = float(jax.random.uniform(resample_key))
     index, k, ess = resample(u, out["log_weights"], method.num_samples)
+    if not np.isfinite(k):  # no proposal draw inside the support: the guide's draws stay, and the check says so
+        return None, dict(correction="importance", correction_pareto_k=k, correction_ess=0.0,
+                          correction_seconds=round(time.perf_counter() - start, 3))
     samples = vi_corrected_samples(out["params"], data, context, out["draws"][index], out["choices"][index], out["standard"],
                                    **static)
     samples = {name: np.asarray(value)[None] for name, value in to_host(samples).items()}
@@ -403,7 +410,8 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
         # beside it: the correction's k compares its proposal with the marginal as the guide's conditionals
         # estimate it, so it cannot see those conditionals' own error (on the programme study it passed
         # fits that undercovered, where the guide's k failed them)
-        samples, attrs = _correct(correct_key, state, data, context, method, static, progress_bar)
+        corrected, attrs = _correct(correct_key, state, data, context, method, static, progress_bar)
+        samples = samples if corrected is None else corrected
         history["attrs"].update(attrs)
         history["correction_pareto_k"] = attrs["correction_pareto_k"]
     if callback is not None:

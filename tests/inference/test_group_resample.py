@@ -71,6 +71,16 @@ def test_laplace_floors_a_flat_direction():
     np.testing.assert_allclose(np.diag(covariance), [1.0, 100.0], rtol=1e-6)
 
 
+def test_laplace_takes_a_nonfinite_hessian_entry_from_the_fallback():
+    """Steps of 0.1 to where the gradient is NaN (beyond |x_1| = 0.05): the Hessian's x_1 entries are
+    taken from the fallback precision (4: variance 1/4), the others stay exact (variance 1), no NaN."""
+    def f(x):
+        return -0.5 * x[0] ** 2 - 3.0 * x[1] ** 2 + 0.0 * jnp.sqrt(0.05 - jnp.abs(x[1]))
+
+    _, covariance, _ = laplace(f, jnp.asarray([0.5, 0.0]), jnp.full(2, 0.1), fallback=jnp.diag(jnp.asarray([1.0, 4.0])))
+    np.testing.assert_allclose(np.diag(covariance), [1.0, 0.25], rtol=1e-6)
+
+
 def test_systematic_resampling_counts_are_floor_or_ceil():
     rng = np.random.default_rng(1)
     for _ in range(20):
