@@ -43,7 +43,7 @@ from bayes_rmab.inference._arviz import az
 from bayes_rmab.inference.arm_terms import arm_terms
 from bayes_rmab.inference.importance import conditional_blocks, unpack
 
-__all__ = ["marginal_terms", "laplace", "fd_hessian", "t_draws", "t_log_density", "proposal_terms", "resample",
+__all__ = ["marginal_terms", "laplace", "cholesky_or", "fd_hessian", "t_draws", "t_log_density", "proposal_terms", "resample",
            "resampled_latents", "systematic_indices"]
 
 
@@ -96,7 +96,17 @@ def laplace(log_density, start: Array, steps: Array, *, fallback: Array | None =
     precision = jnp.where(jnp.isfinite(precision), precision, 0.0 if fallback is None else fallback)
     values, vectors = jnp.linalg.eigh(precision)
     values = jnp.maximum(jnp.where(jnp.isfinite(values), values, 0.0), 1.0 / max_sd**2)
-    return mode, (vectors / values) @ vectors.T, result.nit
+    covariance = (vectors / values) @ vectors.T
+    return mode, 0.5 * (covariance + covariance.T), result.nit
+
+
+def cholesky_or(covariance: Array, fallback: Array) -> Array:
+    """The Cholesky factor of ``covariance`` (G, G) with a jitter of 1e-6 of its mean variance on the
+    diagonal (a covariance rebuilt from eigenvalues 10^4 apart, in float32, is not always positive
+    definite to the last bit: at N = 999 its factor came out NaN), else ``fallback`` (G, G)."""
+    jitter = 1e-6 * jnp.mean(jnp.diag(covariance)) * jnp.eye(covariance.shape[0], dtype=covariance.dtype)
+    tril = jnp.linalg.cholesky(covariance + jitter)
+    return jnp.where(jnp.all(jnp.isfinite(tril)), tril, fallback)
 
 
 def t_draws(key, loc: Array, scale_tril: Array, dof: float, num: int) -> Array:

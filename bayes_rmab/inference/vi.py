@@ -37,7 +37,7 @@ from bayes_rmab.inference.arm_elbo import ArmImportanceELBO
 from bayes_rmab.inference.arm_terms import ArmSplitError
 from bayes_rmab.inference.elbo import OrderedTraceELBO
 from bayes_rmab.inference.estimate import TimeEstimate, compile_seconds, peak_resident_bytes, vi_check_work
-from bayes_rmab.inference.group_resample import (laplace, marginal_terms, proposal_terms, refit_conditionals,
+from bayes_rmab.inference.group_resample import (cholesky_or, laplace, marginal_terms, proposal_terms, refit_conditionals,
                                                  resample, resampled_latents, t_draws, t_log_density)
 from bayes_rmab.inference.guides import AutoArmBlockNormal, AutoArmCoupledNormal
 from bayes_rmab.inference.importance import (arm_log_weights, draw_thresholds, group_log_weights, pareto_k,
@@ -282,7 +282,7 @@ def vi_correction_terms(key, state, data, context, *, model, guide: str = "arm_b
         # steps of a quarter of the guide's standard deviations: a whole one reached, at N = 999, group
         # values where some arm is not indexable (a gradient that is not finite)
         mode, covariance, iterations = laplace(log_marginal, mode, CORRECTION_STEP * sd, fallback=guide_precision)
-        proposal_tril = jax.numpy.linalg.cholesky(covariance)
+        proposal_tril = cholesky_or(covariance, CORRECTION_WIDEN * tril)
     draws = t_draws(draw_key, mode, proposal_tril, dof, num_draws)
     log_weights, choices = proposal_terms(choice_key, draws, t_log_density(draws, mode, proposal_tril, dof), standard,
                                           guide_, params, model, data, context, **terms)

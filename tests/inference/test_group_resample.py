@@ -226,3 +226,12 @@ def test_a_failed_correction_is_a_problem():
 
     assert problems(0.9) == [("vi_khat", "correction_pareto_k")]
     assert problems(0.5) == []
+
+
+def test_cholesky_or_falls_back_only_when_the_factor_fails():
+    from bayes_rmab.inference.group_resample import cholesky_or
+
+    covariance = jnp.asarray([[2.0, 0.5], [0.5, 1.0]])
+    np.testing.assert_allclose(cholesky_or(covariance, jnp.eye(2)) @ cholesky_or(covariance, jnp.eye(2)).T, covariance,
+                               rtol=1e-5)  # the jitter: 1e-6 of the mean variance
+    np.testing.assert_array_equal(cholesky_or(jnp.asarray([[1.0, 2.0], [2.0, 1.0]]), 3 * jnp.eye(2)), 3 * jnp.eye(2))
