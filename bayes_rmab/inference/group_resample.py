@@ -30,6 +30,13 @@ does, not with the noise of each estimate) the target is the posterior with each
 likelihood replaced by its ``L``-draw estimate at those ``eps``, whose error is small where the
 conditionals fit (VI's per-arm check).  Cost: ``S L`` model evaluations and a few hundred gradients
 of ``f`` (``L`` evaluations each), all O(N).
+
+Where the conditionals do not fit, that error is the correction's limit, and its own Pareto k (of the
+weights against ``f``) cannot see it: on the programme study (README, "And VI?") the guide's
+conditionals, fitted where its squeezed ``q(g)`` lies, underestimate the arms' marginal likelihoods
+at group values a few guide standard deviations out (estimates from 8 and 128 block draws 4 nats
+apart at 2 standard deviations, 10 at 4, medians), so ``f`` is itself too narrow, less so with more
+blocks; VI's check keeps judging the guide's group-level k beside the correction's.
 """
 
 from __future__ import annotations
