@@ -132,7 +132,8 @@ class VI:
         the group-level values drawn from a Laplace approximation of their marginal posterior (the arms
         integrated out by importance sampling over the guide's blocks) and resampled by their importance
         weights, each arm's block resampled given them (`bayes_rmab.inference.group_resample`); the
-        weights' Pareto k replaces the guide's group-level k in VI's check.  Costs about
+        weights' Pareto k is judged beside the guide's group-level k (it cannot see the error of the
+        guide's conditionals, which limits the correction: README, "And VI?").  Costs about
         ``correction_draws x correction_blocks`` model evaluations
     correction_draws, correction_blocks : the correction's group-level proposal draws and block draws per arm
     correction_refit_steps, correction_rounds : ``"coupled"`` only: the rounds of refitting the arms'
