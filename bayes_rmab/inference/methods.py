@@ -138,7 +138,8 @@ class VI:
     correction_draws, correction_blocks : the correction's group-level proposal draws and block draws per arm
     correction_refit_steps, correction_rounds : ``"coupled"`` only: the rounds of refitting the arms'
         conditionals with the group level drawn from the correction's proposal, and Adam steps in each
-        (one model evaluation each; 0 rounds: the guide's conditionals, one Laplace approximation)
+        (one model evaluation each; 0 rounds, the default: the guide's conditionals, one Laplace
+        approximation; 2 rounds covered less at N = 45: README, "And VI?")
     """
 
     num_steps: int = 2000
@@ -150,7 +151,7 @@ class VI:
     correction_draws: int = 1000
     correction_blocks: int = 8
     correction_refit_steps: int = 500
-    correction_rounds: int = 2
+    correction_rounds: int = 0
 
     def __post_init__(self):
         _check_positive_int("VI", "num_steps", self.num_steps)
