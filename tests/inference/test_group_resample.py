@@ -154,24 +154,15 @@ def test_marginal_terms_is_the_streamed_group_ratio_plus_the_guides_density():
     group-level ratio, itself tested against the one-shot form and NumPyro's joint density) plus the
     guide's group-level log density, to 1e-9 relative; its per-arm ratios are `arm_terms`' at each block
     draw minus the block's density, written out."""
-    from numpyro.infer import SVI, Trace_ELBO, init_to_median
-    from numpyro.optim import Adam
-    from test_importance import N_ARMS, logged as make_logged, setup
+    from test_importance import coupled_guide_with_coupling, logged as make_logged, setup
 
     from bayes_rmab.inference.arm_terms import arm_terms
     from bayes_rmab.inference.group_resample import marginal_terms
-    from bayes_rmab.inference.guides import AutoArmCoupledNormal
     from bayes_rmab.inference.importance import conditional_blocks, group_log_weights_at, unpack
 
     spec, data, context = setup(make_logged.__wrapped__(), "hierarchical", "fixed", "bernoulli")
     sites = dict(arm_sites=spec.arm_sites(data), arm_factors=spec.arm_factors(data))
-    guide = AutoArmCoupledNormal(spec.model, arm_sites=sites["arm_sites"], n_arms=N_ARMS, groups=context.groups,
-                                 group_sites=spec.group_sites(data), init_loc_fn=init_to_median)
-    svi = SVI(spec.model, guide, Adam(0.01), Trace_ELBO())
-    params = svi.get_params(svi.init(jax.random.key(0), data, context))
-    rng = np.random.default_rng(4)
-    params = {name: value + (0.5 * rng.normal(size=value.shape) if name.endswith("coupling") else 0)
-              for name, value in params.items()}
+    guide, params = coupled_guide_with_coupling(spec, data, context)
     _, globals_ = guide.split(guide.get_posterior(params).sample(jax.random.key(1), (2,)))
     standard, _ = guide.split(jax.random.normal(jax.random.key(2), (3, guide.latent_dim)))
     f = jax.jit(lambda g: marginal_terms(g, standard, guide, params, spec.model, data, context, **sites))

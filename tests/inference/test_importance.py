@@ -333,6 +333,23 @@ def test_a_too_narrow_guide_fails_on_a_subset_of_arms(fitted):
     assert problem.code == "vi_khat" and "of 6 arms checked at random among 12" in problem
 
 
+def coupled_guide_with_coupling(spec, data, context):
+    """A coupled guide at its start, its couplings moved off zero (0.5 standard normal) so that the arms'
+    blocks depend on the group level: (guide, params).  Shared with `test_group_resample`."""
+    from numpyro.optim import Adam
+
+    from bayes_rmab.inference.guides import AutoArmCoupledNormal
+
+    guide = AutoArmCoupledNormal(spec.model, arm_sites=spec.arm_sites(data), n_arms=N_ARMS, groups=context.groups,
+                                 group_sites=spec.group_sites(data), init_loc_fn=init_to_median)
+    svi = SVI(spec.model, guide, Adam(0.01), Trace_ELBO())
+    params = svi.get_params(svi.init(jax.random.key(0), data, context))
+    rng = np.random.default_rng(4)
+    params = {name: value + (0.5 * rng.normal(size=value.shape) if name.endswith("coupling") else 0)
+              for name, value in params.items()}
+    return guide, params
+
+
 def test_coupled_guide_ratios_with_one_block_are_the_joint_ratio(logged):
     """With blocks that move with the group level (`AutoArmCoupledNormal` at random couplings), the
     group-level ratio with one block draw, and the per-arm importance bound with one particle, are the
@@ -341,21 +358,13 @@ def test_coupled_guide_ratios_with_one_block_are_the_joint_ratio(logged):
     standard normals (the bound with that particle twice: the same).  The hierarchical reward model with
 its transitions known: its group level is the group's reward location and spread."""
     from jax.scipy.linalg import solve_triangular
-    from numpyro.optim import Adam
 
     from bayes_rmab.inference.arm_elbo import arm_importance_bound
-    from bayes_rmab.inference.guides import AutoArmCoupledNormal
     from bayes_rmab.inference.importance import group_log_weights_at, unpack
 
     spec, data, context = setup(logged, "hierarchical", "fixed", "bernoulli")
     sites = dict(arm_sites=spec.arm_sites(data), arm_factors=spec.arm_factors(data))
-    guide = AutoArmCoupledNormal(spec.model, arm_sites=sites["arm_sites"], n_arms=N_ARMS, groups=context.groups,
-                                 group_sites=spec.group_sites(data), init_loc_fn=init_to_median)
-    svi = SVI(spec.model, guide, Adam(0.01), Trace_ELBO())
-    params = svi.get_params(svi.init(jax.random.key(0), data, context))
-    rng = np.random.default_rng(4)
-    params = {name: value + (0.5 * rng.normal(size=value.shape) if name.endswith("coupling") else 0)
-              for name, value in params.items()}
+    guide, params = coupled_guide_with_coupling(spec, data, context)
     posterior, transform = guide.get_posterior(params), guide.get_transform(params)
     _, globals_ = guide.split(posterior.sample(jax.random.key(1), (3,)))
     standard, _ = guide.split(jax.random.normal(jax.random.key(2), (1, guide.latent_dim)))
