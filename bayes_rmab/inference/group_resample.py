@@ -51,7 +51,7 @@ from bayes_rmab.inference.arm_terms import arm_terms
 from bayes_rmab.inference.importance import conditional_blocks, unpack
 
 __all__ = ["marginal_terms", "laplace", "cholesky_or", "fd_hessian", "t_draws", "t_log_density", "proposal_terms", "resample",
-           "resampled_latents", "systematic_indices"]
+           "resampled_latents", "systematic_indices", "refit_conditionals"]
 
 
 def marginal_terms(group_values: Array, standard: Array, guide, params, model, data, context, *, arm_sites: tuple,
