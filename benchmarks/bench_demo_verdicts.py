@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -38,18 +39,19 @@ def main(args) -> dict:
         with tempfile.TemporaryDirectory() as folder:
             command = [sys.executable, "-m", "bayes_rmab.workflow.cli", "demo", "--out", folder, "--seed", str(seed),
                        "--quiet", *flags]
-            started = time.perf_counter()
+            started, cpu_before = time.perf_counter(), _children_cpu()
             finished = subprocess.run(command, capture_output=True, text=True)
-            seconds = time.perf_counter() - started
+            seconds, cpu_seconds = time.perf_counter() - started, _children_cpu() - cpu_before
             if finished.returncode != 0:
                 raise SystemExit(f"seed {seed}: 'bayes-rmab demo' failed ({finished.returncode}):\n{finished.stderr}")
             with open(Path(folder) / "report.csv", newline="", encoding="utf-8") as handle:
                 first = next(csv.DictReader(handle))
             lines = [line for line in finished.stdout.splitlines() if line.startswith(("verdict", "  - ["))]
         row = dict(seed=seed, verdict=first["verdict"], reasons=first["reasons"], seconds=round(seconds, 1),
-                   flags=" ".join(flags))
+                   cpu_seconds=round(cpu_seconds, 1), load_average=round(os.getloadavg()[0], 1), flags=" ".join(flags))
         rows.append(row)
-        print(f"seed {seed}: {row['verdict']} ({row['reasons'] or 'no problems'}), {seconds:.0f} s", flush=True)
+        print(f"seed {seed}: {row['verdict']} ({row['reasons'] or 'no problems'}), {seconds:.0f} s "
+              f"(CPU {cpu_seconds:.0f} s, load average {row['load_average']})", flush=True)
         for line in lines[1:]:
             print("   ", line.strip()[:300], flush=True)
     if args.out is not None:
@@ -59,6 +61,12 @@ def main(args) -> dict:
             writer.writeheader()
             writer.writerows(rows)
     return {"rows": rows}
+
+
+def _children_cpu() -> float:
+    """User + system CPU seconds of the finished child processes (a fairer clock than the wall on a shared machine)."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 if __name__ == "__main__":

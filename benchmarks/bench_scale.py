@@ -17,6 +17,11 @@ are drawn, "peak" the high-water mark of the whole child.
     python benchmarks/bench_scale.py --x64               # float64
     python benchmarks/bench_scale.py --arms 1000 10000 --stages likelihood map   # a quick look
     python benchmarks/bench_scale.py --stages map vi --transitions joint          # uncertain transitions
+    python benchmarks/bench_scale.py --stages map vi --default-methods            # MAP() and VI() as `fit` runs them
+
+With ``--default-methods`` the fits are the defaults a user gets: ``MAP()`` (L-BFGS until its
+stopping rules say converged, at most 1,000 epochs) and ``VI()`` (2,000 steps, 500 draws); the table
+then adds the updates run, why it stopped and the problems the fit reports.
 
 With ``--transitions joint`` the MAP and VI fits infer the transitions too: every row Dirichlet with
 20 pseudo-observations around the generated transitions (the size of the logs does not change the
@@ -50,6 +55,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--x64", action="store_true", help="float64 (jax_enable_x64)")
     parser.add_argument("--transitions", choices=("fixed", "joint"), default="fixed",
                         help="MAP and VI: transitions known, or inferred with the rewards")
+    parser.add_argument("--default-methods", action="store_true",
+                        help="MAP() and VI() with their defaults (converged MAP) instead of the fixed work above")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--timeout", type=float, default=3600.0, help="seconds per child")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
@@ -66,7 +73,7 @@ def main(args: argparse.Namespace) -> dict:
         for stage in args.stages:
             job = dict(stage=stage, n_arms=n_arms, x64=args.x64, seed=args.seed, epochs=args.epochs,
                        vi_steps=args.vi_steps, vi_samples=args.vi_samples, repeats=args.repeats,
-                       transitions=args.transitions)
+                       transitions=args.transitions, default_methods=args.default_methods)
             row = _run_child(job, args.timeout)
             rows.append(row)
             print(f"  {stage} N={n_arms}: {row['seconds']:.2f} s, peak {row['peak_mib']:.0f} MiB", file=sys.stderr, flush=True)
@@ -88,9 +95,10 @@ def _run_child(job: dict, timeout: float) -> dict:
 def _print_table(results: dict, args) -> None:
     rows = results["rows"]
     before, after = results["load_average"]
+    work = ("MAP() and VI() defaults" if args.default_methods else
+            f"MAP {args.epochs} epochs, VI {args.vi_steps} steps + {args.vi_samples} draws")
     print(
-        f"M=2, K=N/100, J=3, H=10, {'float64' if results['x64'] else 'float32'}; MAP {args.epochs} epochs, "
-        f"VI {args.vi_steps} steps + {args.vi_samples} draws; transitions {results['transitions']}; "
+        f"M=2, K=N/100, J=3, H=10, {'float64' if results['x64'] else 'float32'}; {work}; transitions {results['transitions']}; "
         f"{os.cpu_count()} CPUs; load average "
         f"{before[0]:.1f} before, {after[0]:.1f} after"
     )
@@ -105,6 +113,10 @@ def _print_table(results: dict, args) -> None:
             f"{row['before_mib']:>6.0f}MiB {row['peak_mib']:>6.0f}MiB {2**20 * (row['peak_mib'] - row['before_mib']) / row['n_arms']:>8.0f} B"
         )
         previous[row["stage"]] = row
+    for row in rows:
+        if "updates" in row:
+            print(f"{row['stage']:>10} {row['n_arms']:>9}: {row['updates']} updates, stopped by {row['stop']}, "
+                  f"problems: {', '.join(row['problems']) or 'none'}")
     print("seconds: likelihood = one value-and-gradient call (median), map/vi = the whole fit() call, compilation included")
     print("before: resident memory once the data are drawn (JAX and the imports are most of it); peak: the child's "
           "high-water mark; extra/arm: (peak - before) / N")
@@ -158,9 +170,12 @@ def _worker(job: dict) -> dict:
             times.append(time.perf_counter() - start)
         out["seconds"] = float(np.median(times))
     else:
-        method = br.MAP.seed(job["epochs"]) if job["stage"] == "map" else br.VI(
-            num_steps=job["vi_steps"], num_samples=job["vi_samples"]
-        )
+        if job.get("default_methods"):
+            method = br.MAP() if job["stage"] == "map" else br.VI()
+        else:
+            method = br.MAP.seed(job["epochs"]) if job["stage"] == "map" else br.VI(
+                num_steps=job["vi_steps"], num_samples=job["vi_samples"]
+            )
         start = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", br.FitWarning)
@@ -171,6 +186,10 @@ def _worker(job: dict) -> dict:
                             transition_mode=job.get("transitions", "fixed"))
         out["seconds"] = time.perf_counter() - start
         out["finite"] = bool(np.isfinite(result.rewards()).all())
+        attrs = result.idata.fit_history.attrs
+        out["updates"] = int(attrs.get("updates", attrs.get("num_steps", -1)))
+        out["stop"] = str(attrs.get("stop", "steps"))
+        out["problems"] = sorted({problem.code for problem in result.problems})
     out["peak_mib"] = rss_mib()
     print(json.dumps(out))
     return out

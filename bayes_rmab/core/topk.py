@@ -319,9 +319,43 @@ def log_count_probability(p: Array) -> Array:
 
 
 def log_elementary_symmetric(logits: Array, k: int) -> Array:
-    """``log e_k(exp(logits))`` over the last axis.  logits: (..., N) -> (...,)."""
-    final, _ = log_elementary_symmetric_prefixes(logits, k)
-    return final[..., k]
+    """``log e_k(exp(logits))`` over the last axis.  logits: (..., N) -> (...,).
+
+    By the identity ``e_k(exp(x)) = exp(k lam) P(S = k) / prod_i (1 - p_i)`` with ``p = sigmoid(x -
+    lam)`` and ``S`` the count of independent Bernoulli(``p``) pulls, true for every ``lam``.  At the
+    soft top-k threshold (``sum p = k``) ``P(S = k)`` is the count's mode, at least ``1 / (N + 1)``, so
+    its O(N k) recursion runs on probabilities, with no logarithm or exponential in the loop (2-3x
+    faster than the log-space recursion, value and gradient) and positive terms only (relative
+    error of order ``N`` times the machine epsilon).  ``lam`` carries no gradient: the value does not
+    depend on it.
+    """
+    logits = jnp.asarray(logits)
+    n = logits.shape[-1]
+    k = _check_k(k, n)
+    if k == 0:
+        return jnp.zeros(logits.shape[:-1], logits.dtype)
+    if k == n:
+        return jnp.sum(logits, axis=-1)
+    lam = jax.lax.stop_gradient(topk_threshold(logits, k, 1.0))
+    z = logits - lam[..., None]
+    count = _count_probabilities(jax.nn.sigmoid(z), jax.nn.sigmoid(-z), k)
+    return k * lam + jnp.log(count[..., k]) - jnp.sum(jax.nn.log_sigmoid(-z), axis=-1)
+
+
+def _count_probabilities(p: Array, q: Array, k: int) -> Array:
+    """``P(S = j)`` for ``j = 0..k``, ``S`` the count of independent trials with success probabilities
+    ``p`` and failure probabilities ``q`` (``1 - p``, given apart so neither loses digits near 1) over
+    the last axis.  p, q: (..., N) -> (..., k + 1)."""
+    lead = p.shape[:-1]
+    start = jnp.zeros(lead + (k + 1,), p.dtype).at[..., 0].set(1.0)
+    none = jnp.zeros(lead + (1,), p.dtype)
+
+    def add_arm(count, arm):
+        p_arm, q_arm = arm
+        pulled = jnp.concatenate([none, count[..., :-1]], axis=-1)
+        return count * q_arm[..., None] + pulled * p_arm[..., None], None
+
+    return jax.lax.scan(add_arm, start, (jnp.moveaxis(p, -1, 0), jnp.moveaxis(q, -1, 0)))[0]
 
 
 def log_elementary_symmetric_prefixes(logits: Array, k: int) -> tuple[Array, Array]:

@@ -189,6 +189,9 @@ class NUTS:
     target_accept_prob : the step-size adaptation's target acceptance rate
     max_tree_depth : NUTS doubles its trajectory at most this many times (at most 2**depth - 1
         leapfrog steps per draw); numpyro's default
+    mass_matrix : the mass matrix adapted in warm-up: ``"groups"`` (default) dense over the
+        group-level sites (those without an arm axis: a few dozen coordinates) and diagonal over the
+        arms' sites, ``"diagonal"`` or ``"dense"`` (every site)
     """
 
     num_chains: int = 4
@@ -199,10 +202,17 @@ class NUTS:
     chain_method: str | None = None
     target_accept_prob: float = 0.8
     max_tree_depth: int = 10
+    # The demo's data identify a group's reward increment times its calls' effect far better than
+    # either: a ridge across groups whose whitened variance was 0.008 (the next 0.24), which set the
+    # diagonal mass's step size (0.06-0.07, 63 leapfrog steps every draw).  A dense block over the
+    # group level follows it: step 0.18-0.20, 31 steps, twice the ESS (README, Limits).
+    mass_matrix: str = "groups"
 
     def __post_init__(self):
         for name in ("num_chains", "num_warmup", "num_samples", "max_tree_depth"):
             _check_positive_int("NUTS", name, getattr(self, name))
+        if self.mass_matrix not in ("groups", "diagonal", "dense"):
+            raise ValueError(f"NUTS(mass_matrix=...) must be 'groups', 'diagonal' or 'dense'; got {self.mass_matrix!r}")
         if self.chain_method not in (None, "parallel", "vectorized", "sequential"):
             raise ValueError(f"NUTS(chain_method=...) must be 'parallel', 'vectorized', 'sequential' or None; "
                              f"got {self.chain_method!r}")

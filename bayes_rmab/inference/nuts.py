@@ -34,7 +34,7 @@ from bayes_rmab.inference.methods import NUTS
 from bayes_rmab.inference.modelling import ModelSpec
 from bayes_rmab.inference.tracking import Progress, report_progress
 
-__all__ = ["NUTSInfo", "MEDIAN_START", "nuts_start", "nuts_init", "nuts_step", "nuts_chain", "run_nuts"]
+__all__ = ["NUTSInfo", "MEDIAN_START", "nuts_start", "nuts_init", "nuts_step", "nuts_chain", "run_nuts", "dense_mass"]
 
 # numpyro's median initialisation, one object (an argument of the compiled start: its identity is its hash)
 MEDIAN_START = init_to_median(num_samples=15)
@@ -64,8 +64,27 @@ def _kernels(model, method: NUTS, position: ParamInfo, key, data, context):
     state = init_kernel(
         position, method.num_warmup, target_accept_prob=method.target_accept_prob, trajectory_length=None,
         max_tree_depth=method.max_tree_depth, model_args=(data, context), rng_key=key,
+        dense_mass=dense_mass(method, position, _n_arms(data)),
     )
     return state, sample_kernel
+
+
+def _n_arms(data) -> int | None:
+    transitions = getattr(data, "transitions", None)  # an `ExpertData`; a plain model's arguments have none
+    return None if transitions is None else transitions.shape[0]
+
+
+def dense_mass(method: NUTS, position, n_arms: int | None):
+    """numpyro's ``dense_mass`` for ``method.mass_matrix``: False (diagonal), True (dense) or, for
+    ``"groups"``, one dense block over the sites without an arm axis (a site whose first axis is not
+    ``n_arms``) when there are any (diagonal when ``n_arms`` is None: no arms to tell apart)."""
+    if method.mass_matrix != "groups":
+        return method.mass_matrix == "dense"
+    if n_arms is None:
+        return False
+    values = position.z if isinstance(position, ParamInfo) else position
+    shared = tuple(name for name, value in values.items() if jnp.shape(value)[:1] != (n_arms,))
+    return [shared] if shared else False
 
 
 @partial(jax.jit, static_argnames=("model", "init_strategy"))

@@ -391,6 +391,24 @@ def test_log_elementary_symmetric_and_prefixes_match_enumeration():
                 assert before[i, j] < -1e300
 
 
+@pytest.mark.parametrize("dtype, tolerance", [(jnp.float64, 1e-10), (jnp.float32, 2e-4)])
+def test_log_elementary_symmetric_and_its_gradient_at_extreme_and_tied_logits(dtype, tolerance):
+    """The count-probability form against enumeration where the log-space one is easy and where a
+    naive linear one over- or underflows: logits spread over +-300, ties, and one row of equal logits.
+    The gradient is each arm's inclusion probability under the K-subset law, enumerated.  Tolerances:
+    float64 to 1e-10; float32 to 2e-4 (its epsilon times the logits' 300)."""
+    rng = np.random.default_rng(3)
+    logits = np.stack([rng.normal(size=8) * 100, np.repeat([250.0, -300.0, 1.0, 1.0], 2), np.zeros(8)])
+    subsets = list(itertools.combinations(range(8), 3))
+    sums = np.stack([logits[:, list(s)].sum(axis=1) for s in subsets], axis=1)  # (3, 56)
+    want = logsumexp(sums, axis=1)
+    weights = np.exp(sums - want[:, None])
+    inclusion = np.stack([weights[:, [i in s for s in subsets]].sum(axis=1) for i in range(8)], axis=1)
+    value, gradient = jax.vmap(jax.value_and_grad(lambda x: log_elementary_symmetric(x, 3)))(jnp.asarray(logits, dtype))
+    np.testing.assert_allclose(np.asarray(value), want, rtol=tolerance, atol=0)
+    np.testing.assert_allclose(np.asarray(gradient), inclusion, rtol=0, atol=tolerance)
+
+
 def test_a_nan_score_spoils_only_its_own_row():
     """A non-indexable arm's NaN index makes its step's probabilities NaN; other rows are untouched."""
     rng = np.random.default_rng(7)

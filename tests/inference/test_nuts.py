@@ -80,3 +80,17 @@ def test_chain_method_falls_back_without_devices():
     assert chain_method(NUTS(num_chains=2)) == "vectorized"
     assert chain_method(NUTS(num_chains=2, chain_method="parallel")) == "sequential"
     assert chain_method(NUTS(num_chains=1)) == "vectorized"
+
+
+def test_dense_mass_blocks_the_group_level_sites():
+    """``mass_matrix="groups"``: one dense block over the sites without an arm axis, none when all have one."""
+    from bayes_rmab.inference.nuts import dense_mass
+
+    position = {"z": jnp.zeros((5, 1)), "group_log_increment": jnp.zeros((3, 1)), "rows": jnp.zeros((5, 2, 1)),
+                "scale": jnp.zeros(())}
+    assert dense_mass(NUTS(), position, 5) == [("group_log_increment", "scale")]
+    assert dense_mass(NUTS(), {"z": jnp.zeros((5, 1))}, 5) is False
+    assert dense_mass(NUTS(mass_matrix="diagonal"), position, 5) is False
+    assert dense_mass(NUTS(mass_matrix="dense"), position, 5) is True
+    with pytest.raises(ValueError, match="mass_matrix"):
+        NUTS(mass_matrix="full")
