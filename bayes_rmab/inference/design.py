@@ -17,6 +17,16 @@ draws weighted by ``w`` (uniform: the posterior itself), three scores per query 
   the indicator that draw ``d`` puts arm ``i`` in next week's top K, both answers move ``P`` by the same
   amount, and the expectation is ``2 sum_i |sum_d w_d (p_dq - pbar_q) c_di|``: twice the summed absolute
   weighted covariance of the answer's probability with the plan (one matrix product).
+* ``group_sd``: the expected reduction of the summed posterior standard deviations of some values,
+  ``sum_k [sd_w(v_k) - sum_y P(y) sd_{w(y)}(v_k)]`` with ``v`` (D, G) each draw's values (the groups'
+  values, say: `group_values`) and ``w(y)`` the draws reweighted by the answer's likelihood (no refit).
+  The information scores what an answer teaches about every parameter, the transitions' included;
+  this scores only what it teaches about ``v``.  Standard deviations, not variances: an interval's
+  width scales with the standard deviation, so the sum is (for near-normal posteriors) the expected
+  narrowing of the values' intervals summed over groups, and a group counts by its width, not its
+  width squared.  With ``u = v - sum_d w_d v_d`` centred, ``B_k = sum_d w_d p_d u_dk`` and ``A_k =
+  sum_d w_d p_d u_dk^2``, the answers' terms are ``P(yes) sd_yes = sqrt(P(yes) A - B^2)`` and ``P(no)
+  sd_no = sqrt(P(no) (Var_w(v) - A) - B^2)``: two (Q, D) x (D, G) products, no division.
 
 `choose_queries` picks a batch greedily.  After each pick the answer is not known, so the draws'
 reweighting is averaged over it by Monte Carlo: ``scenarios`` answer sequences, each drawn from the
@@ -49,10 +59,10 @@ from jax import Array
 from bayes_rmab.core.likelihood import arm_indices, decision_log_likelihood, index_scores, with_transitions
 from bayes_rmab.core.topk import EXACT_K_RECURSION_MAX, log_elementary_symmetric, top_k_mask
 
-__all__ = ["OBJECTIVES", "QueryScores", "Design", "call_probabilities", "next_week_top_k", "query_scores",
-           "choose_queries", "choose_review_queries"]
+__all__ = ["OBJECTIVES", "QueryScores", "Design", "call_probabilities", "next_week_top_k", "group_values",
+           "query_scores", "choose_queries", "choose_review_queries"]
 
-OBJECTIVES = ("information", "decision", "uncertainty", "random")
+OBJECTIVES = ("information", "decision", "uncertainty", "random", "group_sd")
 _CLAMP = 1e-10  # the likelihood's own clamp of probabilities
 
 
@@ -63,6 +73,7 @@ class QueryScores(NamedTuple):
     uncertainty: Array  # entropy of the mean predicted call probability, nats
     decision: Array  # expected summed absolute change of next week's P(in top K)
     call_probability: Array  # mean predicted probability that the experts answer "called"
+    group_sd: Array  # expected reduction of the summed standard deviations of the values (0 without values)
 
 
 class Design(NamedTuple):
@@ -74,6 +85,7 @@ class Design(NamedTuple):
     uncertainty: np.ndarray
     decision: np.ndarray
     call_probability: np.ndarray  # under the posterior itself (before any answer)
+    group_sd: np.ndarray  # expected reduction of the values' summed standard deviations (0 without values)
 
 
 def call_probabilities(reward_draws, data, *, temperature, transition_draws=None, kind: str = "bernoulli",
@@ -140,24 +152,73 @@ def _next_week_top_k(rewards, transitions, data, states, *, budget):
     return jax.lax.map(one, (rewards, transitions), batch_size=min(64, rewards.shape[0]))
 
 
+def group_values(reward_draws, risk_groups, *, groups=None) -> np.ndarray:
+    """Each draw's value of each group: the mean over its beneficiaries of the reward of the highest
+    state minus that of the lowest (the report's group value of the highest state), what the
+    ``group_sd`` objective narrows.
+
+    reward_draws: (D, N, M); risk_groups: (N,) labels; groups: the labels in the order of the columns
+    (default: the sorted distinct labels) -> (D, G).
+    """
+    rewards = np.asarray(reward_draws)
+    labels = np.asarray(risk_groups)
+    if rewards.ndim != 3 or labels.shape != rewards.shape[1:2]:
+        raise ValueError(f"reward_draws must be (D, N, M) and risk_groups (N,); got {rewards.shape} and {labels.shape}")
+    groups = np.unique(labels) if groups is None else list(groups)
+    difference = rewards[..., -1] - rewards[..., 0]  # (D, N)
+    empty = [g for g in groups if not np.any(labels == g)]
+    if empty:
+        raise ValueError(f"group {empty[0]!r} has no beneficiary in risk_groups")
+    return np.stack([difference[:, labels == g].mean(-1) for g in groups], axis=-1)
+
+
 def _entropy(p):
     p = jnp.clip(p, _CLAMP, 1 - _CLAMP)
     return -(p * jnp.log(p) + (1 - p) * jnp.log1p(-p))
 
 
-def query_scores(call_probability, in_top_k, log_weights=None) -> QueryScores:
+def query_scores(call_probability, in_top_k, log_weights=None, *, values=None) -> QueryScores:
     """The scores of every query (module docstring) under draws weighted by ``softmax(log_weights)``.
 
     call_probability: (D, Q); in_top_k: (D, N) 0/1 (`next_week_top_k`); log_weights: (D,) or None
-    (uniform) -> `QueryScores` of (Q,) arrays.
+    (uniform); values: (D, G) each draw's values for the ``group_sd`` score (`group_values`), or None
+    (that score 0) -> `QueryScores` of (Q,) arrays.
     """
     p = jnp.asarray(call_probability)
     log_weights = jnp.zeros(p.shape[0], p.dtype) if log_weights is None else jnp.asarray(log_weights, p.dtype)
-    return _scores(p, _entropy(p), jnp.asarray(in_top_k, p.dtype), log_weights, with_decision=True)
+    values = _checked_values(values, p.shape[0], p.dtype)
+    return _scores(p, _entropy(p), jnp.asarray(in_top_k, p.dtype), log_weights, values, with_decision=True)
 
 
-def _scores(p, entropy, in_top_k, log_weights, *, with_decision):
-    """Scores under one weighting.  p, entropy: (D, Q); in_top_k: (D, N); log_weights: (D,)."""
+def _checked_values(values, n_draws, dtype, *, needed=False) -> Array:
+    """``values`` as a (D, G) array; None as (D, 0), whose ``group_sd`` score is 0 (``needed``: an error)."""
+    if values is None:
+        if needed:
+            raise ValueError("objective 'group_sd' needs values=(D, G), each draw's values to narrow "
+                             "(e.g. `group_values`)")
+        return jnp.zeros((n_draws, 0), dtype)
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 2 or values.shape[0] != n_draws or (needed and values.shape[1] == 0):
+        raise ValueError(f"values must have shape (D, G) with D={n_draws} draws and G >= 1; got {values.shape}")
+    if not np.isfinite(values).all():
+        raise ValueError("values must be finite; got NaN or infinity")
+    return jnp.asarray(values, dtype)
+
+
+def _group_sd(p, w, values):
+    """The ``group_sd`` score (module docstring).  p: (D, Q), w: (D,) summing to 1, values: (D, G) -> (Q,)."""
+    mean = w @ p  # (Q,) P(yes)
+    centred = values - w @ values  # (D, G)
+    variance = w @ centred**2  # (G,)
+    weighted = p * w[:, None]  # (D, Q)
+    first, second = weighted.T @ centred, weighted.T @ centred**2  # B, A: (Q, G)
+    yes = jnp.sqrt(jnp.maximum(mean[:, None] * second - first**2, 0.0))  # P(yes) sd_yes
+    no = jnp.sqrt(jnp.maximum((1 - mean[:, None]) * (variance - second) - first**2, 0.0))  # P(no) sd_no
+    return jnp.sum(jnp.sqrt(variance) - yes - no, axis=-1)
+
+
+def _scores(p, entropy, in_top_k, log_weights, values, *, with_decision):
+    """Scores under one weighting.  p, entropy: (D, Q); in_top_k: (D, N); log_weights: (D,); values: (D, G)."""
     w = jax.nn.softmax(log_weights)
     mean = w @ p  # (Q,)
     uncertainty = _entropy(mean)
@@ -168,11 +229,11 @@ def _scores(p, entropy, in_top_k, log_weights, *, with_decision):
         decision = 2 * jnp.sum(jnp.abs(covariance), axis=-1)
     else:
         decision = jnp.zeros_like(mean)
-    return QueryScores(information, uncertainty, decision, mean)
+    return QueryScores(information, uncertainty, decision, mean, _group_sd(p, w, values))
 
 
 def choose_queries(call_probability, in_top_k, *, size: int, objective: str = "information", scenarios: int = 16,
-                   pool: int = 512, seed: int = 0, exclude=None) -> Design:
+                   pool: int = 512, seed: int = 0, exclude=None, values=None) -> Design:
     """A batch of ``size`` queries, picked greedily (module docstring).
 
     Parameters
@@ -181,13 +242,16 @@ def choose_queries(call_probability, in_top_k, *, size: int, objective: str = "i
     in_top_k : (D, N) 0/1, each draw's next-week call list (`next_week_top_k`)
     size : queries in the batch, at most Q
     objective : ``"information"`` (mutual information), ``"decision"`` (expected change of next week's
-        P(in top K)), ``"uncertainty"`` (entropy of the mean prediction only) or ``"random"``
+        P(in top K)), ``"uncertainty"`` (entropy of the mean prediction only), ``"random"``, or
+        ``"group_sd"`` (expected reduction of the summed standard deviations of ``values``)
     scenarios : answer sequences the reweighting after each pick is averaged over
     pool : the greedy search runs over the ``pool`` candidates of highest first-pick score (all when Q <= pool)
     seed : the scenarios' answers (and the random objective's choice)
     exclude : (Q,) bool or None, candidates never to pick (e.g. answered already).  Excluding them,
         rather than leaving them out of ``call_probability``, keeps the shapes of round after round of
         queries the same, so the greedy search compiles once; the picks are those of the candidates left.
+    values : (D, G) or None, each draw's values that ``objective="group_sd"`` narrows (`group_values`: the
+        groups' values); needed by that objective; with another, the picks' ``group_sd`` is still reported
     """
     p = jnp.asarray(call_probability)
     if p.ndim != 2:
@@ -198,15 +262,17 @@ def choose_queries(call_probability, in_top_k, *, size: int, objective: str = "i
         raise ValueError(f"exclude must be a bool array of shape ({n_candidates},); got {excluded.dtype} {excluded.shape}")
     top = _checked_batch(in_top_k, p.shape[0], int(n_candidates - excluded.sum()), size, objective, scenarios, p.dtype,
                          excluded=bool(excluded.any()))
+    values = _checked_values(values, p.shape[0], p.dtype, needed=objective == "group_sd")
     key = jax.random.key(seed)
     pool = int(min(max(pool, size), n_candidates))
-    first = _scores(p, _entropy(p), top, jnp.zeros(p.shape[0], p.dtype), with_decision=objective == "decision")
+    first = _scores(p, _entropy(p), top, jnp.zeros(p.shape[0], p.dtype), values, with_decision=objective == "decision")
     score = {"information": first.information, "decision": first.decision, "uncertainty": first.uncertainty,
-             "random": _random_scores(key, n_candidates) if objective == "random" else None}[objective]
+             "random": _random_scores(key, n_candidates) if objective == "random" else None,
+             "group_sd": first.group_sd}[objective]
     # excluded candidates rank last and start the search as taken (so the pool keeps its size)
     kept = np.asarray(jax.lax.top_k(jnp.where(jnp.asarray(excluded), -jnp.inf, score), pool)[1])
-    return _batch(p[:, kept], kept, np.asarray(first.call_probability)[kept], top, key, size=size, objective=objective,
-                  scenarios=scenarios, taken=excluded[kept])
+    return _batch(p[:, kept], kept, np.asarray(first.call_probability)[kept], top, values, key, size=size,
+                  objective=objective, scenarios=scenarios, taken=excluded[kept])
 
 
 def _checked_batch(in_top_k, n_draws, n_candidates, size, objective, scenarios, dtype, *, excluded=False) -> Array:
@@ -234,21 +300,22 @@ def _random_scores(key, n_candidates) -> Array:
     return jax.random.uniform(jax.random.fold_in(key, 1), (n_candidates,))
 
 
-def _batch(p, kept, call_probability, top, key, *, size, objective, scenarios, taken=None) -> Design:
+def _batch(p, kept, call_probability, top, values, key, *, size, objective, scenarios, taken=None) -> Design:
     """The greedy batch over the pool.  p: (D, P) the pool's columns, in the order of ``kept`` (P,)
     (their candidate positions, best first-pick score first); call_probability: (P,) their mean;
-    taken: (P,) bool, never picked (None: none)."""
+    values: (D, G); taken: (P,) bool, never picked (None: none)."""
     taken = jnp.zeros(p.shape[1], bool) if taken is None else jnp.asarray(taken)
-    picks, values = _greedy(p, top, taken, jax.random.fold_in(key, 2), size=int(size), objective=objective,
+    picks, scores = _greedy(p, top, values, taken, jax.random.fold_in(key, 2), size=int(size), objective=objective,
                             scenarios=int(scenarios))
     picks = np.asarray(picks)
-    information, uncertainty, decision = (np.asarray(v) for v in values)
-    return Design(kept[picks], information, uncertainty, decision, call_probability[picks])
+    information, uncertainty, decision, group_sd = (np.asarray(v) for v in scores)
+    return Design(kept[picks], information, uncertainty, decision, call_probability[picks], group_sd)
 
 
 def choose_review_queries(reward_draws, data, candidates, in_top_k, *, temperature, size: int,
                           transition_draws=None, kind: str = "bernoulli", objective: str = "information",
-                          scenarios: int = 16, pool: int = 512, seed: int = 0, chunk_elements: int = 2**23) -> Design:
+                          scenarios: int = 16, pool: int = 512, seed: int = 0, chunk_elements: int = 2**23,
+                          values=None) -> Design:
     """`choose_queries` over the candidate decisions of ``data``, in chunks of steps (module docstring).
 
     The same batch as ``choose_queries(call_probabilities(...)[:, candidates], in_top_k, ...)`` (the
@@ -262,7 +329,7 @@ def choose_review_queries(reward_draws, data, candidates, in_top_k, *, temperatu
     candidates : (J, H, N) bool, the decisions that may be asked about (at least ``size``)
     in_top_k : (D, N) 0/1, each draw's next-week call list (`next_week_top_k`)
     temperature, transition_draws, kind : as in `call_probabilities`
-    size, objective, scenarios, pool, seed : as in `choose_queries`
+    size, objective, scenarios, pool, seed, values : as in `choose_queries`
     chunk_elements : probabilities per chunk (D x steps x N), at least one step
 
     Returns
@@ -277,6 +344,7 @@ def choose_review_queries(reward_draws, data, candidates, in_top_k, *, temperatu
     n_draws, (n_trajectories, horizon, n_arms) = rewards.shape[0], data.shape
     n_candidates = int(candidates.sum())
     top = _checked_batch(in_top_k, n_draws, n_candidates, size, objective, scenarios, rewards.dtype)
+    values = _checked_values(values, n_draws, rewards.dtype, needed=objective == "group_sd")
     key = jax.random.key(seed)
     pool = int(min(max(pool, size), n_candidates))
     transitions = None if transition_draws is None else jnp.asarray(transition_draws, rewards.dtype)
@@ -302,7 +370,7 @@ def choose_review_queries(reward_draws, data, candidates, in_top_k, *, temperatu
         noise = np.zeros(cells) if random is None else np.where(here, random[np.clip(position, 0, None)], 0)
         called = _all_called(data, jnp.asarray(states[rows][None]))
         where, score, columns, mean = _chunk_pool(rewards, transitions, called, temperature, jnp.asarray(here),
-                                                  jnp.asarray(noise, rewards.dtype), top, **options)
+                                                  jnp.asarray(noise, rewards.dtype), top, values, **options)
         where = np.asarray(where)
         valid = here[where]
         found = (position[where][valid], np.asarray(score)[valid], np.asarray(columns)[:, valid],
@@ -310,7 +378,7 @@ def choose_review_queries(reward_draws, data, candidates, in_top_k, *, temperatu
         best = found if best is None else _top(best, found, pool)
         seen += int(here.sum())
     best = _top(best, None, pool)
-    return _batch(jnp.asarray(best[2]), best[0], best[3], top, key, size=size, objective=objective,
+    return _batch(jnp.asarray(best[2]), best[0], best[3], top, values, key, size=size, objective=objective,
                   scenarios=scenarios)
 
 
@@ -325,14 +393,17 @@ def _top(best, found, pool):
 
 
 @partial(jax.jit, static_argnames=("batch", "exact", "objective", "keep", "block"))
-def _chunk_pool(rewards, transitions, data, temperature, here, noise, top, *, batch, exact, objective, keep, block):
+def _chunk_pool(rewards, transitions, data, temperature, here, noise, top, values, *, batch, exact, objective, keep,
+                block):
     """One chunk of steps: its ``keep`` best cells by first-pick score (non-candidates last).  data: the
-    chunk at (1, S, N); here, noise: (S N,) -> cells (keep,), scores (keep,), columns (D, keep), means (keep,)."""
+    chunk at (1, S, N); here, noise: (S N,); values: (D, G) -> cells (keep,), scores (keep,), columns (D,
+    keep), means (keep,)."""
     p = _call_probabilities(rewards, transitions, data, temperature, batch=batch, exact=exact)
     p = p.reshape(p.shape[0], -1)  # (D, S N)
     log_weights = jnp.zeros(p.shape[0], p.dtype)  # uniform: the posterior itself, as in `choose_queries`
-    first = _scores(p, _entropy(p), top, log_weights, with_decision=False)
+    first = _scores(p, _entropy(p), top, log_weights, values, with_decision=False)
     score = {"information": first.information, "uncertainty": first.uncertainty, "random": noise,
+             "group_sd": first.group_sd,
              "decision": _blocked_decision(p, jax.nn.softmax(log_weights), top, block) if objective == "decision" else None}[objective]
     score = jnp.where(here, score, -jnp.inf)
     _, cells = jax.lax.top_k(score, keep)
@@ -359,31 +430,32 @@ def _padded(top):
 
 
 @partial(jax.jit, static_argnames=("size", "objective", "scenarios"))
-def _greedy(p, top, taken, key, *, size, objective, scenarios):
-    """Greedy picks over the pool: p (D, Q), taken (Q,) bool (never picked) -> picks (size,),
-    (information, uncertainty, decision) (size,)."""
+def _greedy(p, top, values, taken, key, *, size, objective, scenarios):
+    """Greedy picks over the pool: p (D, Q), values (D, G), taken (Q,) bool (never picked) -> picks (size,),
+    (information, uncertainty, decision, group_sd) (size,)."""
     n_draws, n_candidates = p.shape
     entropy = _entropy(p)
     clamped = jnp.clip(p, _CLAMP, 1 - _CLAMP)
     log_yes, log_no = jnp.log(clamped), jnp.log1p(-clamped)
-    scores = jax.vmap(partial(_scores, with_decision=objective == "decision"), in_axes=(None, None, None, 0))
+    scores = jax.vmap(partial(_scores, with_decision=objective == "decision"), in_axes=(None, None, None, 0, None))
 
     def pick(carry, step_key):
         log_weights, taken = carry  # (S, D), (Q,)
-        each = scores(p, entropy, top, log_weights)  # fields (S, Q)
+        each = scores(p, entropy, top, log_weights, values)  # fields (S, Q)
         mean = jax.tree_util.tree_map(lambda value: value.mean(0), each)
         value = {"information": mean.information, "decision": mean.decision, "uncertainty": mean.uncertainty,
-                 "random": jax.random.uniform(jax.random.fold_in(step_key, 1), (n_candidates,))}[objective]
+                 "random": jax.random.uniform(jax.random.fold_in(step_key, 1), (n_candidates,)),
+                 "group_sd": mean.group_sd}[objective]
         query = jnp.argmax(jnp.where(taken, -jnp.inf, value))
         # the decision score of the pick itself (all S scenarios, one query): the "why" of every objective
-        one = jax.vmap(partial(_scores, with_decision=True), in_axes=(None, None, None, 0))(
+        one = jax.vmap(partial(_scores, with_decision=True), in_axes=(None, None, None, 0, None))(
             jax.lax.dynamic_slice_in_dim(p, query, 1, axis=1), jax.lax.dynamic_slice_in_dim(entropy, query, 1, axis=1),
-            top, log_weights)
+            top, log_weights, values)
         answers = jax.random.uniform(step_key, (scenarios,)) < each.call_probability[:, query]
         log_weights = log_weights + jnp.where(answers[:, None], log_yes[:, query], log_no[:, query])
-        out = (query, mean.information[query], mean.uncertainty[query], one.decision.mean())
+        out = (query, mean.information[query], mean.uncertainty[query], one.decision.mean(), mean.group_sd[query])
         return (log_weights, taken.at[query].set(True)), out
 
     start = (jnp.zeros((scenarios, n_draws), p.dtype), taken)
-    _, (picks, information, uncertainty, decision) = jax.lax.scan(pick, start, jax.random.split(key, size))
-    return picks, (information, uncertainty, decision)
+    _, (picks, *scores) = jax.lax.scan(pick, start, jax.random.split(key, size))
+    return picks, tuple(scores)

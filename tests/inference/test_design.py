@@ -3,7 +3,10 @@
 References: the mutual information in its Kullback-Leibler form, ``sum_d w_d sum_y p(y | d) log(p(y | d) /
 p(y))`` (the module computes the entropy difference instead), and the decision score by reweighting the
 draws with each answer's likelihood explicitly, then ``sum_y p(y) sum_i |P(i | y) - P(i)|`` (the module
-uses a covariance identity).  Both in NumPy float64 with Python loops over queries and answers.
+uses a covariance identity).  Both in NumPy float64 with Python loops over queries and answers.  The
+``group_sd`` score likewise: each answer's reweighted draws, their weighted standard deviation of each
+value from its definition, ``sum_k [sd(v_k) - sum_y P(y) sd_y(v_k)]`` (the module uses closed forms
+without reweighting or division).
 """
 
 import jax
@@ -13,8 +16,8 @@ import pytest
 
 from bayes_rmab.core.likelihood import expert_data, policy_probabilities
 from bayes_rmab.core.problem import RMAB, Trajectories
-from bayes_rmab.inference.design import (call_probabilities, choose_queries, choose_review_queries, next_week_top_k,
-                                         query_scores)
+from bayes_rmab.inference.design import (call_probabilities, choose_queries, choose_review_queries, group_values,
+                                         next_week_top_k, query_scores)
 
 
 def reference_scores(p, top, log_weights):
@@ -34,6 +37,27 @@ def reference_scores(p, top, log_weights):
     return np.array(information), np.array(decision)
 
 
+def reference_group_sd(p, values, log_weights):
+    w = np.exp(log_weights - log_weights.max())
+    w /= w.sum()
+
+    def sd(weights, column):
+        mean = sum(weights[d] * column[d] for d in range(len(column)))
+        return np.sqrt(sum(weights[d] * (column[d] - mean) ** 2 for d in range(len(column))))
+
+    scores = []
+    for q in range(p.shape[1]):
+        score = 0.0
+        for k in range(values.shape[1]):
+            after = 0.0
+            for likelihood in (p[:, q], 1 - p[:, q]):
+                answer = float(w @ likelihood)  # P(y)
+                after += answer * sd(w * likelihood / answer, values[:, k])
+            score += sd(w, values[:, k]) - after
+        scores.append(score)
+    return np.array(scores)
+
+
 def _unrelated_plan(n_draws):
     """(D, 2) next-week indicators driven by a parameter no query sees (every test has this shape: one compilation)."""
     c = np.random.default_rng(9).random(n_draws) < 0.5
@@ -51,6 +75,46 @@ def test_scores_match_the_references():
     np.testing.assert_allclose(got.information, information, rtol=0, atol=1e-10)
     np.testing.assert_allclose(got.decision, decision, rtol=0, atol=1e-10)
     assert np.all(np.asarray(got.uncertainty) >= np.asarray(got.information))
+
+
+def test_group_sd_matches_the_reference():
+    """Against the reweighting loop, 1e-10 absolute (float64, a few hundred terms of order 1); never
+    negative (an answer's expected standard deviation is at most the current one); 0 without values.
+    `group_values` against a loop over groups, exactly."""
+    rng = np.random.default_rng(6)
+    p = rng.uniform(0.02, 0.98, size=(200, 7))
+    values = rng.normal(size=(200, 3)) * [1.0, 0.1, 3.0] + p[:, :3]  # each value tied to one query
+    log_weights = rng.normal(size=200)
+    top = np.zeros((200, 2))
+    got = np.asarray(query_scores(p, top, log_weights, values=values).group_sd)
+    np.testing.assert_allclose(got, reference_group_sd(p, values, log_weights), rtol=0, atol=1e-10)
+    assert np.all(got >= -1e-12)
+    assert np.all(np.asarray(query_scores(p, top, log_weights).group_sd) == 0)
+    rewards = rng.normal(size=(4, 5, 3))
+    groups = np.array(["b", "a", "b", "c", "a"])
+    want = [[np.mean([rewards[d, i, 2] - rewards[d, i, 0] for i in range(5) if groups[i] == g]) for g in "abc"]
+            for d in range(4)]
+    np.testing.assert_array_equal(group_values(rewards, groups), want)
+    assert group_values(rewards, groups, groups=["c", "a"]).shape == (4, 2)
+
+
+def test_group_sd_prefers_the_query_that_informs_a_group_value():
+    """Queries 0 and 1 are equally informative about the parameters (both reveal a coin, p = 0.9 or
+    0.1), but only 0's coin moves the group value; 1's answer is about an unrelated parameter (a
+    transition, say).  The mutual information cannot tell them apart; ``group_sd`` asks 0 first, and
+    after it the value's remaining spread is the noise, which no query reduces.  Deterministic given
+    the seeds: 1's score is sampling noise of order 1e-3 against about 0.16 for query 0 (the value's
+    sd is sqrt(0.25 + 0.09) = 0.58 before, sqrt(0.9 * 0.1 + 0.09) = 0.42 after either answer)."""
+    rng = np.random.default_rng(7)
+    a, b = rng.random(400) < 0.5, rng.random(400) < 0.5
+    p = np.stack([np.where(a, 0.9, 0.1), np.where(b, 0.9, 0.1), np.full(400, 0.5)], axis=1)
+    values = (a + rng.normal(0, 0.3, 400))[:, None]
+    top = _unrelated_plan(400)
+    first = query_scores(p, top, values=values)
+    assert abs(float(first.information[0] - first.information[1])) < 0.02
+    assert first.group_sd[0] > 0.12 and first.group_sd[1] < 0.02 and first.group_sd[2] < 1e-12
+    design = choose_queries(p, top, size=2, objective="group_sd", values=values)
+    assert design.queries[0] == 0 and design.group_sd[0] == pytest.approx(float(first.group_sd[0]), abs=1e-12)
 
 
 def test_a_batch_does_not_ask_the_same_thing_twice():
@@ -127,6 +191,10 @@ def test_bad_arguments_raise():
         choose_queries(p, top, size=5)
     with pytest.raises(ValueError, match=r"in_top_k must have shape \(D, N\) with D=3"):
         choose_queries(p, top[:2], size=1)
+    with pytest.raises(ValueError, match="objective 'group_sd' needs values"):
+        choose_queries(p, top, size=1, objective="group_sd")
+    with pytest.raises(ValueError, match=r"values must have shape \(D, G\) with D=3 draws"):
+        choose_queries(p, top, size=1, objective="group_sd", values=np.zeros((2, 1)))
 
 
 def test_excluded_candidates_are_never_asked_and_keep_one_compilation():
@@ -140,27 +208,31 @@ def test_excluded_candidates_are_never_asked_and_keep_one_compilation():
     top = (rng.random((300, 6)) < 0.5).astype(float)
     exclude = np.zeros(12, bool)
     exclude[[0, 3, 4]] = True
-    for objective in ("information", "decision", "uncertainty"):
+    values = rng.normal(size=(300, 3)) + p[:, :3]
+    for objective in ("information", "decision", "uncertainty", "group_sd"):
         kept = np.flatnonzero(~exclude)
-        dropped = choose_queries(p[:, kept], top, size=4, objective=objective, seed=3)
-        excluded = choose_queries(p, top, size=4, objective=objective, seed=3, exclude=exclude)
+        dropped = choose_queries(p[:, kept], top, size=4, objective=objective, seed=3, values=values)
+        excluded = choose_queries(p, top, size=4, objective=objective, seed=3, exclude=exclude, values=values)
         np.testing.assert_array_equal(excluded.queries, kept[dropped.queries])
         np.testing.assert_allclose(excluded.information, dropped.information, rtol=0, atol=1e-12)
         np.testing.assert_allclose(excluded.decision, dropped.decision, rtol=0, atol=1e-12)
-    module._greedy.clear_cache()
-    asked = np.zeros(12, bool)
-    for round_, agreed in enumerate((3, 2)):  # arms every draw agrees on: 6 - 3 and 6 - 2 arms vary
-        plan = top.copy()
-        plan[:, :agreed] = 1.0
-        design = choose_queries(p, plan, size=3, objective="information", seed=round_, exclude=asked)
-        assert not asked[design.queries].any()
-        asked[design.queries] = True
-    assert module._greedy._cache_size() == 1
+        np.testing.assert_allclose(excluded.group_sd, dropped.group_sd, rtol=0, atol=1e-12)
+    for objective in ("information", "group_sd"):
+        module._greedy.clear_cache()
+        asked = np.zeros(12, bool)
+        for round_, agreed in enumerate((3, 2)):  # arms every draw agrees on: 6 - 3 and 6 - 2 arms vary
+            plan = top.copy()
+            plan[:, :agreed] = 1.0
+            design = choose_queries(p, plan, size=3, objective=objective, seed=round_, exclude=asked,
+                                    values=values + round_)  # new draws each round, the same shapes
+            assert not asked[design.queries].any()
+            asked[design.queries] = True
+        assert module._greedy._cache_size() == 1, objective
     with pytest.raises(ValueError, match="from 1 to the 3 candidate queries not excluded"):
         choose_queries(p[:, :4], top, size=4, exclude=np.array([True, False, False, False]))
 
 
-@pytest.mark.parametrize("objective", ["information", "decision", "uncertainty", "random"])
+@pytest.mark.parametrize("objective", ["information", "decision", "uncertainty", "random", "group_sd"])
 @pytest.mark.parametrize("with_transitions", [False, True])
 def test_review_queries_in_chunks_are_the_whole_computation(objective, with_transitions):
     """`choose_review_queries` against `choose_queries` on the (D, Q) probabilities whole (the path before
@@ -184,14 +256,15 @@ def test_review_queries_in_chunks_are_the_whole_computation(objective, with_tran
     flat = np.flatnonzero(candidates)
     top = np.asarray(next_week_top_k(draws, data, states[-1, -1], budget=3, transition_draws=drawn))
     probability = np.asarray(call_probabilities(draws, data, temperature=0.1, transition_draws=drawn))
+    values = group_values(draws, np.arange(n_arms) % 3)
     want = choose_queries(probability.reshape(n_draws, -1)[:, flat], top, size=4, objective=objective, pool=7,
-                          scenarios=5, seed=3)
+                          scenarios=5, seed=3, values=values)
     for steps in (4, 3, 2, 1):
         got = choose_review_queries(draws, data, candidates, top, temperature=0.1, transition_draws=drawn, size=4,
                                     objective=objective, pool=7, scenarios=5, seed=3,
-                                    chunk_elements=steps * n_draws * n_arms)
+                                    chunk_elements=steps * n_draws * n_arms, values=values)
         np.testing.assert_array_equal(got.queries, want.queries)
-        for name in ("information", "uncertainty", "decision", "call_probability"):
+        for name in ("information", "uncertainty", "decision", "call_probability", "group_sd"):
             np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-12, atol=1e-12, err_msg=name)
 
 

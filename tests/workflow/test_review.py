@@ -36,7 +36,7 @@ def form(rows, tmp_path, name="review.csv"):
     """A filled-in form: rows of (id, step, called)."""
     table = pd.DataFrame([{"id": arm_id, "risk_group": "", "week": 5 + step, "state": "", "called": called,
                            "why": "test", "trajectory": 0, "step": step} for arm_id, step, called in rows])
-    empty = Design(*(np.zeros(0),) * 5)
+    empty = Design(*(np.zeros(0),) * 6)
     return ReviewForm(table[list(FORM_COLUMNS)], empty).to_csv(tmp_path / name)
 
 
