@@ -10,7 +10,11 @@ and the posterior is refitted (NUTS) on everything reviewed so far:
 
 * ``design``: `bayes_rmab.inference.design.choose_queries`, mutual information, greedy batches;
 * ``uncertainty``: the same greedy batches by the entropy of the mean prediction only ("least sure");
-* ``random``: uniformly among the decisions not yet asked.
+* ``random``: uniformly among the decisions not yet asked;
+* ``group_sd``: the same greedy batches by the expected narrowing of the groups' values
+  (``choose_queries(objective="group_sd")``: the summed reduction of their posterior standard
+  deviations, the draws reweighted by each answer), what the width measures; the mutual information
+  also counts what an answer teaches about the transitions.
 
 After every round: the mean width of the 90% intervals of the groups' values (each group's mean reward
 difference, engaged minus not), whether they cover the true values, and the decision value of next
@@ -36,7 +40,13 @@ standard error over datasets per strategy and number of queries) and the figure.
     python examples/active_review.py --datasets 10                 # the README's fixed-transition run
     python examples/active_review.py --datasets 20 --transitions hierarchical --chains 2 --warmup 400 \
         --samples 500 --out docs/results/active_review/hierarchical_transitions   # inferred transitions
+    python examples/active_review.py --datasets 20 --transitions hierarchical --chains 2 --warmup 400 \
+        --samples 500 --strategies group_sd --out docs/results/active_review/hierarchical_transitions  # one more
     python examples/active_review.py --datasets 2 --rounds 1 --quick
+
+A strategy can be added to a finished study later (the last command): the runs file keeps every
+(dataset, strategy) that reached its last round, and a dataset's first fit, which its strategies
+share, is repeated with the same seed (the new strategy's rows at 0 queries are the others').
 """
 
 from __future__ import annotations
@@ -54,7 +64,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _shared import save_figure, write_csv  # noqa: E402
 from programme_coverage import DISCOUNT, GROUPS, TEMPERATURE, simulate_programme  # noqa: E402
 
-STRATEGIES = ("design", "uncertainty", "random")
+STRATEGIES = ("design", "uncertainty", "random", "group_sd")  # new ones last: a strategy's seed is its position
 TRANSITIONS = ("estimated", "true", "hierarchical")
 OUT = Path(__file__).resolve().parents[1] / "docs" / "results" / "active_review"
 
@@ -139,7 +149,7 @@ def fit_posterior(dataset, args, seed):
 def choose(strategy, dataset, result, observed, size, rng, seed):
     """(J, H, N) bool of the ``size`` new decisions a strategy asks about."""
     from bayes_rmab.core.likelihood import expert_data
-    from bayes_rmab.inference.design import call_probabilities, choose_queries, next_week_top_k
+    from bayes_rmab.inference.design import call_probabilities, choose_queries, group_values, next_week_top_k
 
     if strategy == "random":
         picked = rng.choice(np.flatnonzero(~observed), size, replace=False)
@@ -152,8 +162,10 @@ def choose(strategy, dataset, result, observed, size, rng, seed):
         p = p.reshape(len(rewards), -1)  # every decision a candidate, the asked ones excluded: same shapes each round
         states = np.asarray(dataset.trajectories.states[-1, -1])
         top = next_week_top_k(rewards, data, states, budget=dataset.problem.budget, transition_draws=transitions)
-        objective = "information" if strategy == "design" else "uncertainty"
-        picked = choose_queries(p, top, size=size, objective=objective, seed=seed, exclude=observed.ravel()).queries
+        objective = {"design": "information", "uncertainty": "uncertainty", "group_sd": "group_sd"}[strategy]
+        values = group_values(rewards, dataset.risk_groups, groups=GROUPS)  # (D, 3): what the width measures
+        picked = choose_queries(p, top, size=size, objective=objective, seed=seed, exclude=observed.ravel(),
+                                values=values).queries
     chosen = np.zeros(observed.shape, bool)
     chosen.flat[picked] = True
     return chosen
@@ -235,7 +247,8 @@ def measured(dataset, result, truth, true_transitions) -> dict:
                 decision_value=plan_value(dataset, result, truth, true_transitions), **fit_columns(result))
 
 
-def run_dataset(index, args, runs: Path) -> None:
+def run_dataset(index, args, runs: Path, done=frozenset()) -> None:
+    """Every strategy of ``args.strategies`` not in ``done`` on dataset ``index``, from its first fit."""
     seed = args.seed * 1000 + index
     dataset, answers, truth, true_transitions = build(seed, args)
     start_observed = dataset.trajectories.observed_mask.copy()
@@ -245,7 +258,7 @@ def run_dataset(index, args, runs: Path) -> None:
         base = dict(transitions=args.transitions, dataset=index, queries=0,
                     **measured(dataset, initial, truth, true_transitions))
     base.update(seconds=round(time.perf_counter() - started, 1), compile_seconds=round(clock.seconds, 1))
-    for strategy in args.strategies:
+    for strategy in [s for s in args.strategies if s not in done]:
         _append(runs, dict(strategy=strategy, **base))
         observed, result, current = start_observed.copy(), initial, dataset
         rng = np.random.default_rng([seed, STRATEGIES.index(strategy)])
@@ -277,13 +290,13 @@ def _append(path: Path, row: dict) -> None:
         writer.writerow({key: (round(value, 4) if isinstance(value, float) else value) for key, value in row.items()})
 
 
-def finished_datasets(runs: Path, args) -> set:
-    """The datasets whose every strategy reached its last round in ``runs``; the rows of a dataset
-    stopped part-way are dropped from the file (it is run again whole: its strategies share the first fit).
-    A file holding another ``--transitions`` mode is refused, not mixed in (rows before the column: "estimated"
-    or "true", both fixed)."""
+def finished_datasets(runs: Path, args) -> dict:
+    """dataset -> the strategies that reached their last round on it in ``runs``; the rows of a strategy
+    stopped part-way on a dataset are dropped from the file (it is run again from the dataset's first fit,
+    repeated with the same seed).  A file holding another ``--transitions`` mode is refused, not mixed in
+    (rows before the column: "estimated" or "true", both fixed)."""
     if not runs.exists():
-        return set()
+        return {}
     with open(runs) as handle:
         rows = list(csv.DictReader(handle))
     modes = {row.get("transitions") or "fixed" for row in rows}
@@ -295,14 +308,34 @@ def finished_datasets(runs: Path, args) -> set:
     for row in rows:
         if int(row["queries"]) == last:
             reached.setdefault(int(row["dataset"]), set()).add(row["strategy"])
-    finished = {index for index, strategies in reached.items() if strategies >= set(args.strategies)}
-    kept = [row for row in rows if int(row["dataset"]) in finished]
+    kept = [row for row in rows if row["strategy"] in reached.get(int(row["dataset"]), ())]
     if len(kept) < len(rows):
         with open(runs, "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
             writer.writeheader()
             writer.writerows(kept)
-    return finished
+    return reached
+
+
+def complete(rows) -> list[dict]:
+    """The rows of the (dataset, strategy) pairs that reached the last round in ``rows`` (a run stopped
+    part-way leaves rows only some rounds have, which would mix datasets across rounds)."""
+    last = max(int(r["queries"]) for r in rows)
+    reached = {(r["dataset"], r["strategy"]) for r in rows if int(r["queries"]) == last}
+    return [r for r in rows if (r["dataset"], r["strategy"]) in reached]
+
+
+def reach_against_random(rows, strategy: str):
+    """On the datasets ``strategy`` finished (paired with random there): random's width at the last round
+    and the queries at which ``strategy``'s mean width reaches it -> (datasets, random's width, queries)."""
+    last = max(int(r["queries"]) for r in rows)
+    mine = {r["dataset"] for r in rows if r["strategy"] == strategy and int(r["queries"]) == last}
+    mine &= {r["dataset"] for r in rows if r["strategy"] == "random" and int(r["queries"]) == last}
+    if not mine:
+        return 0, None, None
+    table = summarise([r for r in rows if r["dataset"] in mine])
+    width = next(r["group_width"] for r in table if r["strategy"] == "random" and r["queries"] == last)
+    return len(mine), width, queries_to_reach(table, width, strategy)
 
 
 def summarise(rows) -> list[dict]:
@@ -367,7 +400,7 @@ def figure(table, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
-    for strategy, colour in zip(STRATEGIES, ("C0", "C1", "C7")):
+    for strategy, colour in zip(STRATEGIES, ("C0", "C1", "C7", "C2")):
         mine = [r for r in table if r["strategy"] == strategy]
         if not mine:
             continue
@@ -393,10 +426,10 @@ def main(args: argparse.Namespace) -> dict:
     if not args.summarise:
         done = finished_datasets(runs, args)
         for index in range(args.first, args.first + args.datasets):
-            if index not in done:
-                run_dataset(index, args, runs)
+            if not done.get(index, set()) >= set(args.strategies):
+                run_dataset(index, args, runs, done=done.get(index, set()))
     with open(runs) as handle:
-        rows = list(csv.DictReader(handle))
+        rows = complete(list(csv.DictReader(handle)))
     table = summarise(rows)
     write_csv(args.out / "active_review.csv", table)
     figure(table, args.out / "active_review.png")
@@ -404,6 +437,11 @@ def main(args: argparse.Namespace) -> dict:
     random_width = next((r["group_width"] for r in table if r["strategy"] == "random" and r["queries"] == last), None)
     needed = None if random_width is None else queries_to_reach(table, random_width, "design")
     print(f"random's width at {last} queries: {random_width}; the design reaches it at {needed} queries")
+    for strategy in ("design", "uncertainty", "group_sd"):
+        datasets, width, queries = reach_against_random(rows, strategy)
+        if datasets:
+            print(f"on the {datasets} datasets {strategy} finished: random's width at {last} queries {width}, "
+                  f"{strategy} reaches it at {queries} queries")
     checks = coverage_checks(table, rows)
     for check in checks:
         print(", ".join(f"{key}={value}" for key, value in check.items()))

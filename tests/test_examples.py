@@ -257,6 +257,15 @@ def test_active_review(tmp_path, transitions):
     assert all(float(row["compile_seconds"]) >= 0 for row in rows)
     study.main(study.parse_args(flags))
     assert len(fits) == 3  # resumed: nothing fitted twice
+    # a strategy added later: the first fit repeated (same seed, the same rows at 0 queries), the others kept
+    added = study.main(study.parse_args(flags[:6] + ["group_sd"] + flags[8:]))
+    assert fits == [6, 9, 9, 6, 9]
+    with open(tmp_path / "active_review_runs.csv") as handle:
+        now = list(csv.DictReader(handle))
+    assert now[: len(rows)] == rows and {row["strategy"] for row in now[len(rows):]} == {"group_sd"}
+    table = {(row["strategy"], row["queries"]): row for row in added["table"]}
+    assert table[("group_sd", 0)]["group_width"] == table[("design", 0)]["group_width"]
+    assert ("group_sd", 3) in table
     other = "true" if transitions == "hierarchical" else "hierarchical"
     with pytest.raises(SystemExit, match="give --out a folder of its own"):
         study.main(study.parse_args(flags[:-1] + [other]))
