@@ -313,14 +313,15 @@ def build_parser() -> argparse.ArgumentParser:
         "empty 'called' column to fill in with 1 or 0, and why each was chosen. Read the answers back with "
         "'bayes-rmab add-reviews', then fit again. --objective information (default) asks where the plausible "
         "reward settings disagree most (mutual information); decision asks what would change next week's call "
-        "list most; uncertainty asks where the fit is least sure; random is the baseline. Needs a posterior "
+        "list most; uncertainty asks where the fit is least sure; group_sd asks what would narrow the risk groups' "
+        "values most (their posterior standard deviations); random is the baseline. Needs a posterior "
         "with draws (NUTS or VI).",
     )
     review.add_argument("dataset", help="dataset file (.nc)")
     review.add_argument("posterior", help="posterior file (.nc) fitted on that dataset")
     review.add_argument("--queries", type=int, default=30, help="questions on the form")
     review.add_argument("--out", required=True, help="CSV form to write")
-    review.add_argument("--objective", choices=("information", "decision", "uncertainty", "random"),
+    review.add_argument("--objective", choices=("information", "decision", "uncertainty", "random", "group_sd"),
                         default="information", help="what a question is worth")
     review.add_argument("--draws", type=int, default=1000, help="posterior draws used, at most")
 

@@ -33,7 +33,7 @@ from bayes_rmab.core.csv_files import read_cell, write_csv
 from bayes_rmab.core.data import RMABDataset
 from bayes_rmab.core.likelihood import expert_data
 from bayes_rmab.core.problem import Trajectories
-from bayes_rmab.inference.design import Design, choose_review_queries, next_week_top_k
+from bayes_rmab.inference.design import Design, choose_review_queries, group_values, next_week_top_k
 from bayes_rmab.inference.inference_data import logged_weeks, review_sources
 from bayes_rmab.workflow.ingest import InputError
 
@@ -79,7 +79,9 @@ def next_reviews(dataset: RMABDataset, result, *, queries: int = 30, objective: 
 
     ``result`` is a `~bayes_rmab.inference.results.FitResult` with several draws (NUTS or VI; a MAP point
     estimate has no uncertainty to reduce).  At most ``max_draws`` draws are used (a seeded subset);
-    ``objective`` and ``scenarios`` as in `bayes_rmab.inference.design.choose_queries`.
+    ``objective`` and ``scenarios`` as in `bayes_rmab.inference.design.choose_queries`; ``"group_sd"``
+    narrows the risk groups' values (`bayes_rmab.inference.design.group_values`; the cohort's, without
+    risk groups).
     """
     import pandas as pd
 
@@ -107,10 +109,12 @@ def next_reviews(dataset: RMABDataset, result, *, queries: int = 30, objective: 
     data = expert_data(problem, trajectories)
     kind = str(result.idata.posterior.attrs.get("kind", "bernoulli"))
     top = next_week_top_k(rewards, data, last_states(dataset), budget=problem.budget, transition_draws=transitions)
+    groups = dataset.risk_groups if dataset.risk_groups is not None else np.zeros(rewards.shape[1], int)
+    values = group_values(rewards, groups)  # (D, G): what "group_sd" narrows; the others report it only
     # in chunks of weeks: the (draws, candidates) probabilities whole were 0.7 GB, several times over, at N = 100,000
     design = choose_review_queries(rewards, data, candidates, top, temperature=float(temperature),
                                    transition_draws=transitions, kind=kind, size=queries, objective=objective,
-                                   scenarios=scenarios, seed=seed)
+                                   scenarios=scenarios, seed=seed, values=values)
     j, h, i = np.unravel_index(flat[design.queries], candidates.shape)
     weeks = logged_weeks(dataset)
     states = trajectories.states[j, h, i]
@@ -139,6 +143,8 @@ def _why(rank, total, design, objective, groups, arm) -> str:
                     f"{bits:.2f} bits to learn)",
         "uncertainty": f"the fit is least sure whether experts would call {who} that week ({bits:.2f} bits to learn)",
         "random": f"chosen at random, as a baseline ({bits:.2f} bits to learn)",
+        "group_sd": f"the answer is expected to narrow what the fit says about the risk groups' values most "
+                    f"(their spreads by {design.group_sd[rank]:.2f} reward units in all; {bits:.2f} bits to learn)",
     }[objective]
     tail = "" if objective == "decision" else f"; the answer is expected to move {moved:.2f} of a call in next week's list"
     return f"Question {rank + 1} of {total}: {lead}{tail}."

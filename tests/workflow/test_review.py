@@ -98,6 +98,10 @@ def test_demo_round_trip_through_the_cli(tmp_path):
     table = pd.read_csv(review, dtype=str, keep_default_na=False)
     assert list(table.columns) == list(FORM_COLUMNS) and len(table) == 8 and (table["called"] == "").all()
     assert table["why"].str.startswith("Question 1 of 8").iloc[0] and table["state"].isin(["non-adherent", "adherent"]).all()
+    aimed = tmp_path / "review_groups.csv"  # the objective aimed at the groups' values
+    assert main(["review-next", str(out / "dataset.nc"), str(out / "posterior.nc"), "--queries", "8",
+                 "--objective", "group_sd", "--out", str(aimed), "--quiet"]) == EXIT_OK
+    assert "narrow what the fit says about the risk groups' values" in pd.read_csv(aimed)["why"].iloc[0]
     table.loc[:, "called"] = ["1", "0"] * 3 + ["", ""]  # two left unanswered
     table.to_csv(review, index=False)
     updated = tmp_path / "data2.nc"
