@@ -7,11 +7,13 @@ median of ``--repeats`` runs after one warm-up run (compilation, timed separatel
 
 * ``probabilities``: every draw's call probability at every candidate (`call_probabilities`) and its
   next-week top K (`next_week_top_k`): D Whittle solves and soft top-k's;
-* ``information``, ``decision``: `choose_queries` with that objective (the decision score of each
-  pick is computed for every objective; ``decision`` also scores every candidate by it).
+* ``information``, ``decision``, ``group_sd``: `choose_queries` with that objective (the decision score
+  of each pick is computed for every objective; ``decision`` also scores every candidate by it;
+  ``group_sd`` narrows 3 groups' values, `group_values` of the draws with the arms in 3 groups).
 
     python benchmarks/bench_design.py            # D in {1000, 2000}
     python benchmarks/bench_design.py --quick    # tiny settings, seconds
+    python benchmarks/bench_design.py --objectives information group_sd   # some objectives only
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ import numpy as np  # noqa: E402
 from bayes_rmab.core.likelihood import expert_data  # noqa: E402
 from bayes_rmab.core.problem import Trajectories  # noqa: E402
 from bayes_rmab.core.simulate import random_rmab  # noqa: E402
-from bayes_rmab.inference.design import call_probabilities, choose_queries, next_week_top_k  # noqa: E402
+from bayes_rmab.inference.design import call_probabilities, choose_queries, group_values, next_week_top_k  # noqa: E402
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -50,6 +52,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--pool", type=int, default=512)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--objectives", nargs="+", default=["information", "decision", "group_sd"],
+                        choices=["information", "decision", "group_sd"])
     parser.add_argument("--quick", action="store_true", help="D = 50, N = 10, H = 4, 5 queries")
     args = parser.parse_args(argv)
     if args.quick:
@@ -88,10 +92,11 @@ def main(args: argparse.Namespace) -> dict:
             holder["top"] = np.asarray(next_week_top_k(rewards, data, states[0, -1], budget=args.budget))
 
         stages = {"probabilities": probabilities}
-        for objective in ("information", "decision"):
+        values = group_values(rewards, np.arange(args.arms) % 3)  # (D, 3)
+        for objective in args.objectives:
             stages[objective] = lambda objective=objective: choose_queries(
                 holder["p"], holder["top"], size=args.queries, objective=objective, scenarios=args.scenarios,
-                pool=args.pool, seed=args.seed).queries
+                pool=args.pool, seed=args.seed, values=values).queries
         for stage, function in stages.items():
             first, median = _timed(function, args.repeats)
             results[(n_draws, stage)] = median
