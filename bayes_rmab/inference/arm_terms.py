@@ -18,7 +18,13 @@ unconstrained value) `arm_terms` returns
     draw's own thresholds it is zero.  Under ``kind="exact_k"`` it is ``-log P(sum_i Bernoulli(p_i)
     = K)`` per step, since the exact-K probability of the chosen set is the product of the
     Bernoulli terms at any ``lam`` over that probability; at the soft top-k threshold it changes by
-    O(1/N) when one arm moves.
+    O(1/N) when one arm moves.  That identity holds for the terms as they are, so under ``"exact_k"``
+    they are not clamped (``"bernoulli"``'s likelihood clamps its probabilities at 1e-10, and its
+    terms here with it): clamped, every decision more than 23 temperatures on the wrong side of its
+    threshold lost its excess from its arm's terms to ``rest`` (on programme dataset 2, N = 45, 190 such
+    decisions at a draw of the fitted guide, ``rest`` -108 at group values 4 guide standard deviations
+    out, where it is a sum of positive terms), so an arm's terms were flat in its own block exactly
+    where they should fall, and an importance estimate over its blocks was too high there.
 
 so that ``arms.sum() + shared + rest`` is the model's log joint density in the unconstrained space
 (numpyro's ``-potential_energy``).  A model whose observed or factor sites are anything else than
@@ -61,10 +67,12 @@ class ArmTerms(NamedTuple):
 
 
 def arm_terms(model, unconstrained: dict, data, context, *, arm_sites: tuple, arm_factors: tuple = (),
-              thresholds: Array | None = None) -> ArmTerms:
+              thresholds: Array | None = None, clamp: bool | None = None) -> ArmTerms:
     """The split of the log joint density at ``unconstrained`` (site -> unconstrained value).
 
     thresholds : (J, H) the steps' thresholds for the arms' Bernoulli terms; None: the draw's own.
+    clamp : the Bernoulli terms' probabilities clamped at 1e-10 (as ``kind="bernoulli"``'s likelihood);
+        None: unless ``context.kind`` is ``"exact_k"`` (module docstring).
     """
     n_arms = data.shape[-1]
 
@@ -102,15 +110,18 @@ def arm_terms(model, unconstrained: dict, data, context, *, arm_sites: tuple, ar
     if expert is None:
         raise ArmSplitError(f"the model has no {EXPERT_SITE!r} factor (`expert_factor`): its likelihood does not split by arm")
     sites = {name: site["value"] for name, site in trace.items() if site["type"] == "deterministic"}
+    clamp = context.kind != "exact_k" if clamp is None else clamp
     decisions, thresholds = bernoulli_terms(sites["rewards"], at_drawn_transitions(data, sites),
-                                            temperature=context.temperature, thresholds=thresholds)
+                                            temperature=context.temperature, thresholds=thresholds, clamp=clamp)
     own = jnp.sum(decisions.reshape(-1, n_arms), axis=0)
     return ArmTerms(arms + own, shared, expert - jnp.sum(own), thresholds)
 
 
-def bernoulli_terms(rewards: Array, data, *, temperature, thresholds: Array | None = None) -> tuple[Array, Array]:
+def bernoulli_terms(rewards: Array, data, *, temperature, thresholds: Array | None = None,
+                    clamp: bool = True) -> tuple[Array, Array]:
     """Every decision's ``log P(a | sigmoid((x - lam) / t))``, x the arm's index in its state, and the
-    thresholds used.  rewards: (N, M) -> ((J, H, N), (J, H)); ``-inf`` terms where an arm is not indexable."""
+    thresholds used; ``clamp``: the probability held in [1e-10, 1 - 1e-10].  rewards: (N, M) ->
+    ((J, H, N), (J, H)); ``-inf`` terms where an arm is not indexable."""
     indices = arm_indices(rewards, data)
     indexable = jnp.all(jnp.isfinite(indices), axis=-1)  # (N,)
     scores = index_scores(jnp.where(jnp.isfinite(indices), indices, 0), data.states)  # (J, H, N)
@@ -120,7 +131,8 @@ def bernoulli_terms(rewards: Array, data, *, temperature, thresholds: Array | No
         thresholds = (topk_threshold(scores, budget, temperature) if budget < n_arms
                       else jnp.full(scores.shape[:-1], -jnp.inf, scores.dtype))
     bound = float(np.log((1 - _MIN_PROBABILITY) / _MIN_PROBABILITY))
-    z = jnp.clip((scores - thresholds[..., None]) / temperature, -bound, bound)
+    z = (scores - thresholds[..., None]) / temperature
+    z = jnp.clip(z, -bound, bound) if clamp else z
     terms = jnp.where(data.actions > 0, jax.nn.log_sigmoid(z), jax.nn.log_sigmoid(-z))
     if budget == n_arms:
         terms = jnp.zeros_like(terms)  # every arm pulled: certain

@@ -159,8 +159,9 @@ def subset_log_weights(key, guide, params, model, data, context, *, arms: Array,
         latent = posterior.sample(draw_key)
         sites = unpack(guide, latent)
         sites = {name: value[arms] if name in arm_sites else value for name, value in sites.items()}
+        # the subset's own factor is the cheap Bernoulli kind; its arms' terms stay those of the model's kind
         terms = arm_terms(model, sites, sub_data, sub_context, arm_sites=arm_sites, arm_factors=arm_factors,
-                          thresholds=thresholds)
+                          thresholds=thresholds, clamp=context.kind != "exact_k")
         blocks, globals_ = guide.split(latent[None])
         loc, scale_tril = guide.arm_conditionals(params, globals_)
         log_q = block_log_density(blocks[:, arms], loc[:, arms], scale_tril[..., arms, :, :])[0]  # (m,)

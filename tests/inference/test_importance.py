@@ -92,6 +92,61 @@ def test_arm_terms_add_up_to_the_log_joint(logged, model, mode, kind):
             assert float(terms.rest) > 0  # -log P(sum of Bernoullis = K) > 0
 
 
+def poisson_binomial(p: np.ndarray, k: int) -> float:
+    """P(sum of independent Bernoulli(p_i) = k), by the textbook recursion over the trials in float64."""
+    count = np.zeros(len(p) + 1)
+    count[0] = 1.0
+    for p_i in p:
+        count[1:] = count[1:] * (1 - p_i) + count[:-1] * p_i
+        count[0] *= 1 - p_i
+    return float(count[k])
+
+
+def test_exact_k_rest_is_minus_log_count_probability_far_from_the_data(logged):
+    """Under exact-K, ``rest`` is ``-sum_steps log P(sum_i Bernoulli(p_i) = K)`` at the draw's own
+    thresholds (a sum of positive terms) also where decisions lie far beyond the Bernoulli clamp (23
+    temperatures), as at a point of `test_arm_terms_add_up_to_the_log_joint` with rewards 6 times
+    larger (clamped, ``rest`` came out -310 there).  Reference: the count's
+    probability by the Poisson-binomial recursion (`poisson_binomial`) at the probabilities
+    ``sigmoid((x - lam) / t)`` (x from `arm_indices` at the draw's transitions, ``lam`` the terms'
+    thresholds); relative tolerance 1e-6.  The arms' terms differ from the clamped ones (``clamp=True``) by
+    exactly what the clamp takes from their log-sigmoids, written out in NumPy."""
+    from numpyro import handlers
+
+    from bayes_rmab.core.likelihood import arm_indices, at_drawn_transitions
+
+    spec, data, context = setup(logged, "hierarchical", "hierarchical", "exact_k")
+    start = initialize_model(jax.random.key(0), spec.model, model_args=(data, context)).param_info.z
+    keys = iter(jax.random.split(jax.random.key(1), len(start)))
+    point = {name: value + 0.7 * jax.random.normal(next(keys), jnp.shape(value), jnp.result_type(value))
+             for name, value in start.items()}
+    point["group_log_increment"] = point["group_log_increment"] + np.log(6.0)
+    terms = arm_terms(spec.model, point, data, context, arm_sites=spec.arm_sites(data), arm_factors=spec.arm_factors(data))
+    constrained = {name: numpyro.distributions.biject_to(site["fn"].support)(point[name]) for name, site in
+                   handlers.trace(handlers.seed(spec.model, 0)).get_trace(data, context).items()
+                   if site["type"] == "sample" and not site["is_observed"]}
+    sites = handlers.trace(handlers.substitute(handlers.seed(spec.model, 0), data=constrained)).get_trace(data, context)
+    values = {name: site["value"] for name, site in sites.items()}
+    indices = np.asarray(arm_indices(values["rewards"], at_drawn_transitions(data, values)))
+    states, actions = np.asarray(data.states), np.asarray(data.actions)
+    scores = indices[np.arange(N_ARMS), states]  # (J, H, N)
+    z = (scores - np.asarray(terms.thresholds)[..., None]) / context.temperature
+    assert np.mean(np.abs(z) > 23.1) > 0.1  # far beyond the clamp
+    p = 1 / (1 + np.exp(-z))
+    want_rest = -sum(np.log(poisson_binomial(p[j, h], data.budget)) for j in range(z.shape[0]) for h in range(z.shape[1]))
+    np.testing.assert_allclose(float(terms.rest), want_rest, rtol=1e-6)
+    clamped = arm_terms(spec.model, point, data, context, arm_sites=spec.arm_sites(data),
+                        arm_factors=spec.arm_factors(data), clamp=True)
+
+    def log_sigmoid_terms(z):  # each arm's decisions, summed over steps
+        return np.where(actions > 0, -np.logaddexp(0, -z), -np.logaddexp(0, z)).sum(axis=(0, 1))
+
+    bound = np.log((1 - 1e-10) / 1e-10)
+    excess = log_sigmoid_terms(z) - log_sigmoid_terms(np.clip(z, -bound, bound))
+    assert excess.min() < -10  # what the clamp took from some arm's own terms
+    np.testing.assert_allclose(np.asarray(terms.arms - clamped.arms), excess, rtol=1e-6, atol=1e-6)
+
+
 @pytest.mark.parametrize("k", [0.3, 0.6, 0.9])
 def test_pareto_k_recovers_the_shape_of_generalised_pareto_weights(k):
     """Weights U^-k, U uniform, are exactly Pareto with shape k.  Over 50 columns of 4000 draws the
