@@ -33,6 +33,15 @@ from numpyro.infer.initialization import init_to_median
 __all__ = ["AutoArmBlockNormal", "AutoArmCoupledNormal"]
 
 
+def _flat_order(values: dict, init_locs: dict) -> np.ndarray:
+    """``values`` (site -> array shaped like the site's unconstrained value) laid out as NumPyro lays out
+    the latent vector: the sites in the order of ``init_locs`` (the model's order), each raveled.  Not
+    `jax.tree_util.tree_leaves`, which sorts a dict's keys: with uncertain transitions the model's sites
+    (``z``, then ``transitions_*``) are not in sorted order, and the blocks then held coordinates of
+    other arms and group-level values (the guides' blocks of the programme study, before this, were)."""
+    return np.concatenate([np.ravel(values[name]) for name in init_locs]).astype(np.int64)
+
+
 class AutoArmBlockNormal(AutoContinuous):
     """A Gaussian in the unconstrained space, block-diagonal over arms.
 
@@ -65,8 +74,7 @@ class AutoArmBlockNormal(AutoContinuous):
                 owners[name] = np.broadcast_to(np.arange(self.n_arms).reshape((-1,) + (1,) * (len(shape) - 1)), shape)
             else:
                 owners[name] = np.full(shape, -1)
-        # the order of `ravel_pytree` (leaves in tree order, each raveled), in NumPy: this runs under jit
-        owner = np.concatenate([np.ravel(leaf) for leaf in jax.tree_util.tree_leaves(owners)]).astype(np.int64)
+        owner = _flat_order(owners, self._init_locs)
         in_arm = owner >= 0
         if in_arm.sum() % self.n_arms:
             raise ValueError("the arm sites do not hold the same number of unconstrained values for every arm")
@@ -225,7 +233,7 @@ class AutoArmCoupledNormal(AutoArmBlockNormal):
                 owners[name] = np.broadcast_to(np.arange(shape[0]).reshape((-1,) + (1,) * (len(shape) - 1)), shape)
             else:
                 owners[name] = np.full(shape, -1)
-        owner = np.concatenate([np.ravel(leaf) for leaf in jax.tree_util.tree_leaves(owners)]).astype(np.int64)
+        owner = _flat_order(owners, self._init_locs)
         owner = owner[self._order][owner[self._order] != -2]  # (G,), the globals' order
         self._n_groups = n_groups or 0
         own = [np.flatnonzero(owner == g) for g in range(self._n_groups)]
