@@ -26,7 +26,9 @@ row to ``coverage_runs.csv`` and a rerun skips the fits already there, so a long
 and resumed, or split over processes (``--worker i --workers n``).  VI rows also hold VI's own
 diagnostic: ``khat_share`` (the share of arms whose Pareto k is above 0.7), ``khat_max`` and
 ``group_khat`` (the group level's k); with ``--vi-correction``, ``correction_khat`` and
-``correction_ess``: the Pareto k and effective sample size of the correction's importance weights.
+``correction_ess``: the Pareto k and effective sample size of the correction's importance weights
+(``--vi-correction laplace``: each arm's blocks from its own Laplace approximation at every group value,
+`bayes_rmab.inference.arm_laplace`).
 
     python examples/programme_coverage.py --datasets 20                  # every configuration, NUTS
     python examples/programme_coverage.py --datasets 20 --methods vi
@@ -80,8 +82,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="VI's guide (default: VI()'s own); VI other than the default is recorded as method 'vi:<guide>/<particles>'")
     parser.add_argument("--vi-particles", type=int, default=None,
                         help="VI's per-arm importance particles (default: VI()'s own); recorded in the method as '<guide>/<particles>'")
-    parser.add_argument("--vi-correction", choices=("importance",), default=None,
-                        help="VI's group-level correction (VI(correction=...)); recorded in the method as '+is(<draws>x<blocks>,r<rounds>)'")
+    parser.add_argument("--vi-correction", choices=("importance", "laplace"), default=None,
+                        help="VI's group-level correction (VI(correction=...)); recorded in the method as "
+                             "'+is(<draws>x<blocks>,r<rounds>)' ('importance') or '+la(<draws>x<blocks>)' ('laplace')")
     parser.add_argument("--vi-correction-draws", type=int, default=None)
     parser.add_argument("--vi-correction-blocks", type=int, default=None)
     parser.add_argument("--vi-correction-rounds", type=int, default=None)
@@ -204,6 +207,8 @@ def method_label(name, args) -> str:
     guide, particles = getattr(args, "vi_guide", None), getattr(args, "vi_particles", None)
     if getattr(args, "vi_correction", None) is not None and name == "vi":
         method = method_for(name, None, args)
+        if method.correction == "laplace":
+            return f"vi:{method.guide}/{method.particles}+la({method.correction_draws}x{method.correction_blocks})"
         return (f"vi:{method.guide}/{method.particles}+is({method.correction_draws}x{method.correction_blocks},"
                 f"r{method.correction_rounds})")
     if name != "vi" or (guide in (None, default.guide) and particles in (None, default.particles)):

@@ -134,7 +134,11 @@ class VI:
         weights, each arm's block resampled given them (`bayes_rmab.inference.group_resample`); the
         weights' Pareto k is judged beside the guide's group-level k (it cannot see the error of the
         guide's conditionals, which limits the correction: README, "And VI?").  Costs about
-        ``correction_draws x correction_blocks`` model evaluations
+        ``correction_draws x correction_blocks`` model evaluations.  ``"laplace"``: the same, but each
+        arm's block drawn from its own Laplace approximation at each group value (a few Newton steps
+        from the guide's conditional mean, `bayes_rmab.inference.arm_laplace`) instead of from the
+        guide's conditional; each group value also costs about 50 gradients of the arms' own terms (at
+        fixed thresholds: a thirtieth of a model evaluation each at N = 999)
     correction_draws, correction_blocks : the correction's group-level proposal draws and block draws per arm
     correction_refit_steps, correction_rounds : ``"coupled"`` only: the rounds of refitting the arms'
         conditionals with the group level drawn from the correction's proposal, and Adam steps in each
@@ -162,8 +166,8 @@ class VI:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"VI({name}=...) must be a non-negative integer; got {value!r}")
-        if self.correction not in (None, "importance"):
-            raise ValueError(f"VI(correction=...) must be None or 'importance'; got {self.correction!r}")
+        if self.correction not in (None, "importance", "laplace"):
+            raise ValueError(f"VI(correction=...) must be None, 'importance' or 'laplace'; got {self.correction!r}")
         if self.correction is not None and self.guide not in ("coupled", "arm_blocks"):
             raise ValueError(f"VI(correction={self.correction!r}) needs an arm guide ('coupled' or 'arm_blocks'); "
                              f"got guide={self.guide!r}")

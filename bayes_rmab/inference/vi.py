@@ -34,6 +34,7 @@ from numpyro.infer import SVI, init_to_median, init_to_value
 from numpyro.infer.autoguide import AutoLowRankMultivariateNormal, AutoNormal
 
 from bayes_rmab.inference.arm_elbo import ArmImportanceELBO
+from bayes_rmab.inference.arm_laplace import group_newton, nested_proposal_terms, nested_terms
 from bayes_rmab.inference.arm_terms import ArmSplitError
 from bayes_rmab.inference.elbo import OrderedTraceELBO
 from bayes_rmab.inference.estimate import TimeEstimate, compile_seconds, peak_resident_bytes, vi_check_work
@@ -48,7 +49,7 @@ from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms, to_h
 from bayes_rmab.inference.tracking import Progress, callback_values
 
 __all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_log_weights", "vi_correction_terms",
-           "vi_corrected_samples", "run_vi",
+           "vi_corrected_samples", "vi_laplace_terms", "vi_joined_samples", "run_vi",
            "diagnostic_grid", "diagnostic_arms", "DIAGNOSTIC_DRAWS", "DIAGNOSTIC_ARMS"]
 
 # VI's own check at a default fit (2,000 steps): 1,000 guide draws for the arms' k (each then known to
@@ -297,6 +298,53 @@ def vi_correction_terms(key, state, data, context, *, model, guide: str = "arm_b
                 covariance=covariance, iterations=iterations, guide_loc=loc, guide_sd=sd)
 
 
+@partial(jax.jit, static_argnames=_STATIC + ("grid",))
+def vi_laplace_terms(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+                     arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1,
+                     grid: tuple) -> dict:
+    """The nested Laplace correction's proposal and weights (`bayes_rmab.inference.arm_laplace`), ``grid``
+    = (proposal draws S, block draws per arm L, the t's degrees of freedom, both for the group level's
+    proposal and for each arm's).  -> dict: ``draws`` (S, G), ``log_weights`` (S,), ``blocks`` (S, N, d)
+    (each arm's chosen draw), the group-level Laplace ``mode`` (G,) and ``covariance`` (G, G), BFGS's
+    ``iterations``, the guide's group mean ``guide_loc`` and standard deviations ``guide_sd`` (G,), and at
+    the mode every arm's Laplace ``log_evidence`` and importance estimate ``log_marginal`` (N,) of its
+    marginal likelihood."""
+    num_draws, num_blocks, dof = grid
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
+    params = svi.get_params(state)
+    terms = dict(arm_sites=arm_sites, arm_factors=arm_factors, dof=dof)
+    block_key, mix_key, draw_key, choice_key = jax.random.split(key, 4)
+    standard, _ = guide_.split(jax.random.normal(block_key, (num_blocks, guide_.latent_dim)))  # (L, N, d)
+    mix = (jax.numpy.ones(standard.shape[:-1], standard.dtype) if np.isinf(dof) else
+           dof / (2.0 * jax.random.gamma(mix_key, dof / 2.0, standard.shape[:-1], standard.dtype)))
+    loc, tril = _group_moments(guide_, params)
+    sd = jax.numpy.sqrt(jax.numpy.sum(tril**2, axis=1))
+
+    def log_marginal(group_values):
+        return nested_terms(group_values, standard, mix, guide_, params, model, data, context, **terms)[0]
+
+    mode, covariance, iterations = group_newton(log_marginal, loc, CORRECTION_STEP * sd,
+                                                fallback=jax.numpy.linalg.inv(tril @ tril.T))
+    proposal_tril = cholesky_or(covariance, CORRECTION_WIDEN * tril)
+    draws = t_draws(draw_key, mode, proposal_tril, dof, num_draws)
+    log_weights, blocks = nested_proposal_terms(choice_key, draws, t_log_density(draws, mode, proposal_tril, dof),
+                                                standard, mix, guide_, params, model, data, context, **terms)
+    _, arms, _, at_mode = nested_terms(mode, standard, mix, guide_, params, model, data, context, **terms)
+    return dict(draws=draws, log_weights=log_weights, blocks=blocks, mode=mode, covariance=covariance,
+                iterations=iterations, guide_loc=loc, guide_sd=sd, log_evidence=at_mode.log_evidence,
+                log_marginal=jax.nn.logsumexp(arms, axis=0) - jax.numpy.log(num_blocks))
+
+
+@partial(jax.jit, static_argnames=_STATIC)
+def vi_joined_samples(state, data, context, blocks, group_values, *, model, guide: str = "arm_blocks",
+                      learning_rate: float = 0.02, arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (),
+                      particles: int = 1) -> dict:
+    """The latent sites (site -> (D, ...), constrained) of arm blocks ``blocks`` (D, N, d) joined with
+    group-level values ``group_values`` (D, G)."""
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
+    return guide_._unpack_and_constrain(guide_.join(blocks, group_values), svi.get_params(state))
+
+
 @partial(jax.jit, static_argnames=_STATIC)
 def vi_corrected_samples(params, data, context, draws, choices, standard, *, model, guide: str = "arm_blocks",
                          learning_rate: float = 0.02, arm_sites: tuple = (), group_sites: tuple = (),
@@ -307,8 +355,36 @@ def vi_corrected_samples(params, data, context, draws, choices, standard, *, mod
     return guide_._unpack_and_constrain(resampled_latents(draws, choices, standard, guide_, params), params)
 
 
+def _correct_laplace(key, state, data, context, method: VI, static: dict, progress_bar: bool) -> tuple[dict, dict]:
+    """`_correct` for ``correction="laplace"``."""
+    terms_key, resample_key = jax.random.split(key)
+    grid = (method.correction_draws, method.correction_blocks, CORRECTION_DOF)
+    start = time.perf_counter()
+    with Progress(1, progress_bar, "vi's nested Laplace correction") as bar:
+        out = to_host(vi_laplace_terms(terms_key, state, data, context, grid=grid, **static))
+        bar.update(1)
+    u = float(jax.random.uniform(resample_key))
+    index, k, ess = resample(u, out["log_weights"], method.num_samples)
+    gap = np.abs(np.asarray(out["log_evidence"]) - np.asarray(out["log_marginal"]))
+    attrs = dict(correction="laplace", correction_draws=grid[0], correction_blocks=grid[1], correction_dof=grid[2],
+                 laplace_iterations=int(out["iterations"]),
+                 laplace_sd_over_guide_median=round(float(np.median(np.sqrt(np.diag(np.asarray(out["covariance"])))
+                                                                 / np.asarray(out["guide_sd"]))), 3),
+                 arm_laplace_gap_median=round(float(np.median(gap)), 4), arm_laplace_gap_max=round(float(np.max(gap)), 4))
+    if not np.isfinite(k):  # no proposal draw inside the support: the guide's draws stay, and the check says so
+        attrs.update(correction_pareto_k=k, correction_ess=0.0, correction_seconds=round(time.perf_counter() - start, 3))
+        return None, attrs
+    samples = vi_joined_samples(state, data, context, out["blocks"][index], out["draws"][index], **static)
+    samples = {name: np.asarray(value)[None] for name, value in to_host(samples).items()}
+    attrs.update(correction_pareto_k=round(k, 4), correction_ess=round(ess, 1),
+                 correction_seconds=round(time.perf_counter() - start, 3))
+    return samples, attrs
+
+
 def _correct(key, state, data, context, method: VI, static: dict, progress_bar: bool) -> tuple[dict, dict]:
     """``method.num_samples`` corrected draws (name -> (1, D, ...)) and what the history keeps of it."""
+    if method.correction == "laplace":
+        return _correct_laplace(key, state, data, context, method, static, progress_bar)
     terms_key, resample_key = jax.random.split(key)
     grid = (method.correction_draws, method.correction_blocks, CORRECTION_DOF, method.correction_refit_steps,
             method.correction_rounds)
@@ -413,7 +489,7 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
                     pareto_subset=(f"k of {arms.size:,} of {n_arms:,} arms, drawn at random; their decisions at the "
                                    f"mean thresholds of {THRESHOLD_DRAWS} guide draws"),
                     pareto_threshold_spread=float(spread))
-    if method.correction == "importance":
+    if method.correction in ("importance", "laplace"):
         # the guide's draws replaced.  Its group-level k stays what the check judges, with the correction's
         # beside it: the correction's k compares its proposal with the marginal as the guide's conditionals
         # estimate it, so it cannot see those conditionals' own error (on the programme study it passed
