@@ -119,3 +119,44 @@ def test_coupled_blocks_move_with_their_own_group_only(coupled):
         unchanged = np.all(np.abs(loc_after - loc) < 1e-12, -1) & np.all(np.abs(scale_after - scale) < 1e-12, (-2, -1))
         np.testing.assert_array_equal(changed, moved)
         np.testing.assert_array_equal(unchanged, ~moved)
+
+
+@pytest.mark.parametrize("name", ["arm_blocks", "coupled"])
+def test_blocks_hold_their_own_arms_coordinates_in_the_models_site_order(name):
+    """A model whose sites are not in sorted order (``z`` first, then ``a_rows``, as the hierarchical
+    reward model samples ``z`` before the transition prior's ``transitions_*``), set up outside jit
+    (NumPyro then keeps the model's order): a unit in block i, coordinate j, unpacks into arm i of an arm
+    site and nowhere else, and a unit in the group-level values into a group-level site.  With the
+    sites' positions taken in sorted site names (before), both guides fail it: their blocks mixed arms
+    and group-level values (on the 12-arm test fit with hierarchical transitions, block 0 held arm 4's
+    ``z``)."""
+    from bayes_rmab.inference.guides import AutoArmCoupledNormal
+
+    n = 6
+
+    def unsorted(groups):
+        with numpyro.plate("arm", n):
+            z = numpyro.sample("z", dist.Normal(0.0, 1.0))
+        mu = numpyro.sample("mu", dist.Normal(0.0, 1.0).expand([2]).to_event(1))
+        rows = numpyro.sample("a_rows", dist.Normal(0.0, 1.0).expand([n, 2]).to_event(2))
+        numpyro.factor("data", -0.5 * jnp.sum((z + rows.sum(-1) - mu[groups]) ** 2))
+
+    groups = np.arange(n) % 2
+    sites = dict(arm_sites=("z", "a_rows"), n_arms=n)
+    guide = (AutoArmBlockNormal(unsorted, **sites) if name == "arm_blocks"
+             else AutoArmCoupledNormal(unsorted, groups=groups, group_sites=("mu",), **sites))
+    SVI(unsorted, guide, Adam(0.01), Trace_ELBO()).init(jax.random.key(0), groups)
+    assert list(guide._init_locs) == ["z", "mu", "a_rows"]
+    blocks, globals_ = guide.split(guide._init_latent)
+    for arm in range(n):
+        for coordinate in range(blocks.shape[-1]):
+            unit = jnp.zeros_like(blocks).at[arm, coordinate].set(1.0)
+            values = guide._unpack_latent(guide.join(unit, jnp.zeros_like(globals_)))
+            assert not np.any(values["mu"])
+            for site in ("z", "a_rows"):
+                others = np.delete(np.asarray(values[site]), arm, axis=0)
+                assert not np.any(others), (arm, coordinate, site)
+            assert np.count_nonzero(values["z"][arm]) + np.count_nonzero(values["a_rows"][arm]) == 1
+    for k in range(globals_.shape[-1]):
+        values = guide._unpack_latent(guide.join(jnp.zeros_like(blocks), jnp.zeros_like(globals_).at[k].set(1.0)))
+        assert np.count_nonzero(values["mu"]) == 1 and not np.any(values["z"]) and not np.any(values["a_rows"])
