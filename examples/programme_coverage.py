@@ -84,7 +84,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="VI's per-arm importance particles (default: VI()'s own); recorded in the method as '<guide>/<particles>'")
     parser.add_argument("--vi-correction", choices=("importance", "laplace"), default=None,
                         help="VI's group-level correction (VI(correction=...)); recorded in the method as "
-                             "'+is(<draws>x<blocks>,r<rounds>)' ('importance') or '+la(<draws>x<blocks>)' ('laplace')")
+                             "'+is(<draws>x<blocks>,r<rounds>)' ('importance') or '+la(<draws>x<blocks>,a<adaptive rounds>)' ('laplace')")
     parser.add_argument("--vi-correction-draws", type=int, default=None)
     parser.add_argument("--vi-correction-blocks", type=int, default=None)
     parser.add_argument("--vi-correction-rounds", type=int, default=None)
@@ -208,7 +208,10 @@ def method_label(name, args) -> str:
     if getattr(args, "vi_correction", None) is not None and name == "vi":
         method = method_for(name, None, args)
         if method.correction == "laplace":
-            return f"vi:{method.guide}/{method.particles}+la({method.correction_draws}x{method.correction_blocks})"
+            from bayes_rmab.inference.arm_laplace import ADAPT_ROUNDS
+
+            return (f"vi:{method.guide}/{method.particles}+la({method.correction_draws}x{method.correction_blocks},"
+                    f"a{ADAPT_ROUNDS})")
         return (f"vi:{method.guide}/{method.particles}+is({method.correction_draws}x{method.correction_blocks},"
                 f"r{method.correction_rounds})")
     if name != "vi" or (guide in (None, default.guide) and particles in (None, default.particles)):

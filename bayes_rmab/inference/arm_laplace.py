@@ -46,7 +46,7 @@ from bayes_rmab.inference.arm_terms import arm_terms
 from bayes_rmab.inference.importance import conditional_blocks, unpack
 
 __all__ = ["ArmLaplace", "block_hessians", "arm_laplace", "arm_t_log_density", "nested_terms", "nested_proposal_terms",
-           "group_newton", "NEWTON_STEPS", "GROUP_NEWTON_STEPS", "MIN_PRECISION", "MAX_STEP", "DIFFERENCE_STEP"]
+           "group_newton", "weighted_moments", "ADAPT_ROUNDS", "NEWTON_STEPS", "GROUP_NEWTON_STEPS", "MIN_PRECISION", "MAX_STEP", "DIFFERENCE_STEP"]
 
 NEWTON_STEPS = 4  # from the guide's conditional mean; each costs 2 d + 1 gradients of the arms' terms
 # an arm's block is in standard-normal units of its prior (z-scores): a precision below 0.1 (a standard
@@ -56,6 +56,10 @@ MAX_STEP = 1.0  # a Newton step moves each coordinate at most one prior standard
 DIFFERENCE_STEP = 0.1  # central differences of the gradient, in the guide's conditional standard deviations
 GROUP_NEWTON_STEPS = 4  # the group level's Newton steps, each 2 G + 1 gradients of f
 GROUP_MAX_STEP = 3.0  # a group-level step is at most this long in its own Hessian's metric
+# After the Laplace proposal's draws, this many rounds of a t refitted to the weighted draws (adaptive
+# importance sampling): on the programme study the Laplace proposal alone left 5 to 20 effective draws
+# of 1,000 on 6 of 10 datasets at N = 45 and on datasets 0-1 at N = 999
+ADAPT_ROUNDS = 2
 
 
 class ArmLaplace(NamedTuple):
@@ -225,6 +229,24 @@ def group_newton(log_density, start: Array, steps: Array, *, fallback: Array, ne
     values, vectors = precision_at(mode)
     covariance = (vectors / values) @ vectors.T
     return mode, 0.5 * (covariance + covariance.T), taken
+
+
+def weighted_moments(draws: Array, log_weights: Array, fallback_loc: Array, fallback_covariance: Array, *,
+                     ridge: float = 0.1) -> tuple[Array, Array]:
+    """Mean (G,) and covariance (G, G) of draws (S, G) under their importance weights, truncated at
+    ``sqrt(S)`` times their mean (Ionides 2008) so that one draw cannot make the covariance singular,
+    plus ``ridge`` times ``fallback_covariance``; no finite weight: the fallbacks."""
+    finite = jnp.isfinite(log_weights)
+    shifted = jnp.where(finite, log_weights - jnp.max(jnp.where(finite, log_weights, -jnp.inf)), -jnp.inf)
+    weights = jnp.exp(shifted)
+    weights = jnp.minimum(weights, jnp.sqrt(draws.shape[0]) * jnp.mean(weights))
+    total = jnp.sum(weights)
+    weights = weights / jnp.where(total > 0, total, 1.0)
+    loc = weights @ draws
+    centred = draws - loc
+    covariance = (weights[:, None] * centred).T @ centred + ridge * fallback_covariance
+    ok = jnp.any(finite) & jnp.all(jnp.isfinite(loc)) & jnp.all(jnp.isfinite(covariance))
+    return jnp.where(ok, loc, fallback_loc), jnp.where(ok, 0.5 * (covariance + covariance.T), fallback_covariance)
 
 
 def nested_proposal_terms(key, draws: Array, log_r: Array, standard: Array, mix: Array, guide, params, model, data,

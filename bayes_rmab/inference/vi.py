@@ -34,7 +34,8 @@ from numpyro.infer import SVI, init_to_median, init_to_value
 from numpyro.infer.autoguide import AutoLowRankMultivariateNormal, AutoNormal
 
 from bayes_rmab.inference.arm_elbo import ArmImportanceELBO
-from bayes_rmab.inference.arm_laplace import group_newton, nested_proposal_terms, nested_terms
+from bayes_rmab.inference.arm_laplace import (ADAPT_ROUNDS, group_newton, nested_proposal_terms, nested_terms,
+                                              weighted_moments)
 from bayes_rmab.inference.arm_terms import ArmSplitError
 from bayes_rmab.inference.elbo import OrderedTraceELBO
 from bayes_rmab.inference.estimate import TimeEstimate, compile_seconds, peak_resident_bytes, vi_check_work
@@ -305,15 +306,18 @@ def vi_laplace_terms(key, state, data, context, *, model, guide: str = "arm_bloc
     """The nested Laplace correction's proposal and weights (`bayes_rmab.inference.arm_laplace`), ``grid``
     = (proposal draws S, block draws per arm L, the t's degrees of freedom, both for the group level's
     proposal and for each arm's).  -> dict: ``draws`` (S, G), ``log_weights`` (S,), ``blocks`` (S, N, d)
-    (each arm's chosen draw), the group-level Laplace ``mode`` (G,) and ``covariance`` (G, G), BFGS's
-    ``iterations``, the guide's group mean ``guide_loc`` and standard deviations ``guide_sd`` (G,), and at
-    the mode every arm's Laplace ``log_evidence`` and importance estimate ``log_marginal`` (N,) of its
-    marginal likelihood."""
+    (each arm's chosen draw) of the last round's proposal (the Laplace t, then `ADAPT_ROUNDS` t's each
+    fitted to the previous round's weighted draws, `~bayes_rmab.inference.arm_laplace.weighted_moments`),
+    the first round's ``first_log_weights`` (S,), the group-level Laplace ``mode`` (G,) and
+    ``covariance`` (G, G) (Newton, `~bayes_rmab.inference.arm_laplace.group_newton`), the Newton steps
+    taken ``iterations``, the guide's group mean ``guide_loc`` and standard deviations ``guide_sd`` (G,),
+    and at the mode every arm's Laplace ``log_evidence`` and importance estimate ``log_marginal`` (N,) of
+    its marginal likelihood."""
     num_draws, num_blocks, dof = grid
     svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
     params = svi.get_params(state)
     terms = dict(arm_sites=arm_sites, arm_factors=arm_factors, dof=dof)
-    block_key, mix_key, draw_key, choice_key = jax.random.split(key, 4)
+    block_key, mix_key, draw_key = jax.random.split(key, 3)
     standard, _ = guide_.split(jax.random.normal(block_key, (num_blocks, guide_.latent_dim)))  # (L, N, d)
     mix = (jax.numpy.ones(standard.shape[:-1], standard.dtype) if np.isinf(dof) else
            dof / (2.0 * jax.random.gamma(mix_key, dof / 2.0, standard.shape[:-1], standard.dtype)))
@@ -325,14 +329,23 @@ def vi_laplace_terms(key, state, data, context, *, model, guide: str = "arm_bloc
 
     mode, covariance, iterations = group_newton(log_marginal, loc, CORRECTION_STEP * sd,
                                                 fallback=jax.numpy.linalg.inv(tril @ tril.T))
-    proposal_tril = cholesky_or(covariance, CORRECTION_WIDEN * tril)
-    draws = t_draws(draw_key, mode, proposal_tril, dof, num_draws)
-    log_weights, blocks = nested_proposal_terms(choice_key, draws, t_log_density(draws, mode, proposal_tril, dof),
-                                                standard, mix, guide_, params, model, data, context, **terms)
+    fallback_tril = CORRECTION_WIDEN * tril
+
+    def one_round(carry, round_key):  # the Laplace t, then `ADAPT_ROUNDS` t's refitted to the weighted draws
+        centre, scale_tril = carry
+        draw_key, choice_key = jax.random.split(round_key)
+        draws = t_draws(draw_key, centre, scale_tril, dof, num_draws)
+        log_weights, blocks = nested_proposal_terms(choice_key, draws, t_log_density(draws, centre, scale_tril, dof),
+                                                    standard, mix, guide_, params, model, data, context, **terms)
+        next_centre, next_covariance = weighted_moments(draws, log_weights, centre, scale_tril @ scale_tril.T)
+        return (next_centre, cholesky_or(next_covariance, scale_tril)), (draws, log_weights, blocks)
+
+    _, (draws, log_weights, blocks) = jax.lax.scan(one_round, (mode, cholesky_or(covariance, fallback_tril)),
+                                                   jax.random.split(draw_key, ADAPT_ROUNDS + 1))
     _, arms, _, at_mode = nested_terms(mode, standard, mix, guide_, params, model, data, context, **terms)
-    return dict(draws=draws, log_weights=log_weights, blocks=blocks, mode=mode, covariance=covariance,
-                iterations=iterations, guide_loc=loc, guide_sd=sd, log_evidence=at_mode.log_evidence,
-                log_marginal=jax.nn.logsumexp(arms, axis=0) - jax.numpy.log(num_blocks))
+    return dict(draws=draws[-1], log_weights=log_weights[-1], blocks=blocks[-1], first_log_weights=log_weights[0],
+                mode=mode, covariance=covariance, iterations=iterations, guide_loc=loc, guide_sd=sd,
+                log_evidence=at_mode.log_evidence, log_marginal=jax.nn.logsumexp(arms, axis=0) - jax.numpy.log(num_blocks))
 
 
 @partial(jax.jit, static_argnames=_STATIC)
@@ -366,11 +379,14 @@ def _correct_laplace(key, state, data, context, method: VI, static: dict, progre
     u = float(jax.random.uniform(resample_key))
     index, k, ess = resample(u, out["log_weights"], method.num_samples)
     gap = np.abs(np.asarray(out["log_evidence"]) - np.asarray(out["log_marginal"]))
+    _, first_k, first_ess = resample(u, out["first_log_weights"], method.num_samples)  # the Laplace proposal's own
     attrs = dict(correction="laplace", correction_draws=grid[0], correction_blocks=grid[1], correction_dof=grid[2],
                  laplace_iterations=int(out["iterations"]),
                  laplace_sd_over_guide_median=round(float(np.median(np.sqrt(np.diag(np.asarray(out["covariance"])))
                                                                  / np.asarray(out["guide_sd"]))), 3),
-                 arm_laplace_gap_median=round(float(np.median(gap)), 4), arm_laplace_gap_max=round(float(np.max(gap)), 4))
+                 arm_laplace_gap_median=round(float(np.median(gap)), 4), arm_laplace_gap_max=round(float(np.max(gap)), 4),
+                 adapt_rounds=ADAPT_ROUNDS, laplace_proposal_pareto_k=round(first_k, 4) if np.isfinite(first_k) else first_k,
+                 laplace_proposal_ess=round(first_ess, 1))
     if not np.isfinite(k):  # no proposal draw inside the support: the guide's draws stay, and the check says so
         attrs.update(correction_pareto_k=k, correction_ess=0.0, correction_seconds=round(time.perf_counter() - start, 3))
         return None, attrs

@@ -12,6 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from scipy import stats
 
 from bayes_rmab.inference.arm_laplace import arm_laplace, arm_t_log_density, block_hessians, group_newton, nested_terms
@@ -134,3 +135,42 @@ def test_nested_terms_integrate_each_arm_as_quadrature_does():
     standard_error = weights.std(axis=0) / weights.mean(axis=0) / np.sqrt(weights.shape[0])  # of log p-hat, delta method
     assert np.all(np.abs(estimate - want) <= 5 * standard_error), (estimate - want) / standard_error
     np.testing.assert_allclose(np.asarray(laplace.log_evidence), want, atol=0.1)
+
+
+def test_weighted_moments_are_the_targets():
+    """Draws of N(0, 2^2 I) weighted towards N(m, C) (exact log ratios, 40,000 draws in 2 dimensions):
+    the mean within 0.05 and the covariance within 0.1 of m and C + 0.1 * fallback (the ridge; Monte Carlo
+    error about 0.02); no finite weight: the fallbacks themselves."""
+    from bayes_rmab.inference.arm_laplace import weighted_moments
+
+    rng = np.random.default_rng(7)
+    m, c = np.array([0.5, -0.3]), np.array([[1.0, 0.3], [0.3, 0.5]])
+    draws = rng.normal(0, 2.0, (40_000, 2))
+    log_w = stats.multivariate_normal(m, c).logpdf(draws) - stats.multivariate_normal(np.zeros(2), 4 * np.eye(2)).logpdf(draws)
+    loc, covariance = weighted_moments(jnp.asarray(draws), jnp.asarray(log_w), jnp.zeros(2), jnp.eye(2))
+    np.testing.assert_allclose(loc, m, atol=0.05)
+    np.testing.assert_allclose(covariance, c + 0.1 * np.eye(2), atol=0.1)
+    loc, covariance = weighted_moments(jnp.asarray(draws), jnp.full(40_000, -jnp.inf), jnp.ones(2), 3 * jnp.eye(2))
+    np.testing.assert_array_equal(loc, np.ones(2))
+    np.testing.assert_array_equal(covariance, 3 * np.eye(2))
+
+
+@pytest.mark.slow  # about 3 minutes of compiling
+def test_vi_with_the_laplace_correction_replaces_the_draws_and_says_how_it_went():
+    """fit(VI(guide="coupled", correction="laplace")) on 12 arms with hierarchical transitions: num_samples
+    draws, the correction's Pareto k judged (``correction_pareto_k``, also in the attributes), its first
+    (Laplace) round's k and effective sample size kept, and each arm's Laplace evidence within 1 nat of
+    its importance estimate at the group mode (both estimate the same integral)."""
+    import bayes_rmab as br
+    from test_importance import logged as make_logged
+
+    method = br.VI(num_steps=1000, guide="coupled", num_samples=50, correction="laplace", correction_draws=100,
+                   correction_blocks=4)
+    result = br.fit(make_logged.__wrapped__(), model="hierarchical", method=method, temperature=0.1, seed=0,
+                    progress_bar=False)
+    history = result.idata.fit_history
+    assert result.reward_draws().shape[0] == 50
+    assert history.attrs["correction"] == "laplace" and history.attrs["correction_draws"] == 100
+    assert float(history["correction_pareto_k"]) == history.attrs["correction_pareto_k"]
+    assert 0 < history.attrs["correction_ess"] <= 100 and "laplace_proposal_pareto_k" in history.attrs
+    assert history.attrs["arm_laplace_gap_max"] < 1.0
