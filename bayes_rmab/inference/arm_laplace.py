@@ -57,9 +57,10 @@ DIFFERENCE_STEP = 0.1  # central differences of the gradient, in the guide's con
 GROUP_NEWTON_STEPS = 4  # the group level's Newton steps, each 2 G + 1 gradients of f
 GROUP_MAX_STEP = 3.0  # a group-level step is at most this long in its own Hessian's metric
 # After the Laplace proposal's draws, this many rounds of a t refitted to the weighted draws (adaptive
-# importance sampling): on the programme study the Laplace proposal alone left 5 to 20 effective draws
-# of 1,000 on 6 of 10 datasets at N = 45 and on datasets 0-1 at N = 999
-ADAPT_ROUNDS = 2
+# importance sampling).  None: on the programme study (N = 45, datasets 0-9, 1,000 x 8) the Laplace
+# proposal alone left 5 to 20 effective draws of 1,000 on 6 datasets, and 2 rounds refitted to those few
+# draws covered less (0.58 of the arms against 0.78; README, "And VI?")
+ADAPT_ROUNDS = 0
 
 
 class ArmLaplace(NamedTuple):
