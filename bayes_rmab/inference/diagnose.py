@@ -37,8 +37,8 @@ def diagnose(idata, method: str, *, skip=()) -> list[Problem]:
     is not finite, or an ELBO whose mean over the last tenth of the steps differs from the tenth
     before by more than its Monte Carlo noise allows (3 standard errors) and by more than 0.1%; or a
     per-arm Pareto k (``fit_history["pareto_k"]``) above 0.7 for more than 20% of the arms, or a
-    group-level one (``group_pareto_k``) above 0.7, or, after ``VI(correction="importance")``, the
-    correction's (``correction_pareto_k``) above 0.7.
+    group-level one (``group_pareto_k``) above 0.7, or, after ``VI(correction="importance")`` or
+    ``"laplace"``, the correction's (``correction_pareto_k``) above 0.7.
     """
     if method == "nuts":
         return _diagnose_nuts(idata, skip)

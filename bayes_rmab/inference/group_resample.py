@@ -37,6 +37,8 @@ conditionals, fitted where its squeezed ``q(g)`` lies, underestimate the arms' m
 at group values a few guide standard deviations out (estimates from 8 and 128 block draws 4 nats
 apart at 2 standard deviations, 10 at 4, medians), so ``f`` is itself too narrow, less so with more
 blocks; VI's check keeps judging the guide's group-level k beside the correction's.
+`bayes_rmab.inference.arm_laplace` (``VI(correction="laplace")``) replaces those conditionals by each
+arm's own Laplace approximation at every ``g``.
 """
 
 from __future__ import annotations

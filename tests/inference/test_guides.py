@@ -102,14 +102,12 @@ def test_coupled_guide_density_is_its_transform_s(coupled):
 def test_coupled_blocks_move_with_their_own_group_only(coupled):
     """Moving group 1's coordinates of ``h`` moves the blocks (mean and scale) of arms 1 and 2 only;
     moving the shared ``g`` moves every block."""
-    from jax.flatten_util import ravel_pytree
-
     guide, params = coupled
 
-    def marker(name, index):  # a unit vector of the latent at one site's coordinates, raveled as the guide unravels
+    def marker(name, index):  # a unit vector of the latent at one site's coordinates, raveled as NumPyro ravels
         values = {site: np.zeros(np.shape(value)) for site, value in guide._init_locs.items()}
         values[name][index] = 1.0
-        return guide.split(ravel_pytree(values)[0])[1]
+        return guide.split(jnp.concatenate([jnp.ravel(values[site]) for site in guide._init_locs]))[1]
 
     _, globals_ = guide.split(guide.get_posterior(params).sample(jax.random.key(3)))
     loc, scale = guide.arm_conditionals(params, globals_)
