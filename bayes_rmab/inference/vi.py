@@ -368,16 +368,24 @@ def vi_corrected_samples(params, data, context, draws, choices, standard, *, mod
     return guide_._unpack_and_constrain(resampled_latents(draws, choices, standard, guide_, params), params)
 
 
-def _correct_laplace(key, state, data, context, method: VI, static: dict, progress_bar: bool) -> tuple[dict, dict]:
-    """`_correct` for ``correction="laplace"``."""
+def _resampled_terms(key, label: str, num_samples: int, progress_bar: bool, terms):
+    """A correction's weights (``terms(key)``, on the host, as one progress stage) and ``num_samples``
+    of them resampled.  -> (the terms, the resampling's uniform, (indices, Pareto k, ESS))"""
     terms_key, resample_key = jax.random.split(key)
-    grid = (method.correction_draws, method.correction_blocks, CORRECTION_DOF)
-    start = time.perf_counter()
-    with Progress(1, progress_bar, "vi's nested Laplace correction") as bar:
-        out = to_host(vi_laplace_terms(terms_key, state, data, context, grid=grid, **static))
+    with Progress(1, progress_bar, label) as bar:
+        out = to_host(terms(terms_key))
         bar.update(1)
     u = float(jax.random.uniform(resample_key))
-    index, k, ess = resample(u, out["log_weights"], method.num_samples)
+    return out, u, resample(u, out["log_weights"], num_samples)
+
+
+def _correct_laplace(key, state, data, context, method: VI, static: dict, progress_bar: bool) -> tuple[dict, dict]:
+    """`_correct` for ``correction="laplace"``."""
+    grid = (method.correction_draws, method.correction_blocks, CORRECTION_DOF)
+    start = time.perf_counter()
+    out, u, (index, k, ess) = _resampled_terms(
+        key, "vi's nested Laplace correction", method.num_samples, progress_bar,
+        lambda terms_key: vi_laplace_terms(terms_key, state, data, context, grid=grid, **static))
     gap = np.abs(np.asarray(out["log_evidence"]) - np.asarray(out["log_marginal"]))
     _, first_k, first_ess = resample(u, out["first_log_weights"], method.num_samples)  # the Laplace proposal's own
     attrs = dict(correction="laplace", correction_draws=grid[0], correction_blocks=grid[1], correction_dof=grid[2],
@@ -401,15 +409,12 @@ def _correct(key, state, data, context, method: VI, static: dict, progress_bar: 
     """``method.num_samples`` corrected draws (name -> (1, D, ...)) and what the history keeps of it."""
     if method.correction == "laplace":
         return _correct_laplace(key, state, data, context, method, static, progress_bar)
-    terms_key, resample_key = jax.random.split(key)
     grid = (method.correction_draws, method.correction_blocks, CORRECTION_DOF, method.correction_refit_steps,
             method.correction_rounds)
     start = time.perf_counter()
-    with Progress(1, progress_bar, "vi's group-level correction") as bar:
-        out = to_host(vi_correction_terms(terms_key, state, data, context, grid=grid, **static))
-        bar.update(1)
-    u = float(jax.random.uniform(resample_key))
-    index, k, ess = resample(u, out["log_weights"], method.num_samples)
+    out, _, (index, k, ess) = _resampled_terms(
+        key, "vi's group-level correction", method.num_samples, progress_bar,
+        lambda terms_key: vi_correction_terms(terms_key, state, data, context, grid=grid, **static))
     if not np.isfinite(k):  # no proposal draw inside the support: the guide's draws stay, and the check says so
         return None, dict(correction="importance", correction_pareto_k=k, correction_ess=0.0,
                           correction_seconds=round(time.perf_counter() - start, 3))
