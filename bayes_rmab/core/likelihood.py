@@ -58,7 +58,7 @@ from jax import Array
 from bayes_rmab.core.problem import RMAB, Trajectories
 from bayes_rmab.core.topk import (
     EXACT_K_RECURSION_MAX, k_subset_log_prob, log_elementary_symmetric, log_elementary_symmetric_prefixes, soft_topk,
-    topk_threshold,
+    solve_threshold, threshold_guess, threshold_tolerance, topk_threshold,
 )
 from bayes_rmab.core.transition_priors import as_transition_prior
 from bayes_rmab.core.whittle import two_state_indices, two_state_tables, whittle_indices
@@ -356,8 +356,8 @@ def _bernoulli_terms(scores, actions, budget, bound, temperature, observed=None)
     logits ``z`` behind it.  scores, actions, observed: (..., N) -> (..., N), (..., N)."""
     lam = topk_threshold(scores, budget, temperature)
     z = (scores - lam[..., None]) / temperature
-    clipped = jnp.clip(z, -bound, bound)
-    terms = jnp.where(actions > 0, jax.nn.log_sigmoid(clipped), jax.nn.log_sigmoid(-clipped))
+    # log sigmoid of the signed logit: one transcendental pair per decision, not one per action
+    terms = jax.nn.log_sigmoid(jnp.clip(jnp.where(actions > 0, z, -z), -bound, bound))
     if observed is not None:
         terms = jnp.where(observed > 0, terms, 0)
     return terms, z
@@ -400,14 +400,25 @@ def _bernoulli_row(scores, actions, budget, bound, temperature, observed=None):
     (implicit function theorem on ``sum_i sigmoid(z_i) = K``, ``w = p (1 - p)``), so the gradient of
     ``sum_j f(z_j)`` is ``(g_i - w_i sum g / sum w) / t`` with ``g = f'(z)``: one pass, no transpose.
     """
-    terms, z = _bernoulli_terms(scores, actions, budget, bound, temperature, observed)
-    values = jnp.sum(terms, axis=-1)
     pulled = actions > 0
-    p = jax.nn.sigmoid(z)
+    # the solve stops on a predicted count rather than spend one more pass to check it
+    lam = solve_threshold(scores, budget, temperature, threshold_guess(scores, budget, temperature),
+                          threshold_tolerance(scores), predicted=True)
+    # one exp per decision gives p and p (1 - p), and with one log1p the decision's term
+    z = (scores - lam) / temperature
+    e = jnp.exp(-jnp.abs(z))
+    r = 1 / (1 + e)
+    p = jnp.where(z >= 0, r, e * r)
+    # log sigmoid(s) = min(s, 0) - log1p(exp(-|s|)), with s the signed logit clamped at the bound
+    signed = jnp.clip(jnp.where(pulled, z, -z), -bound, bound)
+    terms = jnp.minimum(signed, 0) - jnp.log1p(jnp.maximum(e, float(np.exp(-bound))))
+    if observed is not None:
+        terms = jnp.where(observed > 0, terms, 0)
+    values = jnp.sum(terms, axis=-1)
     g = jnp.where(jnp.abs(z) < bound, pulled - p, 0)  # d log P / dz; zero where the clamp holds
     if observed is not None:
         g = jnp.where(observed > 0, g, 0)  # an unreviewed decision has no term (the threshold still sees its arm)
-    w = p * (1 - p)
+    w = e * r * r  # p (1 - p)
     total_w = jnp.maximum(jnp.sum(w, axis=-1, keepdims=True), jnp.finfo(scores.dtype).tiny)
     d_scores = (g - w * (jnp.sum(g, axis=-1, keepdims=True) / total_w)) / temperature
     # dz_j/dt = (sum_i w_i z_i / sum w - z_j) / t

@@ -146,21 +146,38 @@ def topk_threshold(scores: Array, k: int, temperature) -> Array:
 
     Requires ``0 < k < N``.
     """
-    n = scores.shape[-1]
     temperature = jnp.asarray(temperature, scores.dtype)
-    guess = None
-    if n >= _WARM_START_MIN_ARMS:
-        sample = scores[..., ::_WARM_STRIDE]
-        k_sample = k * sample.shape[-1] / n
-        # the subsample's threshold is only a start: its count is known to about sqrt(k_sample)
-        tolerance = 0.5 * min(k_sample, sample.shape[-1] - k_sample) ** 0.5
-        guess = _newton_threshold(sample, k_sample, temperature, None, tolerance)
-    return _newton_threshold(scores, k, temperature, guess, 8 * jnp.finfo(scores.dtype).eps * n)
+    return solve_threshold(scores, k, temperature, threshold_guess(scores, k, temperature), threshold_tolerance(scores))
 
 
-def _newton_threshold(scores, k, temperature, guess, tolerance):
-    """Safeguarded Newton on ``sum p - k`` from ``guess`` (None: the mean-based one), stopped when
-    ``|sum p - k| <= tolerance`` or the bracket is at rounding.  scores: (..., N) -> (...,)."""
+def threshold_tolerance(scores: Array) -> float:
+    """How far ``sum p`` may miss ``k`` at a solved threshold: a few roundings of the sum."""
+    return 8 * float(jnp.finfo(scores.dtype).eps) * scores.shape[-1]
+
+
+def threshold_guess(scores: Array, k: int, temperature) -> Array | None:
+    """A start for `solve_threshold`: above ``_WARM_START_MIN_ARMS`` arms the threshold of every
+    ``_WARM_STRIDE``-th arm (budget scaled to them), else None (the mean-based start).  (..., N) -> (...,)."""
+    n = scores.shape[-1]
+    if n < _WARM_START_MIN_ARMS:
+        return None
+    sample = scores[..., ::_WARM_STRIDE]
+    k_sample = k * sample.shape[-1] / n
+    # the subsample's threshold is only a start: its count is known to about sqrt(k_sample)
+    tolerance = 0.5 * min(k_sample, sample.shape[-1] - k_sample) ** 0.5
+    return solve_threshold(sample, k_sample, temperature, None, tolerance)
+
+
+def solve_threshold(scores, k, temperature, guess, tolerance, *, predicted=False):
+    """Safeguarded Newton iteration on ``f(lam) = sum p - k`` from ``guess`` (None: the mean-based one).
+    scores: (..., N) -> (...,).
+
+    Stops when ``|f| <= tolerance`` or the bracket is at rounding.  With ``predicted=True`` it stops
+    one pass earlier, after a Newton step that lands within ``tolerance / 4`` by the second-order
+    Taylor expansion of ``f``, its curvature the secant of the last two slopes when the last step was
+    shorter than ``temperature / 4`` (the error of a Newton step is half the curvature times the
+    step squared): that saves the pass that would only confirm the landing.
+    """
     n = scores.shape[-1]
     dtype = scores.dtype
     # sum p <= N e^{-c} on the right end and >= N (1 - e^{-c'}) on the left: a guaranteed bracket
@@ -177,25 +194,32 @@ def _newton_threshold(scores, k, temperature, guess, tolerance):
         return jnp.sum(p, axis=-1) - k, jnp.sum(p * (1 - p), axis=-1) / temperature
 
     def body(state):
-        lam, low, high, _, iteration = state
+        lam, low, high, _, iteration, last_lam, last_slope = state
         value, slope = excess(lam)
         low = jnp.where(value > 0, lam, low)  # too many pulls: the threshold must rise
         high = jnp.where(value > 0, high, lam)
-        newton = lam + value / jnp.maximum(slope, jnp.finfo(dtype).tiny)
-        bisection = 0.5 * (low + high)
+        step = value / jnp.maximum(slope, jnp.finfo(dtype).tiny)
+        newton = lam + step
         inside = (newton > low) & (newton < high)
-        lam_next = jnp.where(inside, newton, bisection)
+        lam_next = jnp.where(inside, newton, 0.5 * (low + high))
         # a row with a NaN score (a non-indexable arm) cannot converge: stop it rather than iterate 200 times
         converged = (jnp.abs(value) <= tolerance) | (high - low <= resolution) | ~jnp.isfinite(value)
         lam_next = jnp.where(converged, lam, lam_next)
-        return lam_next, low, high, converged, iteration + 1
+        if predicted:
+            # the secant is the local curvature only over a short last step (the count bends on the scale t)
+            last_step = lam - last_lam
+            curvature = (slope - last_slope) / jnp.where(last_step == 0, jnp.inf, last_step)
+            landing = 0.5 * jnp.abs(curvature) * step * step
+            local = (iteration > 0) & (jnp.abs(last_step) <= temperature / 4) & inside
+            converged = converged | (local & (landing <= tolerance / 4))
+        return lam_next, low, high, converged, iteration + 1, lam, slope
 
     def keep_going(state):
-        _, _, _, converged, iteration = state
+        converged, iteration = state[3:5]
         return (iteration < 200) & ~jnp.all(converged)
 
-    state = (guess, low, high, jnp.zeros(guess.shape, bool), 0)
-    lam, *_ = jax.lax.while_loop(keep_going, body, state)
+    state = (guess, low, high, jnp.zeros(guess.shape, bool), 0, guess, jnp.zeros_like(guess))
+    lam = jax.lax.while_loop(keep_going, body, state)[0]
     return lam
 
 

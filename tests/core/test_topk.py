@@ -245,6 +245,38 @@ def test_threshold_from_a_subsample_start_is_the_threshold(shape):
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("shape", ["normal", "cauchy", "two_clusters", "few_pulls", "small_row", "cold"])
+def test_predicted_stop_lands_within_the_tolerance(shape, dtype):
+    """`solve_threshold(predicted=True)` skips the pass that checks its last Newton step: the count at
+    its result, summed in float64 here, still misses k by at most the tolerance, and in float64 the
+    threshold is Brent's to 1e-10."""
+    from bayes_rmab.core.topk import _WARM_START_MIN_ARMS, solve_threshold, threshold_guess, threshold_tolerance
+
+    rng = np.random.default_rng(11)
+    n = 200 if shape == "small_row" else _WARM_START_MIN_ARMS + 123
+    rows = {"normal": rng.normal(size=(4, n)) * 0.2, "small_row": rng.normal(size=(4, n)) * 0.2,
+            "cold": rng.normal(size=(4, n)) * 0.2,
+            "cauchy": np.abs(rng.standard_cauchy(size=(4, n))) * 0.2,
+            "few_pulls": rng.normal(size=(4, n)),
+            "two_clusters": np.where(rng.random((4, n)) < 0.3, 0.6, 0.0) + 0.06 * rng.normal(size=(4, n))}[shape]
+    k = 3 if shape == "few_pulls" else max(1, n // 100)
+    t = 0.005 if shape == "cold" else 0.1
+    scores = jnp.asarray(rows, dtype)
+    temperature = jnp.asarray(t, dtype)
+
+    @jax.jit
+    def solve(scores):
+        guess = threshold_guess(scores, k, temperature)
+        return solve_threshold(scores, k, temperature, guess, threshold_tolerance(scores), predicted=True)
+
+    lam = np.asarray(solve(scores), np.float64)
+    counts = expit((np.asarray(scores, np.float64) - lam[:, None]) / t).sum(axis=-1)
+    assert np.all(np.abs(counts - k) <= threshold_tolerance(scores)), counts - k
+    if dtype == jnp.float64:
+        np.testing.assert_allclose(lam, reference_threshold(np.asarray(scores), k, t), rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_tiny_temperature_converges_to_hard_top_k(dtype):
     """t = 1e-4 with scores 1 apart: the threshold lies between the k-th and (k+1)-th score, p is the hard top-k."""
     scores = np.random.default_rng(5).permutation(10).astype(np.float64)
