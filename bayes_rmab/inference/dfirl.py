@@ -62,6 +62,7 @@ from numpyro.infer import SVI, init_to_median, init_to_value
 from numpyro.infer.autoguide import AutoDelta
 
 from bayes_rmab.inference.elbo import OrderedTraceELBO
+from bayes_rmab.inference.lbfgs import diagonal_lbfgs
 from bayes_rmab.inference.methods import MAP, settings
 from bayes_rmab.inference.modelling import ModelSpec, trace_model
 from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms, to_host
@@ -124,7 +125,7 @@ def _seed_adam(learning_rate=None):
 
 def _transformation(method: MAP) -> optax.GradientTransformationExtraArgs:
     if method.optimizer == "lbfgs":
-        return _warm_started(optax.lbfgs(), method.warmup) if method.warmup else optax.lbfgs()
+        return _warm_started(diagonal_lbfgs(), method.warmup) if method.warmup else diagonal_lbfgs()
     if method.optimizer == "adam":
         return optax.with_extra_args_support(_seed_adam(method.learning_rate))
     return optax.with_extra_args_support(method.optimizer)
