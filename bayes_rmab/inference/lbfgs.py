@@ -6,9 +6,9 @@ of that: an arm the experts called a few times is pinned by its data, one they n
 its prior, and the group-level sites sum over every arm, so curvatures differ by orders of magnitude
 and ``gamma I`` is wrong for nearly all of them.  Here the start is a diagonal ``D`` fitted to the
 stored pairs coordinate by coordinate, ``D_i = sum_k s_ki y_ki / sum_k y_ki^2`` (the least-squares
-``s ~ D y`` over the memory; the scalar ``gamma`` is the same fit pooled over coordinates), the idea of
-Gilbert and Lemarechal (1989, "Some numerical experiments with variable-storage quasi-Newton
-algorithms").  A coordinate whose pairs show no positive curvature keeps ``gamma``, and ``D`` stays
+``s ~ D y`` over the memory; the scalar ``gamma`` is the same fit pooled over coordinates).  Diagonal initial matrices for L-BFGS go back
+to Gilbert and Lemarechal (1989, "Some numerical experiments with variable-storage quasi-Newton
+algorithms") and Liu and Nocedal (1989); this one is a least-squares fit over the memory.  A coordinate whose pairs show no positive curvature keeps ``gamma``, and ``D`` stays
 within ``spread`` of ``gamma`` either way, so one noisy pair cannot make a step blow up.  The
 recursion then adds the stored pairs' rank-two corrections to ``D`` exactly as to ``gamma I``: with
 one pair it is the BFGS update of ``D`` (tested against the dense update).
@@ -73,9 +73,10 @@ def scale_by_diagonal_lbfgs(memory_size: int = 10, *, spread: float = 1e3) -> op
         used = (weights > 0).astype(weights.dtype)
 
         def diagonal(memory_steps, memory_changes):
-            mask = used.reshape((-1,) + (1,) * (memory_steps.ndim - 1)).astype(memory_steps.dtype)
-            numerator = jnp.sum(mask * memory_steps * memory_changes, axis=0)
-            denominator = jnp.sum(mask * memory_changes * memory_changes, axis=0)
+            # slot by slot: a sum over the leading (memory) axis is a slow major-axis reduction on CPU
+            mask = used.astype(memory_steps.dtype)
+            numerator = sum(mask[k] * memory_steps[k] * memory_changes[k] for k in range(memory_size))
+            denominator = sum(mask[k] * memory_changes[k] * memory_changes[k] for k in range(memory_size))
             fitted = numerator / jnp.where(denominator > 0, denominator, 1)
             scale = jnp.where((numerator > 0) & (denominator > 0), fitted, gamma)
             return jnp.clip(scale, gamma / spread, gamma * spread).astype(memory_steps.dtype)
