@@ -20,6 +20,9 @@ from jax import Array
 __all__ = [
     "soft_topk",
     "topk_threshold",
+    "solve_threshold",
+    "threshold_guess",
+    "threshold_tolerance",
     "sinkhorn_topk",
     "xie_soft_topk",
     "k_subset_log_prob",
