@@ -57,9 +57,10 @@ parameters ``alpha`` carry the remaining uncertainty.  ``w`` counts in pseudo-ob
 
 from __future__ import annotations
 
+import codecs
 import csv
-import io
 import math
+from array import array
 import os
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -69,6 +70,7 @@ import numpy as np
 from bayes_rmab.core.csv_files import read_cell
 from bayes_rmab.core.data import RMABDataset
 from bayes_rmab.core.problem import RMAB, Trajectories
+from bayes_rmab.workflow.log_checks import first_over_budget, first_repeat
 
 __all__ = [
     "CallLogs",
@@ -224,22 +226,14 @@ def read_logs(
 
 
 def _open_rows(path):
-    """(header, iterator of (line, fields), column index) of a CSV file; errors for empty files."""
+    """(header, iterator of (line, fields), column index) of a CSV file; errors for empty files.
+
+    The file is streamed, never held whole (it was, three times: its bytes, their text and a StringIO
+    of it; the logs at N = 10^6 are 385 MB, issue 23)."""
     name = str(path)
-    try:
-        raw = Path(path).read_bytes()
-    except FileNotFoundError:
-        raise InputError(name, None, None, "file not found") from None
-    except IsADirectoryError:
-        raise InputError(name, None, None, "is a directory, not a CSV file") from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as error:
-        line = raw[: error.start].count(b"\n") + 1
-        raise InputError(name, line, None, f"byte {error.start} is not UTF-8 text; save the file as UTF-8 CSV") from None
-    reader = csv.reader(io.StringIO(text, newline=""), strict=True)
-    rows = _records(reader, name)
-    header_line, header = next(rows, (1, None))
+    _require_utf8(path, name)
+    reader_rows = _streamed_records(path, name)
+    header_line, header = next(reader_rows, (1, None))
     if header is None:
         raise InputError(name, 1, None, "the file is empty; expected a header row and one row per record")
     header = [read_cell(column.strip()) for column in header]
@@ -248,7 +242,44 @@ def _open_rows(path):
             raise InputError(name, header_line, f"#{position + 1}", "the header has an empty column name")
         if header.index(column) != position:
             raise InputError(name, header_line, column, f"column {column!r} appears twice in the header")
-    return header_line, header, rows
+    return header_line, header, reader_rows
+
+
+_UTF8_BLOCK = 1 << 22  # bytes decoded at a time by the UTF-8 check
+
+
+def _require_utf8(path, name) -> None:
+    """`InputError` naming the first byte that is not UTF-8 and its line; a missing file or a folder too.
+
+    Checked before any row is read, so a file that is not text is said as such, not as a bad value
+    on some row before the bad byte."""
+    decoder = codecs.getincrementaldecoder("utf-8-sig")()
+    try:
+        with open(path, "rb") as handle:
+            for block in iter(lambda: handle.read(_UTF8_BLOCK), b""):
+                decoder.decode(block)
+            decoder.decode(b"", final=True)
+        return
+    except FileNotFoundError:
+        raise InputError(name, None, None, "file not found") from None
+    except IsADirectoryError:
+        raise InputError(name, None, None, "is a directory, not a CSV file") from None
+    except UnicodeDecodeError:
+        pass
+    # rare: the whole file once more, for the byte's position and line as the whole-file decode gives them
+    raw = Path(path).read_bytes()
+    try:
+        raw.decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        line = raw[: error.start].count(b"\n") + 1
+        raise InputError(name, line, None, f"byte {error.start} is not UTF-8 text; save the file as UTF-8 CSV") from None
+    raise AssertionError(f"{name}: the streamed UTF-8 check failed where the whole-file decode did not")
+
+
+def _streamed_records(path, name):
+    """(line, fields) of every non-blank record, the file read as it goes (`_records`)."""
+    with open(path, encoding="utf-8-sig", newline="") as handle:
+        yield from _records(csv.reader(handle, strict=True), name)
 
 
 def _records(reader, name):
@@ -360,56 +391,83 @@ def _read_beneficiaries(path):
 
 
 def _read_log_rows(path, index, beneficiaries_path, *, n_states, budget):
+    """Every log row, checked: (ids, weeks, states, calls, lines) arrays in file order, and the ignored columns.
+
+    Rows go into typed buffers as they are read (22 bytes a row; Python lists, their integers and a
+    dict of every (beneficiary, week) held about 150).  A row's own values are checked as it is read;
+    a second row of a beneficiary and week and a week over the budget are found on the arrays
+    (`bayes_rmab.workflow.log_checks`), on the rows before a bad row too, so the error names the
+    first bad row of the file whichever check finds it, as the row-by-row checks did.
+    """
     name = str(path)
     header_line, header, rows = _open_rows(path)
     _require(name, header_line, header, LOG_COLUMNS)
     ignored = tuple(column for column in header if column not in LOG_COLUMNS)
-    ids, weeks, states, calls, lines = [], [], [], [], []
-    first_line: dict[tuple[int, int], int] = {}
-    calls_in_week: dict[int, int] = {}
+    buffers = dict(ids=array("i" if len(index) < 2**31 else "q"), weeks=array("q"),
+                   states=array("b" if n_states <= 127 else "q"), calls=array("b"), lines=array("q"))
     for line, fields in rows:
-        record = _fields(name, line, fields, header)
-        arm_id = record["id"]
-        if not arm_id:
-            raise InputError(name, line, "id", "the id is empty")
-        if arm_id not in index:
-            raise InputError(
-                name, line, "id", f"beneficiary {arm_id!r} is not in the beneficiary table {str(beneficiaries_path)}"
-            )
-        arm = index[arm_id]
-        week = _integer(name, line, "week", record["week"])
-        state = _integer(name, line, "state", record["state"])
-        if not 0 <= state < n_states:
-            raise InputError(name, line, "state", f"state {state} is outside 0..{n_states - 1} (M={n_states} states)")
-        called = _integer(name, line, "called", record["called"])
-        if called not in (0, 1):
-            raise InputError(name, line, "called", f"called is {record['called']!r}; it must be 0 or 1")
-        if (arm, week) in first_line:
-            raise InputError(
-                name,
-                line,
-                "week",
-                f"beneficiary {arm_id!r} has a second row for week {week} (the first is row {first_line[arm, week]})",
-            )
-        first_line[arm, week] = line
-        if called:
-            calls_in_week[week] = calls_in_week.get(week, 0) + 1
-            if budget is not None and calls_in_week[week] > budget:
-                raise InputError(
-                    name,
-                    line,
-                    "called",
-                    f"week {week} has more calls than the budget K={budget} (this is call {calls_in_week[week]})",
-                )
-        ids.append(arm)
-        weeks.append(week)
-        states.append(state)
-        calls.append(called)
-        lines.append(line)
-    if not ids:
+        try:
+            row = _log_row(name, line, fields, header, index, beneficiaries_path, n_states)
+        except InputError:
+            _check_across_rows(name, _as_arrays(buffers), index, budget)  # an earlier row's error comes first
+            raise
+        for buffer, value in zip(buffers.values(), (*row, line)):
+            buffer.append(value)
+    if not buffers["ids"]:
         raise InputError(name, header_line + 1, None, "no log rows after the header")
-    as_array = lambda values: np.array(values, np.int64)  # noqa: E731
-    return as_array(ids), as_array(weeks), as_array(states), as_array(calls), as_array(lines), ignored
+    arrays = _as_arrays(buffers)
+    _check_across_rows(name, arrays, index, budget)
+    return (*arrays.values(), ignored)
+
+
+def _log_row(name, line, fields, header, index, beneficiaries_path, n_states) -> tuple[int, int, int, int]:
+    """(arm, week, state, called) of one log row, its own values checked."""
+    record = _fields(name, line, fields, header)
+    arm_id = record["id"]
+    if not arm_id:
+        raise InputError(name, line, "id", "the id is empty")
+    if arm_id not in index:
+        raise InputError(
+            name, line, "id", f"beneficiary {arm_id!r} is not in the beneficiary table {str(beneficiaries_path)}"
+        )
+    week = _integer(name, line, "week", record["week"])
+    state = _integer(name, line, "state", record["state"])
+    if not 0 <= state < n_states:
+        raise InputError(name, line, "state", f"state {state} is outside 0..{n_states - 1} (M={n_states} states)")
+    called = _integer(name, line, "called", record["called"])
+    if called not in (0, 1):
+        raise InputError(name, line, "called", f"called is {record['called']!r}; it must be 0 or 1")
+    return index[arm_id], week, state, called
+
+
+def _as_arrays(buffers: dict) -> dict:
+    """The buffers as NumPy arrays, without a copy (the buffers are not appended to afterwards)."""
+    return {key: np.frombuffer(buffer, np.dtype(buffer.typecode)) if buffer else np.zeros(0, np.int64)
+            for key, buffer in buffers.items()}
+
+
+def _check_across_rows(name, arrays: dict, index, budget) -> None:
+    """`InputError` at the first row that repeats a (beneficiary, week) or is a call over ``budget``
+    (None: no limit); at a row that is both, the repeat, the check the row-by-row reader made first."""
+    ids, weeks, calls, lines = arrays["ids"], arrays["weeks"], arrays["calls"], arrays["lines"]
+    repeat = first_repeat(ids, weeks)
+    over = None if budget is None else first_over_budget(weeks, calls, budget)
+    if repeat is not None and (over is None or repeat[0] <= over):
+        row, first = repeat
+        arm_id = next(arm_id for arm_id, arm in index.items() if arm == ids[row])
+        raise InputError(
+            name,
+            int(lines[row]),
+            "week",
+            f"beneficiary {arm_id!r} has a second row for week {int(weeks[row])} (the first is row {int(lines[first])})",
+        )
+    if over is not None:
+        raise InputError(
+            name,
+            int(lines[over]),
+            "called",
+            f"week {int(weeks[over])} has more calls than the budget K={budget} (this is call {budget + 1})",
+        )
 
 
 def read_expert_decisions(path: str | os.PathLike, logs: CallLogs, *, budget: int) -> Trajectories:

@@ -367,3 +367,104 @@ def test_prior_strength_grid_point_by_point_is_the_broadcast_form(strength):
     broadcast = (gammaln(w[..., 0]) - gammaln(w[..., 0] + totals[keep])).sum(-1) + (
         gammaln(w * m + n) - gammaln(w * m)).sum((-1, -2))
     assert estimate_prior_strength(counts, prior) == float(_STRENGTH_GRID[int(np.argmax(np.asarray(broadcast)))])
+
+
+# ---------------------------------------------------------------------------------------------------
+# the streamed reader (issue 23: 26 million rows in bounded memory) against a whole-file reference
+
+
+def _reference_grid(logs_path, beneficiaries_path):
+    """The logs read the plain way, independently of `read_logs`: every row of the whole file decoded at
+    once, ids looked up in the beneficiary table, the values put in a (weeks, N) grid."""
+    import csv
+    import io
+
+    beneficiaries = list(csv.DictReader(io.StringIO(beneficiaries_path.read_bytes().decode("utf-8-sig"), newline="")))
+    index = {row["id"]: i for i, row in enumerate(beneficiaries)}
+    rows = [row for row in csv.DictReader(io.StringIO(logs_path.read_bytes().decode("utf-8-sig"), newline=""))
+            if any(value.strip() for value in row.values())]
+    weeks = [int(row["week"]) for row in rows]
+    states = np.zeros((max(weeks) - min(weeks) + 1, len(index)), np.int64)
+    calls = np.zeros_like(states)
+    for row, week in zip(rows, weeks):
+        states[week - min(weeks), index[row["id"]]] = int(row["state"])
+        calls[week - min(weeks), index[row["id"]]] = int(row["called"])
+    return [row["id"] for row in beneficiaries], np.arange(min(weeks), max(weeks) + 1), states, calls
+
+
+def test_streamed_reading_gives_the_whole_file_reading(tmp_path, monkeypatch):
+    """A file of several of the reader's blocks (the UTF-8 check's shrunk to 7 bytes, the text reader's
+    8 KiB), with a BOM, CRLF line ends, blank lines, an ignored column and rows in random order: the
+    same grid as the whole file read at once, the dataset built from it the same as from that grid."""
+    import bayes_rmab.workflow.ingest as ingest
+
+    monkeypatch.setattr(ingest, "_UTF8_BLOCK", 7)
+    rng = np.random.default_rng(3)
+    n, weeks = 150, 12
+    states, calls = rng.integers(0, 3, (weeks, n)), (rng.random((weeks, n)) < 0.1).astype(int)
+    ids = [f"b{i:03d}" for i in range(n)]
+    order = rng.permutation(weeks * n)
+    lines = [f"{ids[k % n]},{5 + k // n},{states[k // n, k % n]},{calls[k // n, k % n]},\"note, {k}\"" for k in order]
+    for position in rng.choice(len(lines), 20, replace=False):
+        lines[position] += "\r\n"  # a blank line after it
+    logs_path, beneficiaries_path = tmp_path / "logs.csv", tmp_path / "beneficiaries.csv"
+    logs_path.write_bytes(("\ufeffid,week,state,called,note\r\n" + "\r\n".join(lines) + "\r\n").encode())
+    beneficiaries_path.write_text("id,risk_group\n" + "".join(f"{i},g{k % 3}\n" for k, i in enumerate(ids)))
+    assert logs_path.stat().st_size > 4 * 8192
+    logs = read_logs(logs_path, beneficiaries_path, n_states=3)
+    arm_ids, week_numbers, grid_states, grid_calls = _reference_grid(logs_path, beneficiaries_path)
+    assert logs.arm_ids.tolist() == arm_ids and logs.ignored_columns == ("note",)
+    np.testing.assert_array_equal(logs.weeks, week_numbers)
+    np.testing.assert_array_equal(logs.states, grid_states)
+    np.testing.assert_array_equal(logs.calls, grid_calls)
+    assert logs.states.dtype == logs.calls.dtype == np.int64
+    reference = logs._replace(states=grid_states, calls=grid_calls)
+    budget = int(grid_calls.sum(1).max())
+    ours = logs_to_dataset(logs, estimate_transitions(logs), budget=budget, discount=0.9,
+                           trajectories=_logged(logs, budget))
+    theirs = logs_to_dataset(reference, estimate_transitions(reference), budget=budget, discount=0.9,
+                             trajectories=_logged(reference, budget))
+    np.testing.assert_array_equal(ours.problem.transitions, theirs.problem.transitions)
+    np.testing.assert_array_equal(ours.transition_counts, theirs.transition_counts)
+    np.testing.assert_array_equal(ours.transition_concentration, theirs.transition_concentration)
+    assert ours.transition_prior_strength == theirs.transition_prior_strength
+
+
+def _logged(logs, budget):
+    from bayes_rmab.core.problem import Trajectories
+
+    return Trajectories(logs.states[None], logs.calls[None], logs.n_states, budget)
+
+
+@pytest.mark.parametrize("case, line, column, words", [
+    # a repeated (beneficiary, week) at line 5, a bad state after it: the repeat
+    ("repeat first", 5, "week", ("second row for week 2", "row 3")),
+    # the bad state at line 4, the repeat after it: the state
+    ("state first", 4, "state", ("state 7 is outside",)),
+    # the second call of week 1 (budget 1) at line 5, the repeat after it: the budget
+    ("budget first", 5, "called", ("week 1 has more calls than the budget K=1", "call 2")),
+    # the repeat is itself the call over the budget: the repeat, the check the row-by-row reader made first
+    ("both on one row", 5, "week", ("second row for week 1", "row 2")),
+])
+def test_the_first_bad_row_is_named_whichever_check_finds_it(tmp_path, case, line, column, words):
+    rows = {
+        "repeat first": ["A,1,0,0", "A,2,0,0", "A,3,0,0", "A,2,1,0", "B,1,7,0"],
+        "state first": ["A,1,0,0", "A,2,0,0", "B,1,7,0", "A,2,0,0"],
+        "budget first": ["A,1,0,1", "A,2,0,0", "A,3,0,0", "B,1,0,1", "A,2,0,0"],
+        "both on one row": ["A,1,0,1", "A,2,0,0", "A,3,0,0", "A,1,0,1"],
+    }[case]
+    _check(_error(tmp_path, logs_rows=rows, budget=1), "logs.csv", line, column, *words)
+
+
+def test_a_byte_that_is_not_utf8_is_named_across_blocks(tmp_path, monkeypatch):
+    import bayes_rmab.workflow.ingest as ingest
+
+    monkeypatch.setattr(ingest, "_UTF8_BLOCK", 5)
+    text = _logs_text(_good_rows()).encode()
+    bad = text.index(b"C,1")  # line 8; a bad state before it, whose error must not come first
+    raw = text[:10] + text[10:bad].replace(b"A,2,1", b"A,2,9") + b"\xff" + text[bad:]
+    logs_path, beneficiaries_path = _write(tmp_path)
+    logs_path.write_bytes(raw)
+    with pytest.raises(InputError) as caught:
+        read_logs(logs_path, beneficiaries_path)
+    _check(caught.value, "logs.csv", 8, None, f"byte {bad} is not UTF-8")
