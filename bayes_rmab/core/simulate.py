@@ -23,6 +23,7 @@ __all__ = [
     "rollout",
     "start_states",
     "sample_actions",
+    "sample_actions_each",
     "sample_k_subset",
     "sample_k_subset_split",
     "flat_draws",
@@ -205,6 +206,26 @@ def sample_actions(key, scores: Array, budget: int, *, temperature, sampling: st
     return actions.reshape(scores.shape)
 
 
+def sample_actions_each(keys, scores: Array, budget: int, *, temperature, sampling: str = "bernoulli") -> Array:
+    """`sample_actions` of each leading slice with its own key: ``vmap(sample_actions)`` over ``keys``
+    (D,) and ``scores`` (D, ..., N) -> (D, ..., N) int32, the same draws.
+
+    Exact-K above ``N K = EXACT_K_RECURSION_MAX`` takes every row of every slice one at a time instead:
+    under ``vmap`` a batch's rejection loop (`sample_k_subset_split`) runs until its slowest row is
+    accepted, every proposal drawn for the whole batch (at N = 100,000, K = 1,000, 6 slices at a time:
+    about 3 proposals a row instead of 1.6, issue 23)."""
+    rows = scores.reshape(scores.shape[0], -1, scores.shape[-1])  # (D, R, N)
+    if sampling != "exact_k" or rows.shape[-1] * budget <= EXACT_K_RECURSION_MAX:
+        return jax.vmap(lambda key, x: sample_actions(key, x, budget, temperature=temperature, sampling=sampling))(
+            keys, scores)
+    row_keys = jax.vmap(lambda key: jax.random.split(key, rows.shape[1]))(keys)  # `sample_actions`'s own keys
+    flat = (row_keys.reshape(-1), rows.reshape(-1, rows.shape[-1]) / temperature)
+    # every stage of a row unbatched: batching the rows' set-up and final pass took longer (56 s of CPU
+    # against 45 s for the check at N = 100,000), the batched top-k and threshold dearer than the loops saved
+    actions = jax.lax.map(lambda row: sample_k_subset_split(row[0], row[1], budget), flat)
+    return actions.reshape(scores.shape)
+
+
 def sample_k_subset(key, logits, k) -> Array:
     """One draw of exactly ``k`` arms with ``P(A) ∝ exp(sum_{i in A} logits_i)``.  logits: (N,) -> (N,).
 
@@ -263,8 +284,7 @@ def sample_k_subset_split(key, logits, k, *, core: int = SPLIT_CORE, max_tries: 
     p = jax.nn.sigmoid(z)
     _, members = jax.lax.top_k(p * (1 - p), core)  # (core,)
     z_core = z[members]
-    final, before = log_elementary_symmetric_prefixes(z_core, core)  # (core + 1,), (core, core + 1)
-    log_count = final - jnp.sum(jax.nn.softplus(z_core))  # log P(sum x_S = j), j = 0..core
+    log_count, before = _log_count_tables(z_core)  # (core + 1,), (core, core + 1)
     log_accept = log_count - jnp.max(log_count)
     rest = p.at[members].set(0.0)  # the pull probabilities of R
     propose_key, core_key = jax.random.split(key)
@@ -288,3 +308,28 @@ def sample_k_subset_split(key, logits, k, *, core: int = SPLIT_CORE, max_tries: 
 
     _, taken = jax.lax.scan(_pick, jnp.clip(need, 0, core), (z_core, before, uniforms), reverse=True)
     return pulls.at[members].set(taken)
+
+
+def _log_count_tables(z) -> tuple[Array, Array]:
+    """The count law of independent pulls ``x_i ~ Bernoulli(sigmoid(z_i))`` and of its prefixes, in logs.
+    z: (C,) -> ``log P(sum x = j)`` (C + 1,), and (C, C + 1) ``log P(sum_{l < i} x_l = j)`` for each ``i``.
+
+    What `sample_k_subset_split` needs of the core: `_pick` reads the prefix rows as it reads the
+    recursion's ``log e_j`` (a row's constant cancels in its ratios), so the draws have the same law.
+    The recursion of probabilities, ``q_j <- q_j (1 - p_i) + q_(j-1) p_i``, adds two non-negative terms a
+    step: against float64, its logs are within 3e-6 wherever the probability is above 1e-26 (the
+    log-space recursion's, `log_elementary_symmetric_prefixes`, within 3e-4), and for a core of 512 it
+    takes 0.8 ms where that took 7 ms of the 13 ms a row of the predictive check took at N = 100,000
+    (issue 23): two products against a ``logaddexp``.  It differs only where a prefix's probability is
+    below float32's smallest (about 1e-38): there it is 0 (``-inf``, never picked), and such a state
+    is reached with probability at most 1e-38 over that of the core's count drawn: never, in practice.
+    """
+    p, not_p = jax.nn.sigmoid(z), jax.nn.sigmoid(-z)  # 1 - p without the rounding of 1 - p near 1
+    start = jnp.zeros(z.shape[0] + 1, z.dtype).at[0].set(1.0)
+
+    def add_arm(q, arm):
+        p_i, not_p_i = arm
+        return q * not_p_i + jnp.concatenate([jnp.zeros(1, q.dtype), q[:-1]]) * p_i, q
+
+    final, before = jax.lax.scan(add_arm, start, (p, not_p))
+    return jnp.log(final), jnp.log(before)

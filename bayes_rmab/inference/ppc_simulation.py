@@ -11,7 +11,11 @@ depend on the chunk size.  What comes back per simulation is small: the call cou
 and the calls of every step.
 
 Exact-K simulations above ``N K = EXACT_K_RECURSION_MAX`` use the O(N) sampler
-(`bayes_rmab.core.simulate.sample_k_subset_split`), whose memory does not grow with ``K``.
+(`bayes_rmab.core.simulate.sample_k_subset_split`), whose memory does not grow with ``K``, outside the
+draws' ``vmap`` (`bayes_rmab.core.simulate.sample_actions_each`: each row's rejection loop stops at its
+own acceptance), with the same draws as each simulation alone.  At N = 100,000 (26 weeks, K = 1,000)
+that sampler is the check's time: 200 simulations took 73 s of CPU, 45 s since its core's count table
+is a recursion of probabilities and its rows are not batched (issue 23).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bayes_rmab.core.likelihood import ExpertData, arm_indices, index_scores, with_transitions
-from bayes_rmab.core.simulate import sample_actions
+from bayes_rmab.core.simulate import sample_actions_each
 from bayes_rmab.inference.tracking import Progress, progress_mode
 
 __all__ = ["CHUNK_ELEMENTS", "MAX_CHUNK", "chunk_size", "decision_cells", "posterior_transitions", "simulate_checks"]
@@ -116,23 +120,24 @@ def simulate_checks(reward_draws, transition_draws, draws, seed: int, data: Expe
 
 @partial(jax.jit, static_argnames=("kind", "n_cells"))
 def _simulate_chunk(rewards, transitions, keys, data, cells, temperature, *, kind, n_cells):
+    """A chunk of draws: simulated calls per cell (C, n_cells), calls per step (C, J, H), finite (C,)."""
     if transitions is None:
-        return jax.vmap(
-            lambda r, key: _simulate_draw(r, key, data, cells, temperature, kind=kind, n_cells=n_cells)
-        )(rewards, keys)
-    return jax.vmap(
-        lambda r, p, key: _simulate_draw(
-            r, key, with_transitions(data, p), cells, temperature, kind=kind, n_cells=n_cells
-        )
-    )(rewards, transitions, keys)
+        scores = jax.vmap(lambda r: _draw_scores(r, data))(rewards)
+    else:
+        scores = jax.vmap(lambda r, p: _draw_scores(r, with_transitions(data, p)))(rewards, transitions)
+    finite = jnp.isfinite(scores).all(axis=(1, 2, 3))
+    # the actions outside the draws' vmap: exact-K's rejection loop then runs row by row (`sample_actions_each`)
+    actions = sample_actions_each(keys, scores, data.budget, temperature=temperature, sampling=kind)
+    return jax.vmap(lambda a: _counts(a, cells, n_cells))(actions), actions.sum(-1), finite
 
 
-def _simulate_draw(rewards, key, data, cells, temperature, *, kind, n_cells):
-    """One posterior draw: simulated calls per cell (n_cells,), calls per step (J, H), finite ()."""
-    scores = index_scores(arm_indices(rewards, data), data.states)  # (J, H, N)
-    finite = jnp.isfinite(scores).all()
-    actions = sample_actions(key, scores, data.budget, temperature=temperature, sampling=kind)
+def _draw_scores(rewards, data):
+    """One posterior draw's index of every arm in its observed state: (J, H, N)."""
+    return index_scores(arm_indices(rewards, data), data.states)
+
+
+def _counts(actions, cells, n_cells):
+    """Simulated calls per cell (n_cells,) of one draw's actions (J, H, N)."""
     flat = actions.ravel()
     flat = jnp.tile(flat, cells.shape[0] // flat.shape[0])  # one copy per family of cells
-    counts = jax.ops.segment_sum(flat, cells, num_segments=n_cells)
-    return counts, actions.sum(-1), finite
+    return jax.ops.segment_sum(flat, cells, num_segments=n_cells)

@@ -364,3 +364,32 @@ def test_non_indexable_rewards_raise(problem):
             jax.random.PRNGKey(0), mixed, np.stack([rewards[0], NON_INDEXABLE_REWARDS]),
             n_trajectories=2, horizon=3, temperature=TEMPERATURE,
         )  # fmt: skip
+
+
+def test_split_sampler_count_tables_against_float64():
+    """The core's count tables of `sample_k_subset_split` (probabilities, since issue 23) against the
+    same recursion in float64 by NumPy: ``log P(sum of the first i pulls = j)`` to 1e-5 wherever that
+    probability is above 1e-25, and the log-space recursion's tables (what the sampler read before),
+    shifted by each prefix's constant, to 1e-3."""
+    from bayes_rmab.core.simulate import _log_count_tables
+    from bayes_rmab.core.topk import log_elementary_symmetric_prefixes
+
+    z = np.random.default_rng(4).normal(0.0, 2.0, 200).astype(np.float32)
+    p = 1 / (1 + np.exp(-z.astype(np.float64)))
+    q, prefixes = np.eye(1, 201)[0], []
+    for p_i in p:
+        prefixes.append(q)
+        q = q * (1 - p_i) + np.concatenate([[0.0], q[:-1]]) * p_i
+    with np.errstate(divide="ignore"):
+        expected_before, expected_final = np.log(np.array(prefixes)), np.log(q)
+    final, before = (np.asarray(table, np.float64) for table in jax.jit(_log_count_tables)(jnp.asarray(z)))
+    for got, expected in ((final, expected_final), (before, expected_before)):
+        kept = expected > np.log(1e-25)
+        np.testing.assert_allclose(got[kept], expected[kept], rtol=0, atol=1e-5)
+        assert (got[expected == -np.inf] == -np.inf).all()
+    log_e_final, log_e_before = jax.jit(lambda x: log_elementary_symmetric_prefixes(x, 200))(jnp.asarray(z))
+    constants = np.concatenate([[0.0], np.cumsum(np.logaddexp(0.0, z.astype(np.float64)))])
+    kept = expected_before > np.log(1e-25)
+    np.testing.assert_allclose((np.asarray(log_e_before) - constants[:-1, None])[kept], before[kept], atol=1e-3)
+    kept = expected_final > np.log(1e-25)
+    np.testing.assert_allclose((np.asarray(log_e_final) - constants[-1])[kept], final[kept], atol=1e-3)

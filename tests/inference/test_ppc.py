@@ -431,3 +431,41 @@ def test_a_dataset_supplies_trajectories_and_groups(tiny):
     from_dataset = posterior_predictive_check(fake_fit(reward_draws), dataset, num_draws=20)
     explicit = posterior_predictive_check(fake_fit(reward_draws), problem, trajectories, groups=groups, num_draws=20)
     pd.testing.assert_frame_equal(from_dataset.table, explicit.table)
+
+
+@pytest.mark.parametrize("kind, split", [("bernoulli", False), ("exact_k", False), ("exact_k", True)])
+def test_the_simulations_are_those_of_each_draw_simulated_alone(tiny, monkeypatch, kind, split):
+    """The chunk's simulations (the actions drawn outside the draws' vmap since issue 23) against the
+    computation before, written out: each draw's scores, `sample_actions` under its own key, counts per
+    cell; bit for bit, with each draw's own transitions, for the Bernoulli model, exact-K by the
+    recursion, and exact-K by the split sampler (the switch moved to 0; a chunk size of its own, so
+    that it is traced afresh)."""
+    import jax
+    import jax.numpy as jnp
+
+    import bayes_rmab.core.simulate as simulate
+    from bayes_rmab.core.likelihood import arm_indices, expert_data, index_scores, with_transitions
+    from bayes_rmab.inference.modelling import encode_groups
+    from bayes_rmab.inference.ppc_simulation import decision_cells, simulate_checks
+
+    if split:
+        monkeypatch.setattr(simulate, "EXACT_K_RECURSION_MAX", 0)
+    problem, trajectories, reward_draws, groups = tiny
+    rng = np.random.default_rng(8)
+    drawn = np.stack([random_transitions(rng, 3, 3) for _ in range(3)]).astype(np.float32)
+    data = expert_data(problem, trajectories)
+    cells, n_cells = decision_cells(data.states, encode_groups(groups, 3)[0], 3)
+    draws, seed = np.array([2, 0, 1, 1, 2]), 4
+    counts, pulls, finite = simulate_checks(reward_draws.astype(np.float32), drawn, draws, seed, data, cells,
+                                            TEMPERATURE, kind=kind, n_cells=n_cells, chunk=3 if split else 2)
+    keys = jax.random.split(jax.random.key(seed), len(draws))
+    for d, draw in enumerate(draws):
+        at = with_transitions(data, jnp.asarray(drawn[draw]))
+        scores = index_scores(arm_indices(jnp.asarray(reward_draws[draw], jnp.float32), at), at.states)
+        actions = simulate.sample_actions(keys[d], scores, problem.budget, temperature=jnp.float32(TEMPERATURE),
+                                          sampling=kind)
+        flat = np.tile(np.asarray(actions).ravel(), cells.size // actions.size)
+        np.testing.assert_array_equal(counts[d], np.bincount(cells, weights=flat, minlength=n_cells))
+        np.testing.assert_array_equal(pulls[d], np.asarray(actions).sum(-1))
+        assert finite[d]
+    assert kind == "bernoulli" or (pulls == problem.budget).all()
