@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 from bayes_rmab.inference.inference_data import extras_sizes
 
-__all__ = ["MemoryEstimate", "MemoryRefusal", "estimate_memory", "available_bytes", "check_memory", "release_freed_memory"]
+__all__ = ["MemoryEstimate", "MemoryRefusal", "estimate_memory", "available_bytes", "check_memory"]
 
 _GIB = 2**30
 
@@ -133,24 +133,3 @@ def _gib(count: int) -> str:
         if count >= size / 10:
             return f"{count / size:.2f} {unit}"
     return f"{count / 1024:.1f} KiB"
-
-
-def release_freed_memory() -> bool:
-    """Hand the heap's freed pages back to the system (glibc's ``malloc_trim``), after a garbage collection.
-
-    Between the stages of a command: what a stage freed otherwise stays in the process (glibc keeps
-    freed blocks of its arenas for reuse, and the next stage's arrays are of other sizes), so a
-    command's peak was the sum of its stages' leftovers, not its largest stage (`bayes-rmab report` at
-    N = 100,000: 1.48 GiB resident after the predictive check, 0.80 GiB after this, issue 23).  Returns
-    whether it could (False off glibc: nothing is done).
-    """
-    import ctypes
-    import gc
-
-    gc.collect()
-    try:
-        trim = ctypes.CDLL("libc.so.6").malloc_trim
-    except (OSError, AttributeError):
-        return False
-    trim(0)
-    return True

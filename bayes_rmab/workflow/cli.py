@@ -803,7 +803,6 @@ def _group_counts(plan) -> str:
 def _command_demo(args) -> int:
     from bayes_rmab.workflow.cohort import demo_cohort, write_demo_csvs
     from bayes_rmab.core.data import save_dataset
-    from bayes_rmab.inference.memory import release_freed_memory
     from bayes_rmab.workflow.ingest import read_logs
     from bayes_rmab.workflow.pipeline import EditWeeks
 
@@ -881,14 +880,12 @@ def _command_simulate(args) -> int:
 
 def _command_ingest(args) -> int:
     from bayes_rmab.core.data import save_dataset
-    from bayes_rmab.inference.memory import release_freed_memory
     from bayes_rmab.workflow.ingest import read_logs
 
     state_names = _state_names(args.state_names, args.states)
     progress = _Progress(args.quiet, total=3)
     progress.step(f"reading and checking {args.logs} and {args.beneficiaries}")
     logs = read_logs(args.logs, args.beneficiaries, n_states=args.states, budget=args.budget)
-    release_freed_memory()  # the rows' buffers and the checks' sorts: the dataset's stages start without them
     budget = args.budget or int(max(logs.calls.sum(1).max(), 1))
     dataset = _build_dataset(
         args, logs, _experts(args), budget=budget, state_names=state_names, discount=args.discount, progress=progress

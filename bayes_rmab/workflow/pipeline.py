@@ -279,13 +279,7 @@ def write_outputs(
     from bayes_rmab.inference.ppc import posterior_predictive_check
     from bayes_rmab.workflow.report_html import write_report
 
-    from bayes_rmab.inference.memory import release_freed_memory
-
-    def say(message):  # each stage starts with what the earlier ones freed handed back: the peak is one stage's
-        release_freed_memory()
-        if progress is not None:
-            progress(message)
-
+    say = progress or (lambda message: None)
     checked = reviewed_in_full(dataset)
     if checked is None:  # the check compares every decision's call with simulated ones: it needs whole weeks
         say("no posterior predictive check: the experts' own trajectories are only partly reviewed")
