@@ -394,7 +394,8 @@ def _read_log_rows(path, index, beneficiaries_path, *, n_states, budget):
     """Every log row, checked: (ids, weeks, states, calls, lines) arrays in file order, and the ignored columns.
 
     Rows go into typed buffers as they are read (22 bytes a row; Python lists, their integers and a
-    dict of every (beneficiary, week) held about 150).  A row's own values are checked as it is read;
+    dict of every (beneficiary, week) held over 100: at N = 100,000, 2.6 million rows, the reading
+    peaked at 0.72 GiB, now 0.22 GiB, README "Programme scale", ``run6``).  A row's own values are checked as it is read;
     a second row of a beneficiary and week and a week over the budget are found on the arrays
     (`bayes_rmab.workflow.log_checks`), on the rows before a bad row too, so the error names the
     first bad row of the file whichever check finds it, as the row-by-row checks did.

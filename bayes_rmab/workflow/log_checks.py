@@ -1,8 +1,8 @@
 """The checks of call-log rows that look across rows, on whole arrays (`bayes_rmab.workflow.ingest.read_logs`).
 
 A second row of the same beneficiary and week, and a week with more calls than the budget, were
-found row by row with a dict of every (beneficiary, week) seen: about 100 bytes a row, most of the
-4.9 GiB that reading 26 million rows held (issue 23).  Here they are found once the rows are read, by
+found row by row with a dict of every (beneficiary, week) seen, which with the rows' Python lists held
+over 100 bytes a row: most of the 4.9 GiB that reading 26 million rows held (issue 23).  Here they are found once the rows are read, by
 sorting: what they return is the *first* offending row in file order, so the error the reader raises
 names the same row as the row-by-row check did.
 """
