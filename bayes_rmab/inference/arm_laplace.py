@@ -46,7 +46,7 @@ from bayes_rmab.inference.arm_terms import arm_terms
 from bayes_rmab.inference.importance import conditional_blocks, unpack
 
 __all__ = ["ArmLaplace", "block_hessians", "arm_laplace", "arm_t_log_density", "nested_terms", "nested_proposal_terms",
-           "group_newton", "weighted_moments", "ADAPT_ROUNDS", "NEWTON_STEPS", "GROUP_NEWTON_STEPS", "MIN_PRECISION", "MAX_STEP", "DIFFERENCE_STEP"]
+           "group_newton", "weighted_moments", "HeldProposal", "held_proposal", "held_terms", "held_weights", "ADAPT_ROUNDS", "NEWTON_STEPS", "GROUP_NEWTON_STEPS", "MIN_PRECISION", "MAX_STEP", "DIFFERENCE_STEP"]
 
 NEWTON_STEPS = 4  # from the guide's conditional mean; each costs 2 d + 1 gradients of the arms' terms
 # an arm's block is in standard-normal units of its prior (z-scores): a precision below 0.1 (a standard
@@ -265,6 +265,74 @@ def nested_proposal_terms(key, draws: Array, log_r: Array, standard: Array, mix:
                                               arm_sites=arm_sites, arm_factors=arm_factors, newton_steps=newton_steps)
         noisy = jnp.where(jnp.isnan(arms), -jnp.inf, arms) + jax.random.gumbel(draw_key, arms.shape, arms.dtype)
         return value, blocks[jnp.argmax(noisy, axis=0), arm_index]
+
+    values, chosen = jax.lax.map(one, (draws, keys))
+    return values - log_r, chosen
+
+
+# --- every arm's proposal held across group values (``VI(correction="laplace_held")``) -----------------
+# `nested_terms` refits each arm's t at every group value, and that fit is not a smooth function of it:
+# on programme dataset 2 (N = 999), moving the group values 0.01 along a line moved the sum of the arms'
+# modes by 1-5 (their 4 Newton steps, each taken whole, halved or not at all, from starts where the
+# arms' Hessians are not negative definite), so ``f`` jumped by 10-24 nats between neighbours while its
+# gradient (the proposals held) changed by a few: a finite-difference Hessian of ``f`` with 14 of 30
+# eigenvalues negative, a group-level proposal nowhere near ``f``'s mode, and weights that pick 3-6
+# draws of 1,000.  Held fixed, the proposals make ``f`` a smooth function of ``g`` whose gradient is its
+# own, and every arm's estimate stays unbiased at every ``g`` (any proposal will do); at the group
+# values the posterior reaches (O(1 / sqrt N) from its mode) each arm's conditional hardly moves, so a
+# t fitted at the mode still covers it.
+
+
+class HeldProposal(NamedTuple):
+    """Every arm's ``L`` draws of its Laplace t fitted at one group value, held for every other."""
+
+    draws: Array  # (L, N, d)
+    log_q: Array  # (L, N) their log density in the t
+    modes: Array  # (N, d) the t's centres: ``rest`` and the thresholds are taken there
+
+
+def held_proposal(group_values: Array, standard: Array, mix: Array, guide, params, model, data, context, *, dof: float,
+                  arm_sites: tuple, arm_factors: tuple, newton_steps: int = NEWTON_STEPS) -> HeldProposal:
+    """Every arm's Laplace t at ``group_values`` (G,) (`nested_terms`' fit) and its draws from the standard
+    normals ``standard`` (L, N, d) and mixtures ``mix`` (L, N).  -> `HeldProposal`"""
+    _, _, draws, laplace = nested_terms(group_values, standard, mix, guide, params, model, data, context, dof=dof,
+                                        arm_sites=arm_sites, arm_factors=arm_factors, newton_steps=newton_steps)
+    proposal = HeldProposal(draws, arm_t_log_density(standard, mix, laplace.scale_tril, dof), laplace.modes)
+    return jax.tree_util.tree_map(jax.lax.stop_gradient, proposal)
+
+
+def held_terms(group_values: Array, proposal: HeldProposal, guide, params, model, data, context, *, arm_sites: tuple,
+               arm_factors: tuple) -> tuple[Array, Array]:
+    """``f(g)`` (module docstring) at ``group_values`` (G,), each arm integrated out by importance sampling
+    over its held draws: ``shared + rest + sum_i log mean_l exp(arms_i(g, b_li) - log q_i(b_li))``, the
+    thresholds and ``rest`` those of the held modes at ``g``.  Smooth in ``g``, and ``jax.grad`` of it is
+    its gradient.  -> (f (), every arm's log ratio at every draw (L, N))"""
+    terms = dict(arm_sites=arm_sites, arm_factors=arm_factors)
+
+    def at(blocks, thresholds=None):
+        return arm_terms(model, unpack(guide, guide.join(blocks, group_values)), data, context, thresholds=thresholds,
+                         **terms)
+
+    at_modes = at(proposal.modes)
+    arms = jax.lax.map(lambda blocks: at(blocks, at_modes.thresholds).arms, proposal.draws) - proposal.log_q  # (L, N)
+    per_arm = jax.nn.logsumexp(arms, axis=0) - jnp.log(proposal.draws.shape[0])
+    return at_modes.shared + at_modes.rest + jnp.sum(per_arm), arms
+
+
+def held_weights(key, draws: Array, log_r: Array, proposal: HeldProposal, guide, params, model, data, context, *,
+                 arm_sites: tuple, arm_factors: tuple) -> tuple[Array, Array]:
+    """At group-level draws ``draws`` (S, G) of a proposal with log density ``log_r`` (S,): the log weights
+    ``f(g_s) - log r(g_s)`` (S,) (`held_terms`) and, per draw, every arm's block chosen among its held
+    draws in proportion to its ratio at ``g_s`` (Gumbel-max).  -> ((S,), blocks (S, N, d))"""
+    keys = jax.random.split(key, draws.shape[0])
+    arm_index = jnp.arange(proposal.draws.shape[1])
+
+    def one(inputs):
+        group_values, draw_key = inputs
+        value, arms = held_terms(group_values, proposal, guide, params, model, data, context, arm_sites=arm_sites,
+                                 arm_factors=arm_factors)
+        noisy = jnp.where(jnp.isnan(arms), -jnp.inf, arms) + jax.random.gumbel(draw_key, arms.shape, arms.dtype)
+        return value, proposal.draws[jnp.argmax(noisy, axis=0), arm_index]
 
     values, chosen = jax.lax.map(one, (draws, keys))
     return values - log_r, chosen

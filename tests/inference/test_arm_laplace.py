@@ -137,6 +137,57 @@ def test_nested_terms_integrate_each_arm_as_quadrature_does():
     np.testing.assert_allclose(np.asarray(laplace.log_evidence), want, atol=0.1)
 
 
+def test_held_terms_integrate_each_arm_away_from_where_the_proposals_were_fitted():
+    """The held-proposal estimate (`held_terms`): every arm's Laplace t fitted at one group value, its
+    draws held, the estimate taken at another (1.5 guide standard deviations away).  Same model and
+    reference as above (trapezoid rule over z on 8,001 points, at the thresholds of the held modes at
+    the new value): within 5 of its own standard errors for every arm (1,024 draws; fails with
+    probability below 1e-5 when unbiased and near normal).  And ``jax.grad`` of ``f`` is the
+    derivative of its value: along a random direction, within 2% of a central difference with step
+    1e-3 (float64, the suite's; ``nested_terms``, whose arms' fits move with ``g``, has no such property)."""
+    from test_importance import coupled_guide_with_coupling, logged as make_logged, setup
+
+    from bayes_rmab.inference.arm_laplace import held_proposal, held_terms
+    from bayes_rmab.inference.arm_terms import arm_terms
+    from bayes_rmab.inference.importance import unpack
+
+    spec, data, context = setup(make_logged.__wrapped__(), "hierarchical", "fixed", "exact_k")
+    sites = dict(arm_sites=spec.arm_sites(data), arm_factors=spec.arm_factors(data))
+    guide, params = coupled_guide_with_coupling(spec, data, context)
+    globals_ = guide.split(guide._init_latent)[1]
+    group_values = globals_ + 1.5 * 0.1 * jnp.asarray(np.random.default_rng(6).choice([-1.0, 1.0], globals_.shape))
+    standard, _ = guide.split(jax.random.normal(jax.random.key(3), (1024, guide.latent_dim)))
+    mix = 7.0 / (2.0 * jax.random.gamma(jax.random.key(4), 3.5, standard.shape[:-1]))
+    proposal = held_proposal(globals_, standard, mix, guide, params, spec.model, data, context, dof=7.0, **sites)
+    value, arms = held_terms(group_values, proposal, guide, params, spec.model, data, context, **sites)
+    estimate = np.asarray(jax.nn.logsumexp(arms, axis=0) - np.log(1024))
+    thresholds = arm_terms(spec.model, unpack(guide, guide.join(proposal.modes, group_values)), data, context,
+                           **sites).thresholds
+    grid = np.linspace(-10.0, 10.0, 8001)
+
+    @jax.jit
+    def terms_at(z):
+        blocks = jnp.full((data.shape[-1], 1), z)
+        return arm_terms(spec.model, unpack(guide, guide.join(blocks, group_values)), data, context,
+                         thresholds=thresholds, **sites).arms
+
+    integrand = np.stack([np.asarray(terms_at(z)) for z in grid])
+    peak = integrand.max(axis=0)
+    want = peak + np.log(np.trapezoid(np.exp(integrand - peak), grid, axis=0))
+    assert np.all(np.isfinite(estimate)) and np.isfinite(value)
+    weights = np.exp(np.asarray(arms) - np.asarray(arms).max(axis=0))
+    standard_error = weights.std(axis=0) / weights.mean(axis=0) / np.sqrt(weights.shape[0])
+    assert np.all(np.abs(estimate - want) <= 5 * standard_error), (estimate - want) / standard_error
+
+    few = jax.tree_util.tree_map(lambda x: x[:8], proposal._replace(modes=proposal.modes[None]))._replace(modes=proposal.modes)
+    f = jax.jit(lambda g: held_terms(g, few, guide, params, spec.model, data, context, **sites)[0])
+    direction = jnp.asarray(np.random.default_rng(8).normal(size=globals_.shape))
+    direction = direction / jnp.linalg.norm(direction)
+    slope = float(jax.grad(f)(group_values) @ direction)
+    central = (float(f(group_values + 1e-3 * direction)) - float(f(group_values - 1e-3 * direction))) / 2e-3
+    np.testing.assert_allclose(slope, central, rtol=0.02)
+
+
 def test_weighted_moments_are_the_targets():
     """Draws of N(0, 2^2 I) weighted towards N(m, C) (exact log ratios, 40,000 draws in 2 dimensions):
     the mean within 0.05 and the covariance within 0.1 of m and C + 0.1 * fallback (the ridge; Monte Carlo
