@@ -28,7 +28,7 @@ diagnostic: ``khat_share`` (the share of arms whose Pareto k is above 0.7), ``kh
 ``group_khat`` (the group level's k); with ``--vi-correction``, ``correction_khat`` and
 ``correction_ess``: the Pareto k and effective sample size of the correction's importance weights
 (``--vi-correction laplace``: each arm's blocks from its own Laplace approximation at every group value,
-`bayes_rmab.inference.arm_laplace`).
+`bayes_rmab.inference.arm_laplace`; ``laplace_held``: fitted at the group level's mode and held).
 
     python examples/programme_coverage.py --datasets 20                  # every configuration, NUTS
     python examples/programme_coverage.py --datasets 20 --methods vi
@@ -82,9 +82,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="VI's guide (default: VI()'s own); VI other than the default is recorded as method 'vi:<guide>/<particles>'")
     parser.add_argument("--vi-particles", type=int, default=None,
                         help="VI's per-arm importance particles (default: VI()'s own); recorded in the method as '<guide>/<particles>'")
-    parser.add_argument("--vi-correction", choices=("importance", "laplace"), default=None,
+    parser.add_argument("--vi-correction", choices=("importance", "laplace", "laplace_held"), default=None,
                         help="VI's group-level correction (VI(correction=...)); recorded in the method as "
-                             "'+is(<draws>x<blocks>,r<rounds>)' ('importance') or '+la(<draws>x<blocks>,a<adaptive rounds>)' ('laplace')")
+                             "'+is(<draws>x<blocks>,r<rounds>)' ('importance'), '+la(<draws>x<blocks>,a<adaptive rounds>)' ('laplace') "
+                             "or '+lh(<draws>x<blocks>,r<rounds>)' ('laplace_held')")
     parser.add_argument("--vi-correction-draws", type=int, default=None)
     parser.add_argument("--vi-correction-blocks", type=int, default=None)
     parser.add_argument("--vi-correction-rounds", type=int, default=None)
@@ -207,6 +208,10 @@ def method_label(name, args) -> str:
     guide, particles = getattr(args, "vi_guide", None), getattr(args, "vi_particles", None)
     if getattr(args, "vi_correction", None) is not None and name == "vi":
         method = method_for(name, None, args)
+        if method.correction == "laplace_held":
+            from bayes_rmab.inference.vi import HELD_ROUNDS
+
+            return f"vi:{method.guide}/{method.particles}+lh({method.correction_draws}x{method.correction_blocks},r{HELD_ROUNDS})"
         if method.correction == "laplace":
             from bayes_rmab.inference.arm_laplace import ADAPT_ROUNDS
 

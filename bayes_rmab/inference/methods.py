@@ -138,7 +138,10 @@ class VI:
         arm's block drawn from its own Laplace approximation at each group value (a few Newton steps
         from the guide's conditional mean, `bayes_rmab.inference.arm_laplace`) instead of from the
         guide's conditional; each group value also costs about 50 gradients of the arms' own terms (at
-        fixed thresholds: a thirtieth of a model evaluation each at N = 999)
+        fixed thresholds: a thirtieth of a model evaluation each at N = 999).  ``"laplace_held"``: each
+        arm's Laplace t fitted at the group level's mode (found in a few rounds) and its draws held for
+        every group value, so that the group level's estimated marginal is smooth in it
+        (`bayes_rmab.inference.arm_laplace.held_terms`; refitted at each value, it was not: README, "And VI?")
     correction_draws, correction_blocks : the correction's group-level proposal draws and block draws per arm
     correction_refit_steps, correction_rounds : ``"coupled"`` only: the rounds of refitting the arms'
         conditionals with the group level drawn from the correction's proposal, and Adam steps in each
@@ -166,8 +169,9 @@ class VI:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"VI({name}=...) must be a non-negative integer; got {value!r}")
-        if self.correction not in (None, "importance", "laplace"):
-            raise ValueError(f"VI(correction=...) must be None, 'importance' or 'laplace'; got {self.correction!r}")
+        if self.correction not in (None, "importance", "laplace", "laplace_held"):
+            raise ValueError("VI(correction=...) must be None, 'importance', 'laplace' or 'laplace_held'; got "
+                             f"{self.correction!r}")
         if self.correction is not None and self.guide not in ("coupled", "arm_blocks"):
             raise ValueError(f"VI(correction={self.correction!r}) needs an arm guide ('coupled' or 'arm_blocks'); "
                              f"got guide={self.guide!r}")

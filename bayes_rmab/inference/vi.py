@@ -34,7 +34,8 @@ from numpyro.infer import SVI, init_to_median, init_to_value
 from numpyro.infer.autoguide import AutoLowRankMultivariateNormal, AutoNormal
 
 from bayes_rmab.inference.arm_elbo import ArmImportanceELBO
-from bayes_rmab.inference.arm_laplace import (ADAPT_ROUNDS, group_newton, nested_proposal_terms, nested_terms,
+from bayes_rmab.inference.arm_laplace import (ADAPT_ROUNDS, group_newton, held_proposal, held_terms, held_weights,
+                                              nested_proposal_terms, nested_terms,
                                               weighted_moments)
 from bayes_rmab.inference.arm_terms import ArmSplitError
 from bayes_rmab.inference.elbo import OrderedTraceELBO
@@ -50,7 +51,7 @@ from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms, to_h
 from bayes_rmab.inference.tracking import Progress, callback_values
 
 __all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_log_weights", "vi_correction_terms",
-           "vi_corrected_samples", "vi_laplace_terms", "vi_joined_samples", "run_vi",
+           "vi_corrected_samples", "vi_laplace_terms", "vi_held_terms", "vi_joined_samples", "run_vi",
            "diagnostic_grid", "diagnostic_arms", "DIAGNOSTIC_DRAWS", "DIAGNOSTIC_ARMS"]
 
 # VI's own check at a default fit (2,000 steps): 1,000 guide draws for the arms' k (each then known to
@@ -348,6 +349,99 @@ def vi_laplace_terms(key, state, data, context, *, model, guide: str = "arm_bloc
                 log_evidence=at_mode.log_evidence, log_marginal=jax.nn.logsumexp(arms, axis=0) - jax.numpy.log(num_blocks))
 
 
+# ``correction="laplace_held"``: rounds of (every arm's Laplace t at the current group value, held; the
+# group level's Laplace approximation of ``f`` under them).  The guide's group mean was hundreds of nats
+# below ``f``'s mode at N = 999 (programme dataset 2), so the first round's arm proposals are refitted
+# where the second finds the mode, and the third's where the posterior is
+HELD_ROUNDS = 3
+
+
+@partial(jax.jit, static_argnames=_STATIC)
+def vi_group_moments(state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+                     arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1):
+    """The guide's group-level mean (G,) and Cholesky factor (G, G)."""
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
+    return _group_moments(guide_, svi.get_params(state))
+
+
+@partial(jax.jit, static_argnames=_STATIC + ("num_blocks", "dof"))
+def vi_held_proposal(key, state, data, context, group_values, *, num_blocks: int, dof: float, model,
+                     guide: str = "arm_blocks", learning_rate: float = 0.02, arm_sites: tuple = (), group_sites: tuple = (),
+                     arm_factors: tuple = (), particles: int = 1):
+    """Every arm's ``num_blocks`` draws of its Laplace t at ``group_values`` (G,) (`arm_laplace.held_proposal`)."""
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
+    standard, _ = guide_.split(jax.random.normal(key, (num_blocks, guide_.latent_dim)))  # (L, N, d)
+    mix = (jax.numpy.ones(standard.shape[:-1], standard.dtype) if np.isinf(dof) else
+           dof / (2.0 * jax.random.gamma(jax.random.fold_in(key, 1), dof / 2.0, standard.shape[:-1], standard.dtype)))
+    return held_proposal(group_values, standard, mix, guide_, svi.get_params(state), model, data, context, dof=dof,
+                         arm_sites=arm_sites, arm_factors=arm_factors)
+
+
+@partial(jax.jit, static_argnames=_STATIC)
+def vi_held_laplace(state, data, context, proposal, start, steps, fallback, *, model, guide: str = "arm_blocks",
+                    learning_rate: float = 0.02, arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (),
+                    particles: int = 1):
+    """The Laplace approximation of `arm_laplace.held_terms`' ``f`` (`group_resample.laplace`: BFGS from
+    ``start`` (G,), central differences of the gradient with ``steps`` (G,), ``fallback`` (G, G) a
+    precision).  -> (mode (G,), covariance (G, G), BFGS's iterations ())"""
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
+    params = svi.get_params(state)
+
+    def log_marginal(group_values):
+        return held_terms(group_values, proposal, guide_, params, model, data, context, arm_sites=arm_sites,
+                          arm_factors=arm_factors)[0]
+
+    return laplace(log_marginal, start, steps, fallback=fallback)
+
+
+@partial(jax.jit, static_argnames=_STATIC + ("num_draws", "dof"))
+def vi_held_weights(key, state, data, context, proposal, loc, scale_tril, *, num_draws: int, dof: float, model,
+                    guide: str = "arm_blocks", learning_rate: float = 0.02, arm_sites: tuple = (), group_sites: tuple = (),
+                    arm_factors: tuple = (), particles: int = 1) -> dict:
+    """``num_draws`` group-level draws of the t (``loc`` (G,), ``scale_tril`` (G, G), ``dof``), their log
+    weights and each arm's chosen held draw (`arm_laplace.held_weights`).  -> dict: ``draws`` (S, G),
+    ``log_weights`` (S,), ``blocks`` (S, N, d)"""
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
+    draw_key, choice_key = jax.random.split(key)
+    draws = t_draws(draw_key, loc, scale_tril, dof, num_draws)
+    log_weights, blocks = held_weights(choice_key, draws, t_log_density(draws, loc, scale_tril, dof), proposal, guide_,
+                                       svi.get_params(state), model, data, context, arm_sites=arm_sites,
+                                       arm_factors=arm_factors)
+    return dict(draws=draws, log_weights=log_weights, blocks=blocks)
+
+
+def vi_held_terms(key, state, data, context, *, grid: tuple, **static) -> dict:
+    """The held-proposal correction's weights, ``grid`` = (proposal draws S, block draws per arm L, the t's
+    degrees of freedom), in `HELD_ROUNDS` rounds (each a few compiled calls, not one: one compiled
+    function of the whole nested correction at N = 999 never returned here, its threads all waiting).
+    -> dict: ``draws`` (S, G), ``log_weights`` (S,), ``blocks`` (S, N, d), the last round's ``mode`` (G,)
+    and ``covariance`` (G, G), BFGS's ``iterations`` and each round's move of the mode ``shifts``
+    (in the round's own standard deviations, largest coordinate), ``guide_loc`` and ``guide_sd``."""
+    num_draws, num_blocks, dof = grid
+    proposal_key, draw_key = jax.random.split(key)
+    loc, tril = vi_group_moments(state, data, context, **static)
+    guide_sd = jax.numpy.sqrt(jax.numpy.sum(tril**2, axis=1))
+    fallback = jax.numpy.linalg.inv(tril @ tril.T)
+    mode, iterations, shifts = loc, [], []
+    for _ in range(HELD_ROUNDS):
+        proposal = vi_held_proposal(proposal_key, state, data, context, mode, num_blocks=num_blocks, dof=dof, **static)
+        new, covariance, taken = vi_held_laplace(state, data, context, proposal, mode, CORRECTION_STEP * guide_sd, fallback,
+                                                 **static)
+        # the Hessian again with steps in the approximation's own standard deviations (the guide's were
+        # 4-60 times the posterior's at N = 999)
+        new, covariance, again = vi_held_laplace(state, data, context, proposal, new,
+                                                 CORRECTION_STEP * jax.numpy.sqrt(jax.numpy.diag(covariance)), fallback,
+                                                 **static)
+        sd = np.sqrt(np.diag(np.asarray(covariance)))
+        shifts.append(float(np.max(np.abs(np.asarray(new) - np.asarray(mode)) / sd)))
+        iterations.append(int(taken) + int(again))
+        mode = new
+    out = vi_held_weights(draw_key, state, data, context, proposal, mode, cholesky_or(covariance, CORRECTION_WIDEN * tril),
+                          num_draws=num_draws, dof=dof, **static)
+    return dict(out, mode=mode, covariance=covariance, iterations=np.asarray(iterations), shifts=np.asarray(shifts),
+                guide_loc=loc, guide_sd=guide_sd)
+
+
 @partial(jax.jit, static_argnames=_STATIC)
 def vi_joined_samples(state, data, context, blocks, group_values, *, model, guide: str = "arm_blocks",
                       learning_rate: float = 0.02, arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (),
@@ -405,10 +499,34 @@ def _correct_laplace(key, state, data, context, method: VI, static: dict, progre
     return samples, attrs
 
 
+def _correct_held(key, state, data, context, method: VI, static: dict, progress_bar: bool) -> tuple[dict, dict]:
+    """`_correct` for ``correction="laplace_held"``."""
+    grid = (method.correction_draws, method.correction_blocks, CORRECTION_DOF)
+    start = time.perf_counter()
+    out, u, (index, k, ess) = _resampled_terms(
+        key, "vi's held-proposal Laplace correction", method.num_samples, progress_bar,
+        lambda terms_key: vi_held_terms(terms_key, state, data, context, grid=grid, **static))
+    attrs = dict(correction="laplace_held", correction_draws=grid[0], correction_blocks=grid[1], correction_dof=grid[2],
+                 held_rounds=HELD_ROUNDS, laplace_iterations=int(np.sum(out["iterations"])),
+                 held_mode_shifts=";".join(f"{shift:.3g}" for shift in np.asarray(out["shifts"])),
+                 laplace_sd_over_guide_median=round(float(np.median(np.sqrt(np.diag(np.asarray(out["covariance"])))
+                                                                 / np.asarray(out["guide_sd"]))), 3))
+    if not np.isfinite(k):  # no proposal draw inside the support: the guide's draws stay, and the check says so
+        attrs.update(correction_pareto_k=k, correction_ess=0.0, correction_seconds=round(time.perf_counter() - start, 3))
+        return None, attrs
+    samples = vi_joined_samples(state, data, context, out["blocks"][index], out["draws"][index], **static)
+    samples = {name: np.asarray(value)[None] for name, value in to_host(samples).items()}
+    attrs.update(correction_pareto_k=round(k, 4), correction_ess=round(ess, 1),
+                 correction_seconds=round(time.perf_counter() - start, 3))
+    return samples, attrs
+
+
 def _correct(key, state, data, context, method: VI, static: dict, progress_bar: bool) -> tuple[dict, dict]:
     """``method.num_samples`` corrected draws (name -> (1, D, ...)) and what the history keeps of it."""
     if method.correction == "laplace":
         return _correct_laplace(key, state, data, context, method, static, progress_bar)
+    if method.correction == "laplace_held":
+        return _correct_held(key, state, data, context, method, static, progress_bar)
     grid = (method.correction_draws, method.correction_blocks, CORRECTION_DOF, method.correction_refit_steps,
             method.correction_rounds)
     start = time.perf_counter()
@@ -510,7 +628,7 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
                     pareto_subset=(f"k of {arms.size:,} of {n_arms:,} arms, drawn at random; their decisions at the "
                                    f"mean thresholds of {THRESHOLD_DRAWS} guide draws"),
                     pareto_threshold_spread=float(spread))
-    if method.correction in ("importance", "laplace"):
+    if method.correction in ("importance", "laplace", "laplace_held"):
         # the guide's draws replaced.  Its group-level k stays what the check judges, with the correction's
         # beside it: the correction's k compares its proposal with the marginal as the guide's conditionals
         # estimate it, so it cannot see those conditionals' own error (on the programme study it passed
