@@ -278,9 +278,11 @@ def nested_proposal_terms(key, draws: Array, log_r: Array, standard: Array, mix:
 # gradient (the proposals held) changed by a few: a finite-difference Hessian of ``f`` with 14 of 30
 # eigenvalues negative, a group-level proposal nowhere near ``f``'s mode, and weights that pick 3-6
 # draws of 1,000.  Held fixed, the proposals make ``f`` a smooth function of ``g`` whose gradient is its
-# own, and every arm's estimate stays unbiased at every ``g`` (any proposal will do); at the group
-# values the posterior reaches (O(1 / sqrt N) from its mode) each arm's conditional hardly moves, so a
-# t fitted at the mode still covers it.
+# own, and every arm's estimate stays unbiased at every ``g`` (any proposal will do).  It serves where the
+# arms' conditionals hardly move over the group level's posterior; at N = 999 that posterior was not
+# narrow in every direction (Laplace standard deviations 0.03 to 4.2), the held estimate's downward bias
+# grew away from where the t's were fitted, and the correction covered less than `nested_terms`'
+# (README, "Why its weights fail at N = 999").
 
 
 class HeldProposal(NamedTuple):

@@ -351,8 +351,9 @@ def vi_laplace_terms(key, state, data, context, *, model, guide: str = "arm_bloc
 
 # ``correction="laplace_held"``: rounds of (every arm's Laplace t at the current group value, held; the
 # group level's Laplace approximation of ``f`` under them).  The guide's group mean was hundreds of nats
-# below ``f``'s mode at N = 999 (programme dataset 2), so the first round's arm proposals are refitted
-# where the second finds the mode, and the third's where the posterior is
+# below ``f``'s mode at N = 999 (programme dataset 2), so each round's arm proposals are refitted where
+# the last round put the mode (there the mode moved 4.1, 2.8 and 7.7 standard deviations in 3 rounds:
+# not settled)
 HELD_ROUNDS = 3
 
 

@@ -144,7 +144,7 @@ def test_held_terms_integrate_each_arm_away_from_where_the_proposals_were_fitted
     the new value): within 5 of its own standard errors for every arm (1,024 draws; fails with
     probability below 1e-5 when unbiased and near normal).  And ``jax.grad`` of ``f`` is the
     derivative of its value: along a random direction, within 2% of a central difference with step
-    1e-3 (float64, the suite's; ``nested_terms``, whose arms' fits move with ``g``, has no such property)."""
+    1e-3 (float64, the suite's; what ``nested_terms`` lacked on the programme study at N = 999: README)."""
     from test_importance import coupled_guide_with_coupling, logged as make_logged, setup
 
     from bayes_rmab.inference.arm_laplace import held_proposal, held_terms
