@@ -225,3 +225,27 @@ def test_vi_with_the_laplace_correction_replaces_the_draws_and_says_how_it_went(
     assert float(history["correction_pareto_k"]) == history.attrs["correction_pareto_k"]
     assert 0 < history.attrs["correction_ess"] <= 100 and "laplace_proposal_pareto_k" in history.attrs
     assert history.attrs["arm_laplace_gap_max"] < 1.0
+
+
+@pytest.mark.slow  # compiling the held correction's stages
+def test_vi_with_the_held_correction_replaces_the_draws_and_says_how_it_went():
+    """fit(VI(guide="coupled", correction="laplace_held")) on 12 arms with hierarchical transitions:
+    num_samples draws, the correction's Pareto k in the history and the attributes, one mode shift per
+    round, and an unknown correction refused by name."""
+    import bayes_rmab as br
+    from test_importance import logged as make_logged
+
+    from bayes_rmab.inference.vi import HELD_ROUNDS
+
+    method = br.VI(num_steps=500, guide="coupled", num_samples=50, correction="laplace_held", correction_draws=100,
+                   correction_blocks=4)
+    result = br.fit(make_logged.__wrapped__(), model="hierarchical", method=method, temperature=0.1, seed=0,
+                    progress_bar=False)
+    history = result.idata.fit_history
+    assert result.reward_draws().shape[0] == 50
+    assert history.attrs["correction"] == "laplace_held" and history.attrs["held_rounds"] == HELD_ROUNDS
+    assert float(history["correction_pareto_k"]) == history.attrs["correction_pareto_k"]
+    assert 0 < history.attrs["correction_ess"] <= 100
+    assert len(history.attrs["held_mode_shifts"].split(";")) == HELD_ROUNDS
+    with pytest.raises(ValueError, match="laplace_held"):
+        br.VI(guide="coupled", correction="laplace_nested")
