@@ -490,14 +490,7 @@ def _correct_laplace(key, state, data, context, method: VI, static: dict, progre
                  arm_laplace_gap_median=round(float(np.median(gap)), 4), arm_laplace_gap_max=round(float(np.max(gap)), 4),
                  adapt_rounds=ADAPT_ROUNDS, laplace_proposal_pareto_k=round(first_k, 4) if np.isfinite(first_k) else first_k,
                  laplace_proposal_ess=round(first_ess, 1))
-    if not np.isfinite(k):  # no proposal draw inside the support: the guide's draws stay, and the check says so
-        attrs.update(correction_pareto_k=k, correction_ess=0.0, correction_seconds=round(time.perf_counter() - start, 3))
-        return None, attrs
-    samples = vi_joined_samples(state, data, context, out["blocks"][index], out["draws"][index], **static)
-    samples = {name: np.asarray(value)[None] for name, value in to_host(samples).items()}
-    attrs.update(correction_pareto_k=round(k, 4), correction_ess=round(ess, 1),
-                 correction_seconds=round(time.perf_counter() - start, 3))
-    return samples, attrs
+    return _joined(out, index, k, ess, attrs, start, state, data, context, static)
 
 
 def _correct_held(key, state, data, context, method: VI, static: dict, progress_bar: bool) -> tuple[dict, dict]:
@@ -512,6 +505,11 @@ def _correct_held(key, state, data, context, method: VI, static: dict, progress_
                  held_mode_shifts=";".join(f"{shift:.3g}" for shift in np.asarray(out["shifts"])),
                  laplace_sd_over_guide_median=round(float(np.median(np.sqrt(np.diag(np.asarray(out["covariance"])))
                                                                  / np.asarray(out["guide_sd"]))), 3))
+    return _joined(out, index, k, ess, attrs, start, state, data, context, static)
+
+
+def _joined(out, index, k, ess, attrs, start, state, data, context, static) -> tuple[dict | None, dict]:
+    """The nested corrections' resampled draws joined into the model's sites, and their record."""
     if not np.isfinite(k):  # no proposal draw inside the support: the guide's draws stay, and the check says so
         attrs.update(correction_pareto_k=k, correction_ess=0.0, correction_seconds=round(time.perf_counter() - start, 3))
         return None, attrs
