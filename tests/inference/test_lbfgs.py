@@ -38,25 +38,22 @@ def dense_direction(gradient, pairs, spread):
 def test_direction_equals_the_dense_bfgs_update_of_the_diagonal_start(n_pairs):
     """Points and gradients of a random convex quadratic (so every pair has s.y > 0), fed to the
     transformation one by one; its direction at the last is the dense matrix's, to 1e-10 (float64).
-    The parameters are split over two leaves, so the pytree handling is checked too."""
-    jax.config.update("jax_enable_x64", True)
-    try:
-        rng = np.random.default_rng(3)
-        n = 7
-        root = rng.normal(size=(n, n)) * np.logspace(-1, 1, n)
-        hessian = root @ root.T + 0.1 * np.eye(n)
-        points = [rng.normal(size=n) for _ in range(n_pairs + 1)]
-        gradients = [hessian @ x for x in points]
-        split = lambda v: {"a": jnp.asarray(v[:3]), "b": jnp.asarray(v[3:].reshape(2, 2))}  # noqa: E731
-        transform = scale_by_diagonal_lbfgs(memory_size=5, spread=50.0)
-        state = transform.init(split(points[0]))
-        for x, g in zip(points, gradients):
-            direction, state = transform.update(split(g), state, split(x))
-        got = np.concatenate([np.asarray(direction["a"]), np.asarray(direction["b"]).ravel()])
-        pairs = [(points[i + 1] - points[i], gradients[i + 1] - gradients[i]) for i in range(n_pairs)]
-        np.testing.assert_allclose(got, dense_direction(gradients[-1], pairs, 50.0), rtol=1e-10, atol=1e-12)
-    finally:
-        jax.config.update("jax_enable_x64", False)
+    The parameters are split over two leaves, so the pytree handling is checked too (the suite runs
+    in float64: tests/conftest.py)."""
+    rng = np.random.default_rng(3)
+    n = 7
+    root = rng.normal(size=(n, n)) * np.logspace(-1, 1, n)
+    hessian = root @ root.T + 0.1 * np.eye(n)
+    points = [rng.normal(size=n) for _ in range(n_pairs + 1)]
+    gradients = [hessian @ x for x in points]
+    split = lambda v: {"a": jnp.asarray(v[:3]), "b": jnp.asarray(v[3:].reshape(2, 2))}  # noqa: E731
+    transform = scale_by_diagonal_lbfgs(memory_size=5, spread=50.0)
+    state = transform.init(split(points[0]))
+    for x, g in zip(points, gradients):
+        direction, state = transform.update(split(g), state, split(x))
+    got = np.concatenate([np.asarray(direction["a"]), np.asarray(direction["b"]).ravel()])
+    pairs = [(points[i + 1] - points[i], gradients[i + 1] - gradients[i]) for i in range(n_pairs)]
+    np.testing.assert_allclose(got, dense_direction(gradients[-1], pairs, 50.0), rtol=1e-10, atol=1e-12)
 
 
 def _minimise(optimizer, loss, x0, max_steps=500, tolerance=1e-6):
@@ -82,7 +79,7 @@ def test_reaches_the_minimum_of_a_badly_scaled_quadratic_in_fewer_steps_than_opt
     diagonal start needs fewer steps than optax.lbfgs's ``gamma I`` (float32, gradient 1e-3)."""
     rng = np.random.default_rng(0)
     n = 2000
-    curvature = jnp.asarray(np.logspace(-2, 4, n)[rng.permutation(n)], jnp.float32)
+    curvature = jnp.asarray(np.logspace(-2, 4, n)[rng.permutation(n)], jnp.float32)  # float32 arrays in an x64 run
     target = jnp.asarray(rng.normal(size=n), jnp.float32)
     coupling = 1e-3
 
