@@ -226,21 +226,25 @@ def dfirl_step(state: DFIRLState, data, context, *, model, method: MAP = MAP(),
     reason = jnp.where(state.stop != RUNNING, state.stop, _stop_reason(method, loss, gradient_norm, state.recent_losses))
     running = reason == RUNNING
 
+    def projected(old, params):
+        # across zero, or from zero to the negative side (its mirror image): exactly zero
+        crossed = {name: (old[name] * params[name] < 0) | ((old[name] == 0) & (params[name] < 0)) for name in held}
+        return {name: jnp.where(crossed[name], 0, p) if name in crossed else p for name, p in params.items()}
+
+    def line_search_loss(params):
+        # the loss at the projected point, with the gradient there (straight through the projection):
+        # what the line search stores is then the value and gradient at the point the step ends on
+        target = projected(state.params, params)
+        return loss_fn(jax.tree.map(lambda p, t: p + jax.lax.stop_gradient(t - p), params, target))
+
     def advance(_):
         updates, optimizer_state = _transformation(method).update(
-            gradient, state.optimizer_state, state.params, value=loss, grad=gradient, value_fn=loss_fn
+            gradient, state.optimizer_state, state.params, value=loss, grad=gradient,
+            value_fn=line_search_loss if project else loss_fn,
         )
         params = optax.apply_updates(state.params, updates)
         if project:
-            # across zero, or from zero to the negative side (its mirror image): exactly zero
-            crossed = {name: (state.params[name] * params[name] < 0) | ((state.params[name] == 0) & (params[name] < 0))
-                       for name in held}
-            params = {name: jnp.where(crossed[name], 0, p) if name in crossed else p for name, p in params.items()}
-            moved = jnp.any(jnp.stack([jnp.any(c) for c in crossed.values()]))
-            # the line search's stored value and gradient are for the point before the projection:
-            # an infinite value makes the next step compute them afresh
-            stored = optax.tree_utils.tree_get(optimizer_state, "value")
-            optimizer_state = optax.tree_utils.tree_set(optimizer_state, value=jnp.where(moved, jnp.inf, stored))
+            params = projected(state.params, params)
         return params, optimizer_state
 
     params, optimizer_state = jax.lax.cond(running, advance, lambda _: (state.params, state.optimizer_state), None)

@@ -175,6 +175,37 @@ def test_map_holds_an_increment_the_data_push_to_zero_at_the_kink():
     assert not dfirl._projects(br.MAP.seed(), ("z",)) and dfirl._projects(br.MAP(), ("z",))
 
 
+def test_a_projected_step_keeps_the_value_and_gradient_at_the_point_it_ends_on():
+    """The line search evaluates the loss at the projected point (straight through the projection), so
+    what it stores is the value and gradient where the step ends: the next step need not compute them
+    again (at 10^6 arms some increment crosses zero at every update).  Reference: the loss and its
+    gradient recomputed at the state's parameters, after every step in which a coordinate landed at 0."""
+    problem, trajectories = heuristic_dataset(60, 6, seed=3)
+    spec = br.load_model("monotone")
+    data = br.expert_data(problem, trajectories)
+    context = br.ModelContext(temperature=0.1)
+    method = br.MAP(warmup_epochs=0)
+    even = spec.even_sites(context)
+    _, loss, _ = dfirl._objective(spec.model, data, context)
+    step = jax.jit(lambda state: dfirl.dfirl_step(state, data, context, model=spec.model, method=method, even=even))
+    state = dfirl.dfirl_init(data, context, model=spec.model, method=method, init_values=spec.init_values(data, context))
+    landed = 0
+    for _ in range(40):
+        before = np.asarray(state.params["z_auto_loc"])
+        state, _ = step(state)
+        after = np.asarray(state.params["z_auto_loc"])
+        if int(state.stop):
+            break
+        if np.any((after == 0) & (before != 0)):
+            landed += 1
+            value, gradient = jax.value_and_grad(loss)(state.params)
+            stored = optax.tree_utils.tree_get(state.optimizer_state, "value")
+            stored_gradient = optax.tree_utils.tree_get(state.optimizer_state, "grad")
+            np.testing.assert_allclose(float(stored), float(value), rtol=1e-12)
+            np.testing.assert_allclose(stored_gradient["z_auto_loc"], gradient["z_auto_loc"], rtol=1e-9, atol=1e-12)
+    assert landed >= 1, "no step projected a coordinate to zero: the test does not test the projection"
+
+
 @pytest.mark.slow  # compiling MAP with joint transitions: 97 s at load 10 on 2 cores
 def test_hierarchical_map_spread_is_interior_with_uncertain_transitions(tmp_path):
     """The demo's path (logs, estimated Dirichlet rows, joint transitions).  With ``u = sigma z`` held, MAP's
