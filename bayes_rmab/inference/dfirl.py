@@ -16,7 +16,9 @@ heuristic``).  With L-BFGS those coordinates are projected: an update that takes
 leaves it at exactly zero, and a coordinate at zero whose gradient (JAX's, the one-sided derivative
 on the positive side) is non-negative is held there, its gradient component taken as zero, because
 by symmetry zero is then a minimum along it (the subgradient contains zero).  One whose gradient is
-negative is free to leave.  The point is the same mode; it is just reached, and recognised.
+negative is free to leave.  The point is the same mode; it is just reached, and recognised.  The line
+search evaluates the loss at the projected point (straight through the projection), so the value and
+gradient it stores are those where the step ends, and the next step does not recompute them.
 
 The stopping rule is part of the state: a step at a point where the method's rule holds (gradient
 small, loss no longer changing, ``max_epochs`` reached, or a non-finite loss) records why in
