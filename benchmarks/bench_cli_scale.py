@@ -32,7 +32,7 @@ the logs cost O(N K) a week; it is O(N) now (`bayes_rmab.workflow.cohort.simulat
 ``--memory-limit-gib`` caps each command's address space (``RLIMIT_AS``, set in the child before it
 starts), a guard for a shared machine: an allocation beyond it fails in that process only (JAX says
 ``RESOURCE_EXHAUSTED``), and the product reads the limit as the memory it has
-(`bayes_rmab.inference.memory.available_bytes`), so a fit that cannot fit under it is refused in words.
+(`bayes_rmab.inference.memory.available_memory`), so a fit that cannot fit under it is refused in words.
 A fit that fails or is stopped keeps, in ``detail``, its own last estimate of time and memory (the line
 ``vi: estimated ...`` after its first chunk of steps), if it got that far; ``--stop-after-estimate``
 stops it there (SIGTERM), for a size whose fit would outlast the run.

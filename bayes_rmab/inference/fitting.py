@@ -249,7 +249,7 @@ def _check_memory(method, shapes, data, problem, kind, storage):
     itemsize = jax.numpy.zeros(()).dtype.itemsize  # 8 with jax_enable_x64
     need = estimate_memory(shapes, chains=chains, draws=draws, data_shape=tuple(data.shape), pointwise=plan.pointwise,
                            predictive=plan.predictive, nuts=isinstance(method, NUTS), kind=kind, itemsize=itemsize)
-    check_memory(need, method=method.name, chains=chains, draws=draws, available=memory.available_bytes())
+    check_memory(need, method=method.name, chains=chains, draws=draws, available=memory.available_memory())
     return need
 
 

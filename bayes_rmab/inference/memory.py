@@ -5,7 +5,7 @@ more than the machine has (rather than an out-of-memory kill an hour later, or a
 chain, twice for NUTS (the compiled loop's buffer and its copy on the host), plus the pointwise
 log-likelihood and the predictive actions that the storage plan keeps.  `check_memory` compares it with
 ``MemAvailable`` of ``/proc/meminfo``, or the room left under the process's address-space limit where
-that is less (`available_bytes`; no check where neither can be read), and
+that is less (`available_memory`; no check where neither can be read), and
 raises `MemoryRefusal` naming the numbers and the settings that would fit.  The sampler's own state
 (one draw's worth per chain and its gradients) is small beside the draws and is not counted.
 """
@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 from bayes_rmab.inference.inference_data import extras_sizes
 
-__all__ = ["MemoryEstimate", "MemoryRefusal", "estimate_memory", "available_bytes", "check_memory"]
+__all__ = ["MemoryEstimate", "MemoryRefusal", "Available", "estimate_memory", "available_memory", "check_memory"]
 
 _GIB = 2**30
 
@@ -53,21 +53,23 @@ def estimate_memory(site_shapes: dict, *, chains: int, draws: int, data_shape: t
                           predictive_values if predictive else 0, values, copies, itemsize)
 
 
-def available_bytes() -> int | None:
+class Available(NamedTuple):
+    """Memory a process can still take (`available_memory`)."""
+
+    bytes: int | None  # None where it cannot be read
+    source: str  # where the number comes from, in words ("this machine has available (MemAvailable)")
+
+
+def available_memory() -> Available:
     """The bytes this process can still take: ``MemAvailable`` of ``/proc/meminfo``, or less where the
     process's address space is limited (``RLIMIT_AS``, e.g. ``ulimit -v`` or a benchmark's cap: the
     limit less what the process maps already, ``VmSize``; beyond it an allocation fails, JAX's
-    ``RESOURCE_EXHAUSTED``).  None where neither can be read (not Linux)."""
-    return _available()[0]
-
-
-def _available() -> tuple[int | None, str]:
-    """(bytes, where they come from in words) of `available_bytes`."""
+    ``RESOURCE_EXHAUSTED``), with which of the two it is; bytes None where neither can be read (not Linux)."""
     free = _meminfo_available()
     room = _address_space_room()
     if room is not None and (free is None or room < free):
-        return room, "this process may still map (its address-space limit, RLIMIT_AS, less what it maps)"
-    return free, "this machine has available (MemAvailable)"
+        return Available(room, "this process may still map (its address-space limit, RLIMIT_AS, less what it maps)")
+    return Available(free, "this machine has available (MemAvailable)")
 
 
 def _meminfo_available() -> int | None:
@@ -97,12 +99,16 @@ def _address_space_room() -> int | None:
     return max(0, limit - mapped)
 
 
-def check_memory(need: MemoryEstimate, *, method: str, chains: int, draws: int, available: int | None = None) -> None:
-    """Raise `MemoryRefusal` when ``need`` is more than ``available`` bytes (default: `available_bytes`;
-    None: no check), with the numbers and what would fit: fewer stored draws (``--samples``), one chain,
-    VI in place of NUTS."""
+def check_memory(need: MemoryEstimate, *, method: str, chains: int, draws: int,
+                 available: Available | int | None = None) -> None:
+    """Raise `MemoryRefusal` when ``need`` is more than ``available`` (default: `available_memory`; bytes
+    alone are named "available"; bytes None: no check), with the numbers, where the available number
+    comes from, and what would fit: fewer stored draws (``--samples``), one chain, VI in place of NUTS."""
     if available is None:
-        available = available_bytes()
+        available = available_memory()
+    elif not isinstance(available, Available):
+        available = Available(available, "available")
+    available, source = available
     if available is None or need.total <= available:
         return
     copies = " (held twice while sampling)" if need.copies > 1 else ""
@@ -124,7 +130,7 @@ def check_memory(need: MemoryEstimate, *, method: str, chains: int, draws: int, 
     advice = "; what would fit: " + ", ".join(fits) if fits else "; nothing would fit on this machine"
     raise MemoryRefusal(
         f"this {method.upper()} fit would hold about {_gib(need.total)} ({'; '.join(parts)}), more than the "
-        f"{_gib(available)} {_available()[1]}{advice}")
+        f"{_gib(available)} {source}{advice}")
 
 
 def _gib(count: int) -> str:

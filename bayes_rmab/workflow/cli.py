@@ -448,7 +448,7 @@ def _memory_words(command: str) -> str:
     """What memory there is now, in words, for an out-of-memory error of ``command``."""
     from bayes_rmab.inference import memory
 
-    available, where = memory._available()
+    available, where = memory.available_memory()
     if available is None:
         return "the memory this process may use could not be read"
     advice = "; fewer stored draws (--samples) or --method map need less" if command == "fit" else ""

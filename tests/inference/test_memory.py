@@ -14,7 +14,7 @@ from bayes_rmab.core.data import RMABDataset, save_dataset
 from bayes_rmab.core.simulate import random_rewards, random_rmab, rollout
 from bayes_rmab.inference import memory
 from bayes_rmab.inference.fitting import fit
-from bayes_rmab.inference.memory import MemoryRefusal, available_bytes, check_memory, estimate_memory
+from bayes_rmab.inference.memory import Available, MemoryRefusal, available_memory, check_memory, estimate_memory
 from bayes_rmab.inference.methods import NUTS, VI
 
 SHAPES = {"rewards": (1000, 2), "transitions": (1000, 2, 2, 2), "z": (1000,)}
@@ -38,32 +38,33 @@ def test_refusal_names_the_numbers_and_what_would_fit():
                            nuts=True)
     check_memory(need, method="nuts", chains=4, draws=1000, available=need.total)  # exactly enough: runs
     with pytest.raises(MemoryRefusal) as refused:
-        check_memory(need, method="nuts", chains=4, draws=1000, available=need.total // 3)
+        check_memory(need, method="nuts", chains=4, draws=1000, available=Available(need.total // 3, "as measured"))
     words = str(refused.value)
     assert isinstance(refused.value, ValueError)
     assert "4 chain(s) x 1,000 draws x 11,000 values x 4 bytes (held twice while sampling)" in words
-    assert "0.33 GiB" in words and "MemAvailable" in words
+    assert "about 0.33 GiB" in words and "more than the 0.11 GiB as measured;" in words
     assert "--samples 333 (fewer stored draws)" in words and "--method vi" in words
     assert "--chains 1" in words  # a quarter of the draws fits in a third of the memory
-    with pytest.raises(MemoryRefusal, match="nothing would fit"):
-        check_memory(need, method="vi", chains=1, draws=1000, available=10)
+    with pytest.raises(MemoryRefusal, match="more than the 0.0 KiB available; nothing would fit"):
+        check_memory(need, method="vi", chains=1, draws=1000, available=10)  # bytes alone: named "available"
 
 
 def test_available_memory_is_read():
-    available = available_bytes()
-    assert available is None or available > 0
+    available = available_memory()
+    assert available.bytes is None or available.bytes > 0
+    assert "MemAvailable" in available.source or "RLIMIT_AS" in available.source
 
 
 def test_an_address_space_limit_is_the_memory_there_is():
     """Under ``RLIMIT_AS`` (a benchmark's cap, ``ulimit -v``) an allocation beyond the limit fails in the
-    process, whatever the machine has free: the room under it is what `available_bytes` says, and a
+    process, whatever the machine has free: the room under it is what `available_memory` says, and a
     refusal names it.  In a child process, the limit 2 GiB above what it maps once imported."""
     code = """if True:
         import resource
         from bayes_rmab.inference import memory
         mapped = next(int(line.split()[1]) * 1024 for line in open("/proc/self/status") if line.startswith("VmSize:"))
         resource.setrlimit(resource.RLIMIT_AS, (mapped + 2 * 2**30, resource.RLIM_INFINITY))
-        room = memory.available_bytes()
+        room, source = memory.available_memory()
         assert 1.9 * 2**30 < room <= 2 * 2**30 or room == memory._meminfo_available(), room
         need = memory.estimate_memory({"x": (2**30,)}, chains=1, draws=3, data_shape=(1, 1, 1), pointwise=False,
                                       predictive=False, nuts=False, itemsize=1)
@@ -90,14 +91,14 @@ def small():
 
 
 def test_fit_refuses_before_it_starts(small, monkeypatch):
-    monkeypatch.setattr(memory, "available_bytes", lambda: 1000)  # a small fake limit
+    monkeypatch.setattr(memory, "available_memory", lambda: Available(1000, "fake"))  # a small fake limit
     ran = []
     monkeypatch.setattr("bayes_rmab.inference.fitting.run_nuts", lambda *a, **k: ran.append(1))
     with pytest.raises(MemoryRefusal, match=r"this NUTS fit would hold about .* more than the 1.0 KiB"):
         fit(small, method=NUTS(num_warmup=5, num_samples=50, num_chains=2), progress_bar=False)
     assert not ran  # refused before sampling
     # enough memory: the fit runs
-    monkeypatch.setattr(memory, "available_bytes", lambda: 2**40)
+    monkeypatch.setattr(memory, "available_memory", lambda: Available(2**40, "fake"))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result = fit(small, method=VI(num_steps=20, num_samples=5), progress_bar=False)
@@ -109,7 +110,7 @@ def test_cli_fit_refuses_in_words(small, tmp_path, monkeypatch, capsys):
 
     data = tmp_path / "data.nc"
     save_dataset(small, data)
-    monkeypatch.setattr(memory, "available_bytes", lambda: 25_000)  # the pointwise values fit, not 100 draws
+    monkeypatch.setattr(memory, "available_memory", lambda: Available(25_000, "fake"))  # the pointwise values fit, not 100 draws
     code = main(["fit", str(data), "--out", str(tmp_path / "p.nc"), "--method", "vi", "--samples", "100", "--quiet"])
     err = capsys.readouterr().err
     assert code == EXIT_BAD_INPUT
