@@ -92,6 +92,21 @@ def write_csv(path: Path, rows: list[dict]) -> Path:
     return path
 
 
+def append_row(path: Path, row: dict, fields) -> None:
+    """Append one run's row to the CSV at ``path``, writing the header ``fields`` first when the file is
+    new; a file from before a column was added keeps its own header (the new columns are left out).
+    Floats are rounded to 4 decimals."""
+    new = not path.exists()
+    if not new:
+        with open(path, newline="") as handle:
+            fields = next(csv.reader(handle))
+    with open(path, "a", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(fields), extrasaction="ignore")
+        if new:
+            writer.writeheader()
+        writer.writerow({key: (round(value, 4) if isinstance(value, float) else value) for key, value in row.items()})
+
+
 def save_figure(figure, path: Path) -> Path:
     with atomic_path(path, overwrite=True) as temporary:
         figure.savefig(temporary, dpi=120, bbox_inches="tight", format="png")

@@ -61,7 +61,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _shared import save_figure, write_csv  # noqa: E402
+from _shared import append_row, save_figure, write_csv  # noqa: E402
 from programme_coverage import DISCOUNT, GROUPS, TEMPERATURE, simulate_programme  # noqa: E402
 
 STRATEGIES = ("design", "uncertainty", "random", "group_sd")  # new ones last: a strategy's seed is its position
@@ -259,7 +259,7 @@ def run_dataset(index, args, runs: Path, done=frozenset()) -> None:
                     **measured(dataset, initial, truth, true_transitions))
     base.update(seconds=round(time.perf_counter() - started, 1), compile_seconds=round(clock.seconds, 1))
     for strategy in [s for s in args.strategies if s not in done]:
-        _append(runs, dict(strategy=strategy, **base))
+        append_row(runs, dict(strategy=strategy, **base), FIELDS)
         observed, result, current = start_observed.copy(), initial, dataset
         rng = np.random.default_rng([seed, STRATEGIES.index(strategy)])
         for round_ in range(1, args.rounds + 1):
@@ -270,24 +270,12 @@ def run_dataset(index, args, runs: Path, done=frozenset()) -> None:
                 result = fit_posterior(current, args, seed + round_)
                 row = dict(strategy=strategy, transitions=args.transitions, dataset=index, queries=round_ * args.batch,
                            **measured(current, result, truth, true_transitions))
-            _append(runs, dict(row, seconds=round(time.perf_counter() - started, 1),
-                               compile_seconds=round(clock.seconds, 1)))
+            append_row(runs, dict(row, seconds=round(time.perf_counter() - started, 1),
+                                  compile_seconds=round(clock.seconds, 1)), FIELDS)
 
 
 FIELDS = ("strategy", "transitions", "dataset", "queries", "group_width", "group_coverage", "decision_value",
           "group_ess_tail", "divergences", "problems", "seconds", "compile_seconds")
-
-
-def _append(path: Path, row: dict) -> None:
-    new = not path.exists()
-    if not new:  # a file from before a column was added keeps its header (the new columns are left out)
-        with open(path) as handle:
-            fields = next(csv.reader(handle))
-    with open(path, "a", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=FIELDS if new else fields, extrasaction="ignore")
-        if new:
-            writer.writeheader()
-        writer.writerow({key: (round(value, 4) if isinstance(value, float) else value) for key, value in row.items()})
 
 
 def finished_datasets(runs: Path, args) -> dict:

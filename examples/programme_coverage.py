@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _shared import write_csv  # noqa: E402
+from _shared import append_row, write_csv  # noqa: E402
 
 GROUPS = ("low", "medium", "high")
 TEMPERATURE = 0.1
@@ -231,15 +231,6 @@ def _done(path: Path) -> set:
         return {(int(r["dataset"]), r["method"], r["config"]) for r in csv.DictReader(handle)}
 
 
-def _append(path: Path, row: dict) -> None:
-    new = not path.exists()
-    with open(path, "a", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=FIELDS)
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
-
-
 def main(args: argparse.Namespace) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     runs = args.out / "coverage_runs.csv"
@@ -291,7 +282,7 @@ def run_study(args, runs: Path) -> None:
                        seconds=round(seconds, 1), calls=int(called.sum()),
                        calls_engaged=int((called & (np.asarray(logs.states[:-1]) == 1)).sum()))
             row.update(khat_columns(result))
-            _append(runs, row)
+            append_row(runs, row, FIELDS)
             print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
 
 
