@@ -187,6 +187,7 @@ def test_a_projected_step_keeps_the_value_and_gradient_at_the_point_it_ends_on()
     method = br.MAP(warmup_epochs=0)
     even = spec.even_sites(context)
     _, loss, _ = dfirl._objective(spec.model, data, context)
+    fresh = jax.jit(jax.value_and_grad(loss))
     step = jax.jit(lambda state: dfirl.dfirl_step(state, data, context, model=spec.model, method=method, even=even))
     state = dfirl.dfirl_init(data, context, model=spec.model, method=method, init_values=spec.init_values(data, context))
     landed = 0
@@ -198,7 +199,7 @@ def test_a_projected_step_keeps_the_value_and_gradient_at_the_point_it_ends_on()
             break
         if np.any((after == 0) & (before != 0)):
             landed += 1
-            value, gradient = jax.value_and_grad(loss)(state.params)
+            value, gradient = fresh(state.params)
             stored = optax.tree_utils.tree_get(state.optimizer_state, "value")
             stored_gradient = optax.tree_utils.tree_get(state.optimizer_state, "grad")
             np.testing.assert_allclose(float(stored), float(value), rtol=1e-12)
