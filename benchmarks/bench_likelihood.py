@@ -12,6 +12,7 @@ two-state index tables, ``M = 3`` through the general batched solver.
     python benchmarks/bench_likelihood.py --profile    # also time the pieces of one evaluation
     python benchmarks/bench_likelihood.py --x64        # float64 only
     python benchmarks/bench_likelihood.py --quick      # tiny settings, float32 only (add --x64 for float64)
+    python benchmarks/bench_likelihood.py --devices 2  # the arms split over 2 host devices (one thread each)
 
 Each precision runs in a child interpreter (``jax_enable_x64`` must be set before JAX is used, and
 a fresh process makes the compile time honest).  The load average is printed with the results:
@@ -51,6 +52,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--dtypes", nargs="+", choices=["float32", "float64"], default=["float32", "float64"])
     parser.add_argument("--x64", action="store_true", help="float64 only (same as --dtypes float64)")
     parser.add_argument("--profile", action="store_true", help="also time the pieces of one evaluation")
+    parser.add_argument("--devices", type=int, default=1,
+                        help="host devices the child gets (XLA_FLAGS=--xla_force_host_platform_device_count); above 1 "
+                             "the arms are split over them as `fit` does (`bayes_rmab.inference.sharding`)")
     parser.add_argument(
         "--quick", action="store_true", help="tiny settings: N in {100, 1000}, M in {2, 3}, 5 repeats, float32 unless --x64"
     )
@@ -99,7 +103,10 @@ def main(args: argparse.Namespace) -> dict:
 def _run_child(args, dtype) -> list[dict]:
     """The child's rows; its progress and errors go straight to our stderr."""
     argv = [sys.executable, str(Path(__file__).resolve()), "--worker", dtype, *_forwarded(args)]
-    completed = subprocess.run(argv, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    env = dict(os.environ)
+    if args.devices > 1:
+        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={args.devices}".strip()
+    completed = subprocess.run(argv, stdout=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     if completed.returncode != 0:
         raise RuntimeError(f"the {dtype} child failed (exit {completed.returncode}); its traceback is above")
     return json.loads(completed.stdout.strip().splitlines()[-1])["rows"]
@@ -109,7 +116,7 @@ def _forwarded(args) -> list[str]:
     out = ["--arms", *map(str, args.arms), "--states", *map(str, args.states)]
     out += ["--budget-fraction", str(args.budget_fraction), "--trajectories", str(args.trajectories)]
     out += ["--horizon", str(args.horizon), "--temperature", repr(args.temperature), "--discount", repr(args.discount)]
-    out += ["--repeats", str(args.repeats), "--seed", str(args.seed)]
+    out += ["--repeats", str(args.repeats), "--seed", str(args.seed), "--devices", str(args.devices)]
     return out + (["--profile"] if args.profile else [])
 
 
@@ -147,7 +154,7 @@ def _print_table(results, args):
     load = results["load_average"]
     print(
         f"log-likelihood + gradient, jitted; J={args.trajectories}, H={args.horizon}, K=N*{args.budget_fraction:g}, "
-        f"temperature {args.temperature:g}, discount {args.discount:g}, seed {args.seed}; "
+        f"temperature {args.temperature:g}, discount {args.discount:g}, seed {args.seed}; {args.devices} device(s); "
         f"{os.cpu_count()} CPUs ({platform.processor() or platform.machine()}); "
         f"load average (1/5/15 min) {_load(load['before'])} before, {_load(load['after'])} after"
     )
@@ -247,7 +254,10 @@ def _measure(args, n_arms: int, n_states: int) -> dict:
         rollout_key, problem, true_rewards, n_trajectories=args.trajectories, horizon=args.horizon,
         temperature=args.temperature, sampling="bernoulli",
     )
-    data = expert_data(problem, trajectories)
+    from bayes_rmab.inference.sharding import arm_mesh, shard_along_arms, shard_expert_data
+
+    mesh = arm_mesh(n_arms)  # None on one device (or when N has no divisor among the devices)
+    data = shard_expert_data(expert_data(problem, trajectories), mesh)
     dtype = data.transitions.dtype
     temperature = args.temperature
 
@@ -257,7 +267,7 @@ def _measure(args, n_arms: int, n_states: int) -> dict:
     def fresh_rewards(i):
         rewards, count = _indexable_rewards(jax.random.fold_in(repeat_key, i), problem)
         redrawn.append(count)
-        return jax.block_until_ready(jax.device_put(jnp.asarray(rewards, dtype)))
+        return jax.block_until_ready(shard_along_arms(jax.device_put(jnp.asarray(rewards, dtype)), mesh))
 
     value_and_grad = jax.jit(jax.value_and_grad(objective))
     first = fresh_rewards(0)
@@ -280,6 +290,7 @@ def _measure(args, n_arms: int, n_states: int) -> dict:
         compile_seconds=compile_end - traced,
         finite=bool(np.isfinite(value) and np.isfinite(gradient).all()),
         redrawn_arms=int(max(redrawn)),
+        devices=1 if mesh is None else int(mesh.devices.size),
         load_average=os.getloadavg(),
     )
     if args.profile:
