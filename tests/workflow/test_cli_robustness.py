@@ -304,9 +304,17 @@ def test_ctrl_c_exits_130_and_leaves_no_file(files, tmp_path, when):
     argv = [sys.executable, "-m", "bayes_rmab.workflow.cli", "fit", str(dataset), "--out", str(out), "--method", "nuts",
             "--chains", "2", "--warmup", "100000", "--samples", "100000"]
     # SIGINT at its default disposition: a test run started in the background by a shell without job
-    # control ignores SIGINT, the child would inherit that, and the CLI then (rightly) keeps ignoring it
-    child = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # control ignores SIGINT, the child would inherit that, and the CLI then (rightly) keeps ignoring it.
+    # An ignored signal is inherited through exec, a handled one starts at its default: so a handler
+    # here while the child starts (not a preexec_fn, which runs JAX's fork hooks in a threaded process)
+    ignored = signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    if ignored:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        child = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    finally:
+        if ignored:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         if when == "importing":  # just after the CLI handles Ctrl-C: JAX takes seconds to import after that
             deadline = time.monotonic() + 30
