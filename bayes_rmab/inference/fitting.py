@@ -154,7 +154,7 @@ def fit(
     storage = as_storage(storage)
     shapes = site_shapes(spec.model, data, context)
     run_method = _drawn_as_stored(method, shapes, problem.n_arms, storage)
-    need = _check_memory(run_method, shapes, data, problem, kind, storage)
+    need, dropped = _check_memory(run_method, shapes, data, problem, kind, storage)
     history, sample_stats = None, None
     if isinstance(method, NUTS):
         samples, sample_stats = run_nuts(spec, data, context, key, method, progress_bar=progress_bar)
@@ -163,7 +163,7 @@ def fit(
                                    callback=as_callback(callback), mesh=mesh)
     else:  # VI says, after its first chunk of steps, how long the rest will take (`bayes_rmab.inference.estimate`)
         samples, history = run_vi(spec, data, context, key, run_method, progress_bar=progress_bar,
-                                  callback=as_callback(callback), mesh=mesh, later_bytes=need.total)
+                                  callback=as_callback(callback), mesh=mesh, later_bytes=need.total, dropped=dropped)
     chains, n_draws = next(iter(samples.values())).shape[:2]
     if isinstance(method, VI):  # the draws VI did not make count as thinned
         n_draws = method.num_samples
@@ -241,7 +241,7 @@ def _fit_cut(dataset, mode: CutTransitions, seed, settings_) -> FitResult:
 
 def _check_memory(method, shapes, data, problem, kind, storage):
     """Refuse, before it starts, a fit that would hold more than the machine has (`bayes_rmab.inference.memory`);
-    else the estimate (`~bayes_rmab.inference.memory.MemoryEstimate`)."""
+    else (the estimate, `~bayes_rmab.inference.memory.MemoryEstimate`; the sites the posterior will leave out)."""
     chains = method.num_chains if isinstance(method, NUTS) else 1
     draws = 1 if isinstance(method, MAP) else method.num_samples
     plan = storage_plan(shapes, chains=chains, n_draws=draws, n_arms=problem.n_arms, storage=storage,
@@ -250,7 +250,7 @@ def _check_memory(method, shapes, data, problem, kind, storage):
     need = estimate_memory(shapes, chains=chains, draws=draws, data_shape=tuple(data.shape), pointwise=plan.pointwise,
                            predictive=plan.predictive, nuts=isinstance(method, NUTS), kind=kind, itemsize=itemsize)
     check_memory(need, method=method.name, chains=chains, draws=draws, available=memory.available_bytes())
-    return need
+    return need, plan.dropped
 
 
 def _drawn_as_stored(method, shapes, n_arms, storage):

@@ -82,16 +82,41 @@ class AutoArmBlockNormal(AutoContinuous):
         self._order = np.concatenate([np.flatnonzero(in_arm)[np.argsort(owner[in_arm], kind="stable")],
                                       np.flatnonzero(~in_arm)])
         self._block_size = int(in_arm.sum() // self.n_arms)
+        # the same layout as slices: (start, size, an arm site) per site in the model's order.  An arm site's
+        # values of one arm are contiguous (its leading axis is N), so `_order` is a reshape and a
+        # concatenation; as a gather and a scatter of N d values it cost more than the model's likelihood
+        # (VI's step at N = 10^5 with uncertain transitions) and put an N d index table into every program
+        sizes = [int(np.size(value)) for value in self._init_locs.values()]
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int)
+        self._segments = tuple((int(start), size, name in self.arm_sites)
+                               for start, size, name in zip(starts, sizes, self._init_locs))
 
     def _blocks(self, flat):
-        """Flat latent (..., L) in the model's order -> (arm blocks (..., N, d), globals (..., G))."""
-        ordered = flat[..., self._order]
-        split = self.n_arms * self._block_size
-        return ordered[..., :split].reshape(flat.shape[:-1] + (self.n_arms, self._block_size)), ordered[..., split:]
+        """Flat latent (..., L) in the model's order -> (arm blocks (..., N, d), globals (..., G)): the
+        values at `_order` (the arm sites' values of each arm, then the others)."""
+        batch = flat.shape[:-1]
+        arm = [flat[..., start:start + size].reshape(batch + (self.n_arms, size // self.n_arms))
+               for start, size, is_arm in self._segments if is_arm]
+        other = [flat[..., start:start + size] for start, size, is_arm in self._segments if not is_arm]
+        blocks = jnp.concatenate(arm, axis=-1) if arm else jnp.zeros(batch + (self.n_arms, 0), flat.dtype)
+        globals_ = jnp.concatenate(other, axis=-1) if other else jnp.zeros(batch + (0,), flat.dtype)
+        return blocks, globals_
 
     def _flat(self, blocks, globals_):
-        ordered = jnp.concatenate([blocks.reshape(blocks.shape[:-2] + (-1,)), globals_], axis=-1)
-        return jnp.zeros_like(ordered).at[..., self._order].set(ordered)
+        """Inverse of `_blocks`."""
+        batch = jnp.broadcast_shapes(blocks.shape[:-2], globals_.shape[:-1])
+        blocks = jnp.broadcast_to(blocks, batch + blocks.shape[-2:])
+        globals_ = jnp.broadcast_to(globals_, batch + globals_.shape[-1:])
+        pieces, column, offset = [], 0, 0
+        for _, size, is_arm in self._segments:
+            if is_arm:
+                width = size // self.n_arms
+                pieces.append(blocks[..., column:column + width].reshape(batch + (size,)))
+                column += width
+            else:
+                pieces.append(globals_[..., offset:offset + size])
+                offset += size
+        return jnp.concatenate(pieces, axis=-1)
 
     def _parameters(self):
         init_blocks, init_globals = self._blocks(self._init_latent)

@@ -247,13 +247,16 @@ def posterior_extras(spec: ModelSpec, data, context, samples, key, *, dropped=()
     sites in ``dropped`` are not kept; ``pointwise=False`` / ``predictive=False``: None for those.
     """
     chains, n_draws = next(iter(samples.values())).shape[:2]
+    # sites the draws hold already (a guide's or NUTS's deterministic ones) are not made again: at N = 10^6
+    # VI's rewards and transitions would have been 0.8 GiB more
+    skipped = tuple(sorted(set(dropped) | set(samples)))
+    if not pointwise and not predictive and set(site_shapes(spec.model, data, context)) <= set(skipped):
+        # nothing left to compute (a large cohort's VI fit): no copy of the draws for the model (0.8 GiB at 10^6)
+        return {}, None, None, None, None
     flat = {name: jnp.asarray(value).reshape((chains * n_draws,) + value.shape[2:]) for name, value in samples.items()}
     j, h, n = data.shape
     per_arm = _per_decision(context.kind, chains * n_draws, j * h * n)
     batch = int(max(1, min(64, chains * n_draws, _EXTRAS_BATCH_VALUES // (j * h * n))))
-    # sites the draws hold already (a guide's or NUTS's deterministic ones) are not made again: at N = 10^6
-    # VI's rewards and transitions would have been 0.8 GiB more
-    skipped = tuple(sorted(set(dropped) | set(samples)))
     (sites, pointwise_values), factor = _extras(flat, data, context, model=spec.model, per_arm=per_arm, batch=batch,
                                                 dropped=skipped, pointwise=bool(pointwise))
 

@@ -13,7 +13,7 @@ and ``"coupled"``), ``group_sites`` (a leading group axis: what ``"coupled"`` co
 of same-shaped data reuses every compiled program, whatever its ``num_steps``.
 
 `run_vi` is what ``fit(method=VI())`` runs: `vi_run` in compiled chunks with a progress bar between
-them, then `vi_samples`, then (``guide="arm_blocks"`` or ``"coupled"``) VI's own diagnostic: the per-arm Pareto k of
+them, then `vi_samples`' draws (a batch at a time onto the host, `vi_keyed_samples`), then (``guide="arm_blocks"`` or ``"coupled"``) VI's own diagnostic: the per-arm Pareto k of
 `vi_log_weights` on a grid of guide draws (`diagnostic_grid`, `bayes_rmab.inference.importance`), kept
 in the history as ``pareto_k`` (one per arm: above `DIAGNOSTIC_ARMS` arms, one per arm of a random subset,
 ``fit_history.attrs["pareto_subset"]``) and ``group_pareto_k`` and judged by
@@ -33,6 +33,7 @@ import numpyro
 from numpyro.infer import SVI, init_to_median, init_to_value
 from numpyro.infer.autoguide import AutoLowRankMultivariateNormal, AutoNormal
 
+from bayes_rmab.core.compiler import CPU_OPTIONS
 from bayes_rmab.inference.arm_elbo import ArmImportanceELBO
 from bayes_rmab.inference.arm_laplace import (ADAPT_ROUNDS, group_newton, held_proposal, held_terms, held_weights,
                                               nested_proposal_terms, nested_terms,
@@ -50,8 +51,8 @@ from bayes_rmab.inference.modelling import ModelSpec, trace_model
 from bayes_rmab.inference.sharding import shard_inputs, shard_leading_arms, to_host
 from bayes_rmab.inference.tracking import Progress, callback_values
 
-__all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_log_weights", "vi_correction_terms",
-           "vi_corrected_samples", "vi_laplace_terms", "vi_held_terms", "vi_joined_samples", "run_vi",
+__all__ = ["vi_init", "vi_step", "vi_run", "vi_rewards", "vi_samples", "vi_keyed_samples", "vi_log_weights",
+           "vi_correction_terms", "vi_corrected_samples", "vi_laplace_terms", "vi_held_terms", "vi_joined_samples", "run_vi",
            "diagnostic_grid", "diagnostic_arms", "DIAGNOSTIC_DRAWS", "DIAGNOSTIC_ARMS"]
 
 # VI's own check at a default fit (2,000 steps): 1,000 guide draws for the arms' k (each then known to
@@ -72,7 +73,7 @@ DIAGNOSTIC_ARMS, THRESHOLD_DRAWS = 2000, 8
 # this many arm evaluations (G x L x N; 800 x 50,000) the group draws are fewer, down to the 100 a
 # 1,000-step fit gets (`diagnostic_grid`), where its k is known to about 0.3 (a tail of 20 ratios)
 _GROUP_WORK, _MIN_GROUPS = 4 * 10**7, 100
-# `vi_samples` draws this many arms' worth of draws at a time (4 draws at N = 10^6)
+# `vi_samples` (and `run_vi`, through `vi_keyed_samples`) draws this many arms' worth of draws at a time (4 draws at N = 10^6)
 _SAMPLE_BATCH_VALUES = 2**22
 _GUIDES = {"normal": AutoNormal, "lowrank": AutoLowRankMultivariateNormal}
 _BLOCK_GUIDES = ("coupled", "arm_blocks")  # guides with per-arm pieces, so VI's own check applies
@@ -146,7 +147,7 @@ def _median_rewards(model, guide, params, data, context):
 _STATIC = ("model", "guide", "learning_rate", "arm_sites", "group_sites", "arm_factors", "particles")
 
 
-@partial(jax.jit, static_argnames=_STATIC)
+@partial(jax.jit, static_argnames=_STATIC, compiler_options=CPU_OPTIONS)
 def vi_init(key, data, context, init_values=None, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
             arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1):
     """The SVI state at the guide's start: centred on ``init_values`` (site -> constrained value), else
@@ -155,7 +156,7 @@ def vi_init(key, data, context, init_values=None, *, model, guide: str = "arm_bl
     return svi.init(key, data, context)
 
 
-@partial(jax.jit, static_argnames=_STATIC)
+@partial(jax.jit, static_argnames=_STATIC, compiler_options=CPU_OPTIONS)
 def vi_step(state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
             arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1):
     """One Adam step on the ELBO.  -> (state, loss), the loss (negative ELBO) before the step."""
@@ -163,13 +164,14 @@ def vi_step(state, data, context, *, model, guide: str = "arm_blocks", learning_
     return svi.update(state, data, context)
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("num_steps",))
+@partial(jax.jit, static_argnames=_STATIC + ("num_steps",), donate_argnames=("state",), compiler_options=CPU_OPTIONS)
 def vi_run(state, data, context, callback=None, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
            arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1,
            num_steps: int):
     """``num_steps`` steps in one ``lax.scan``.  -> (state, (losses (num_steps,), tracked)): ``tracked``
     holds the callback's values (name -> (num_steps, ...), `callback_values`) at the guide's median
-    after every step, ``{}`` without a callback."""
+    after every step, ``{}`` without a callback.  ``state`` is donated: the new state takes its memory
+    (at N = 10^6 a copy of the guide and Adam's moments less), and the one passed in cannot be read again."""
     svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
 
     def body(state, _):
@@ -180,7 +182,7 @@ def vi_run(state, data, context, callback=None, *, model, guide: str = "arm_bloc
     return jax.lax.scan(body, state, None, length=num_steps)
 
 
-@partial(jax.jit, static_argnames=_STATIC)
+@partial(jax.jit, static_argnames=_STATIC, compiler_options=CPU_OPTIONS)
 def vi_rewards(state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
                arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1):
     """The reward table at the guide's median.  -> (N, M)"""
@@ -188,21 +190,59 @@ def vi_rewards(state, data, context, *, model, guide: str = "arm_blocks", learni
     return _median_rewards(model, guide_, svi.get_params(state), data, context)
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("num_samples",))
+@partial(jax.jit, static_argnames=_STATIC + ("num_samples", "dropped"), compiler_options=CPU_OPTIONS)
 def vi_samples(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
                arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1,
-               num_samples: int) -> dict:
-    """``num_samples`` draws of the latent sites from the guide: site -> (num_samples, ...).  Draw ``i``
-    comes from the ``i``-th of ``num_samples`` keys split from ``key``, a few draws at a time: drawing
-    all at once held about ten times the draws themselves in temporaries (2 GiB at N = 10^6)."""
+               num_samples: int, dropped: tuple = ()) -> dict:
+    """``num_samples`` draws of the latent sites from the guide: site -> (num_samples, ...), but the
+    sites named in ``dropped`` (those the posterior will not keep, `bayes_rmab.inference.storage`:
+    never made, at N = 10^6 half the draws' memory).  Draw ``i`` comes from the ``i``-th of
+    ``num_samples`` keys split from ``key``, a few draws at a time: drawing all at once held about ten
+    times the draws themselves in temporaries (2 GiB at N = 10^6)."""
     svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
     params = svi.get_params(state)
     batch = max(1, min(num_samples, _SAMPLE_BATCH_VALUES // data.shape[-1]))
-    return jax.lax.map(lambda draw_key: guide_.sample_posterior(draw_key, params), jax.random.split(key, num_samples),
-                       batch_size=batch)
+
+    def one(draw_key):
+        return {name: value for name, value in guide_.sample_posterior(draw_key, params).items() if name not in dropped}
+
+    return jax.lax.map(one, jax.random.split(key, num_samples), batch_size=batch)
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("grid",))
+@partial(jax.jit, static_argnames=_STATIC + ("dropped",), compiler_options=CPU_OPTIONS)
+def vi_keyed_samples(keys, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
+                     arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1,
+                     dropped: tuple = ()) -> dict:
+    """One guide draw per key of ``keys`` (B,), as `vi_samples` makes them: site -> (B, ...)."""
+    svi, guide_ = _with_sites(model, (guide, learning_rate, arm_sites, group_sites, arm_factors, particles), data, context)
+    params = svi.get_params(state)
+
+    def one(draw_key):
+        return {name: value for name, value in guide_.sample_posterior(draw_key, params).items() if name not in dropped}
+
+    return jax.vmap(one)(keys)
+
+
+def _host_samples(key, state, data, context, num_samples: int, dropped: tuple, static: dict) -> dict:
+    """`vi_samples`' draws (the same keys), made a batch at a time and each batch moved to the host:
+    the device never holds more than a batch (at N = 10^6 the 20 draws and the program's copy of them
+    held 1.3 GiB at once).  The last batch is padded with its last key and cut: one compiled program."""
+    batch = max(1, min(num_samples, _SAMPLE_BATCH_VALUES // data.shape[-1]))
+    keys = jax.random.split(key, num_samples)
+    padded = -(-num_samples // batch) * batch
+    keys = jax.numpy.concatenate([keys] + [keys[-1:]] * (padded - num_samples))
+    out = {}
+    for start in range(0, num_samples, batch):
+        stop = min(start + batch, num_samples)
+        drawn = to_host(vi_keyed_samples(keys[start:start + batch], state, data, context, dropped=dropped, **static))
+        for name, value in drawn.items():
+            if name not in out:
+                out[name] = np.empty((num_samples,) + value.shape[1:], value.dtype)
+            out[name][start:stop] = value[:stop - start]
+    return out
+
+
+@partial(jax.jit, static_argnames=_STATIC + ("grid",), compiler_options=CPU_OPTIONS)
 def vi_log_weights(key, state, data, context, arms=None, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
                    arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1,
                    grid: tuple):
@@ -256,7 +296,7 @@ def _group_moments(guide, params):
     return values[-2], scale if isinstance(guide, AutoArmCoupledNormal) else jax.numpy.diag(scale)
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("grid",))
+@partial(jax.jit, static_argnames=_STATIC + ("grid",), compiler_options=CPU_OPTIONS)
 def vi_correction_terms(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
                         arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1,
                         grid: tuple) -> dict:
@@ -300,7 +340,7 @@ def vi_correction_terms(key, state, data, context, *, model, guide: str = "arm_b
                 covariance=covariance, iterations=iterations, guide_loc=loc, guide_sd=sd)
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("grid",))
+@partial(jax.jit, static_argnames=_STATIC + ("grid",), compiler_options=CPU_OPTIONS)
 def vi_laplace_terms(key, state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
                      arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1,
                      grid: tuple) -> dict:
@@ -357,7 +397,7 @@ def vi_laplace_terms(key, state, data, context, *, model, guide: str = "arm_bloc
 HELD_ROUNDS = 3
 
 
-@partial(jax.jit, static_argnames=_STATIC)
+@partial(jax.jit, static_argnames=_STATIC, compiler_options=CPU_OPTIONS)
 def vi_group_moments(state, data, context, *, model, guide: str = "arm_blocks", learning_rate: float = 0.02,
                      arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (), particles: int = 1):
     """The guide's group-level mean (G,) and Cholesky factor (G, G)."""
@@ -365,7 +405,7 @@ def vi_group_moments(state, data, context, *, model, guide: str = "arm_blocks", 
     return _group_moments(guide_, svi.get_params(state))
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("num_blocks", "dof"))
+@partial(jax.jit, static_argnames=_STATIC + ("num_blocks", "dof"), compiler_options=CPU_OPTIONS)
 def vi_held_proposal(key, state, data, context, group_values, *, num_blocks: int, dof: float, model,
                      guide: str = "arm_blocks", learning_rate: float = 0.02, arm_sites: tuple = (), group_sites: tuple = (),
                      arm_factors: tuple = (), particles: int = 1):
@@ -378,7 +418,7 @@ def vi_held_proposal(key, state, data, context, group_values, *, num_blocks: int
                          arm_sites=arm_sites, arm_factors=arm_factors)
 
 
-@partial(jax.jit, static_argnames=_STATIC)
+@partial(jax.jit, static_argnames=_STATIC, compiler_options=CPU_OPTIONS)
 def vi_held_laplace(state, data, context, proposal, start, steps, fallback, *, model, guide: str = "arm_blocks",
                     learning_rate: float = 0.02, arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (),
                     particles: int = 1):
@@ -395,7 +435,7 @@ def vi_held_laplace(state, data, context, proposal, start, steps, fallback, *, m
     return laplace(log_marginal, start, steps, fallback=fallback)
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("num_draws", "dof"))
+@partial(jax.jit, static_argnames=_STATIC + ("num_draws", "dof"), compiler_options=CPU_OPTIONS)
 def vi_held_weights(key, state, data, context, proposal, loc, scale_tril, *, num_draws: int, dof: float, model,
                     guide: str = "arm_blocks", learning_rate: float = 0.02, arm_sites: tuple = (), group_sites: tuple = (),
                     arm_factors: tuple = (), particles: int = 1) -> dict:
@@ -443,7 +483,7 @@ def vi_held_terms(key, state, data, context, *, grid: tuple, **static) -> dict:
                 guide_loc=loc, guide_sd=guide_sd)
 
 
-@partial(jax.jit, static_argnames=_STATIC)
+@partial(jax.jit, static_argnames=_STATIC, compiler_options=CPU_OPTIONS)
 def vi_joined_samples(state, data, context, blocks, group_values, *, model, guide: str = "arm_blocks",
                       learning_rate: float = 0.02, arm_sites: tuple = (), group_sites: tuple = (), arm_factors: tuple = (),
                       particles: int = 1) -> dict:
@@ -453,7 +493,7 @@ def vi_joined_samples(state, data, context, blocks, group_values, *, model, guid
     return guide_._unpack_and_constrain(guide_.join(blocks, group_values), svi.get_params(state))
 
 
-@partial(jax.jit, static_argnames=_STATIC)
+@partial(jax.jit, static_argnames=_STATIC, compiler_options=CPU_OPTIONS)
 def vi_corrected_samples(params, data, context, draws, choices, standard, *, model, guide: str = "arm_blocks",
                          learning_rate: float = 0.02, arm_sites: tuple = (), group_sites: tuple = (),
                          arm_factors: tuple = (), particles: int = 1) -> dict:
@@ -553,7 +593,7 @@ _CHUNK = 250  # equal chunks: one compilation, a moving bar
 
 
 def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: bool, callback=None, mesh=None,
-           later_bytes: int = 0):
+           later_bytes: int = 0, dropped: tuple = ()):
     """VI: ``method.num_steps`` steps, then ``method.num_samples`` draws.  Returns (latent sites, name ->
     (1, num_samples, ...) arrays; history: ``loss`` per step, the callback's values at the start and
     after every step in ``tracked``, the settings in ``attrs``).  Every result is read through `to_host`:
@@ -562,7 +602,8 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
     After the first chunk of steps, a fit with more to do says what is left (`bayes_rmab.inference.estimate`:
     the time from that chunk's, compiling taken out, and the memory held so far plus ``later_bytes``,
     what the draws will add), on stderr when ``progress_bar`` shows anything, and keeps it in ``attrs``
-    beside the seconds the steps and the check took."""
+    beside the seconds the steps and the check took.  ``dropped``: sites the posterior will not keep
+    (`bayes_rmab.inference.storage.StoragePlan.dropped`), never drawn (`vi_samples`)."""
     init_values = spec.start_values(data, context)
     data, (context, init_values) = shard_inputs(data, (context, init_values), mesh)
     init_key, sample_key, check_key = jax.random.split(key, 3)
@@ -596,8 +637,8 @@ def run_vi(spec: ModelSpec, data, context, key, method: VI, *, progress_bar: boo
                                         peak + later_bytes, peak)
                 bar.note(estimate.line())
     steps_seconds = time.perf_counter() - started
-    samples = vi_samples(sample_key, state, data, context, num_samples=method.num_samples, **static)
-    samples = {name: np.asarray(value)[None] for name, value in to_host(samples).items()}
+    samples = _host_samples(sample_key, state, data, context, method.num_samples, tuple(dropped), static)
+    samples = {name: value[None] for name, value in samples.items()}
     history = {"loss": np.concatenate(losses), "attrs": dict(num_steps=method.num_steps, guide=method.guide,
                                                              steps_seconds=round(steps_seconds, 3))}
     if estimate is not None:  # kept beside the time it took, so that the estimate can be judged

@@ -158,3 +158,33 @@ def test_blocks_hold_their_own_arms_coordinates_in_the_models_site_order(name):
     for k in range(globals_.shape[-1]):
         values = guide._unpack_latent(guide.join(jnp.zeros_like(blocks), jnp.zeros_like(globals_).at[k].set(1.0)))
         assert np.count_nonzero(values["mu"]) == 1 and not np.any(values["z"]) and not np.any(values["a_rows"])
+
+
+@pytest.mark.parametrize("name", ["arm_blocks", "coupled"])
+def test_split_is_the_permutation_of_the_block_order(name):
+    """`split` (slices and reshapes of each site's values) against the guide's block order as an index
+    array (`_order`: arm sites' values sorted stably by arm, then the others; a NumPy gather), on a
+    random latent vector with a batch axis, and `join` its exact inverse."""
+    from bayes_rmab.inference.guides import AutoArmCoupledNormal
+
+    n = 5
+
+    def unsorted(groups):
+        with numpyro.plate("arm", n):
+            z = numpyro.sample("z", dist.Normal(0.0, 1.0))
+        mu = numpyro.sample("mu", dist.Normal(0.0, 1.0).expand([2]).to_event(1))
+        rows = numpyro.sample("a_rows", dist.Normal(0.0, 1.0).expand([n, 2, 1]).to_event(3))
+        numpyro.factor("data", -0.5 * jnp.sum((z + rows.sum((-2, -1)) - mu[groups]) ** 2))
+
+    groups = np.arange(n) % 2
+    sites = dict(arm_sites=("z", "a_rows"), n_arms=n)
+    guide = (AutoArmBlockNormal(unsorted, **sites) if name == "arm_blocks"
+             else AutoArmCoupledNormal(unsorted, groups=groups, group_sites=("mu",), **sites))
+    SVI(unsorted, guide, Adam(0.01), Trace_ELBO()).init(jax.random.key(0), groups)
+    flat = np.random.default_rng(0).normal(size=(3, guide._init_latent.shape[-1]))
+    ordered = flat[:, guide._order]
+    blocks, globals_ = guide.split(jnp.asarray(flat))
+    assert blocks.shape == (3, n, 3) and globals_.shape == (3, 2)
+    np.testing.assert_array_equal(np.asarray(blocks).reshape(3, -1), ordered[:, :n * 3])
+    np.testing.assert_array_equal(np.asarray(globals_), ordered[:, n * 3:])
+    np.testing.assert_array_equal(np.asarray(guide.join(blocks, globals_)), flat)

@@ -257,3 +257,22 @@ def test_cli_threshold_literal_is_the_librarys():
     from bayes_rmab.workflow import cli
 
     assert cli._POINTWISE_MAX_ARMS == Storage().pointwise_max_arms
+
+
+@pytest.mark.slow  # two VI fits, each compiled: about 50 s
+def test_vi_leaves_out_sites_without_drawing_them(small_dataset):
+    """Above the threshold VI's draws skip the sites the file drops (`vi_samples(dropped=...)`) and
+    nothing is recomputed for the file; the kept draws are those of the same fit keeping every site
+    (the reference: the same keys, every site drawn), to rounding."""
+    dataset = RMABDataset(small_dataset.problem, small_dataset.trajectories,
+                          transition_concentration=20 * small_dataset.problem.transitions)
+    method = VI(num_steps=5, num_samples=6)
+    whole = quiet(dataset, method=method, transition_mode="joint", seed=1)
+    lean = quiet(dataset, method=method, transition_mode="joint", seed=1,
+                 storage=Storage(arm_sites_max_arms=2, pointwise_max_arms=2))
+    assert "transitions_unconstrained" in whole.idata.posterior and "z" in whole.idata.posterior
+    assert set(lean.idata.posterior.data_vars) == {"rewards", "transitions"}
+    assert "log_likelihood" not in lean.idata.groups() and "posterior_predictive" not in lean.idata.groups()
+    for name in ("rewards", "transitions"):
+        np.testing.assert_allclose(lean.idata.posterior[name].values, whole.idata.posterior[name].values,
+                                   rtol=1e-10, atol=1e-12)
