@@ -102,14 +102,17 @@ def _print_table(results: dict, args) -> None:
         f"{os.cpu_count()} CPUs; load average "
         f"{before[0]:.1f} before, {after[0]:.1f} after"
     )
-    print(f"{'stage':>10} {'N':>9} | {'seconds':>9} {'compile':>8} {'growth':>8} | {'before':>9} {'peak':>9} {'extra/arm':>10}")
+    print(f"{'stage':>10} {'N':>9} | {'seconds':>9} {'compile':>8} {'growth':>8} {'cpu':>8} {'load':>5} | "
+          f"{'before':>9} {'peak':>9} {'extra/arm':>10}")
     previous = {}
     for row in rows:
         last = previous.get(row["stage"])
         growth = f"{row['seconds'] / last['seconds']:.1f}x" if last else "-"
         compile_text = f"{row['compile_seconds']:.2f}" if row.get("compile_seconds") is not None else "-"
+        cpu_text = f"{row['cpu_seconds']:.1f}" if row.get("cpu_seconds") is not None else "-"
         print(
-            f"{row['stage']:>10} {row['n_arms']:>9} | {row['seconds']:>9.3f} {compile_text:>8} {growth:>8} | "
+            f"{row['stage']:>10} {row['n_arms']:>9} | {row['seconds']:>9.3f} {compile_text:>8} {growth:>8} {cpu_text:>8} "
+            f"{row.get('load_average', float('nan')):>5.1f} | "
             f"{row['before_mib']:>6.0f}MiB {row['peak_mib']:>6.0f}MiB {2**20 * (row['peak_mib'] - row['before_mib']) / row['n_arms']:>8.0f} B"
         )
         previous[row["stage"]] = row
@@ -117,7 +120,9 @@ def _print_table(results: dict, args) -> None:
         if "updates" in row:
             print(f"{row['stage']:>10} {row['n_arms']:>9}: {row['updates']} updates, stopped by {row['stop']}, "
                   f"problems: {', '.join(row['problems']) or 'none'}")
-    print("seconds: likelihood = one value-and-gradient call (median), map/vi = the whole fit() call, compilation included")
+    print("seconds: likelihood = one value-and-gradient call (median), map/vi = the whole fit() call, compilation included; "
+          "cpu: the fit's CPU seconds, every thread; load: the 1-minute load average as the child ended")
+    print("rows: " + json.dumps(rows))
     print("before: resident memory once the data are drawn (JAX and the imports are most of it); peak: the child's "
           "high-water mark; extra/arm: (peak - before) / N")
     by = {(row["stage"], row["n_arms"]): row for row in rows}
@@ -176,7 +181,7 @@ def _worker(job: dict) -> dict:
             method = br.MAP.seed(job["epochs"]) if job["stage"] == "map" else br.VI(
                 num_steps=job["vi_steps"], num_samples=job["vi_samples"]
             )
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", br.FitWarning)
             dataset = br.RMABDataset(problem, trajectories)
@@ -185,12 +190,14 @@ def _worker(job: dict) -> dict:
             result = br.fit(dataset, method=method, progress_bar=False, seed=job["seed"],
                             transition_mode=job.get("transitions", "fixed"))
         out["seconds"] = time.perf_counter() - start
+        out["cpu_seconds"] = time.process_time() - cpu_start  # every thread of the child
         out["finite"] = bool(np.isfinite(result.rewards()).all())
         attrs = result.idata.fit_history.attrs
         out["updates"] = int(attrs.get("updates", attrs.get("num_steps", -1)))
         out["stop"] = str(attrs.get("stop", "steps"))
         out["problems"] = sorted({problem.code for problem in result.problems})
     out["peak_mib"] = rss_mib()
+    out["load_average"] = os.getloadavg()[0]  # at the child's end: the other jobs beside it
     print(json.dumps(out))
     return out
 

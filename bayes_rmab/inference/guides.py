@@ -33,6 +33,45 @@ from numpyro.infer.initialization import init_to_median
 __all__ = ["AutoArmBlockNormal", "AutoArmCoupledNormal"]
 
 
+class _BlockCholesky(type(constraints.scaled_unit_lower_cholesky)):
+    """NumPyro's ``scaled_unit_lower_cholesky``, mapped by `_SlicedUnitCholesky` (`biject_to` picks the
+    transform by the constraint's exact class, so other users of NumPyro's constraint keep NumPyro's)."""
+
+
+_block_cholesky = _BlockCholesky()
+
+
+class _SlicedUnitCholesky(dist.transforms.ScaledUnitLowerCholeskyTransform):
+    """NumPyro's map of a vector (..., d (d + 1) / 2) to ``(unit lower triangle) * softplus(diagonal)``
+    rows, the same numbers, with the triangle laid out by slices and concatenations.  NumPyro writes it
+    with two scatters (``vec_to_tril_matrix``, ``add_diag``) whose gradients are gathers: at N = 10^6 arm
+    blocks of d = 5 they cost VI's step more than 0.3 s.  Only the forward map differs; the inverse
+    (taken once, at the start) is NumPyro's."""
+
+    codomain = _block_cholesky
+
+    def __call__(self, x):
+        n = round((np.sqrt(1 + 8 * x.shape[-1]) - 1) / 2)
+        below, diag = x[..., :-n], jax.nn.softplus(x[..., -n:])
+        batch = x.shape[:-1]
+        rows = []
+        for i in range(n):  # row i: the i values below the diagonal (NumPy's tril_indices(n, -1) order), 1, zeros
+            start = i * (i - 1) // 2
+            rows.append(jnp.concatenate([below[..., start:start + i], jnp.ones(batch + (1,), x.dtype),
+                                         jnp.zeros(batch + (n - 1 - i,), x.dtype)], axis=-1))
+        return jnp.stack(rows, axis=-2) * diag[..., None]
+
+
+@dist.transforms.biject_to.register(_BlockCholesky)
+def _block_cholesky_transform(constraint):
+    return _SlicedUnitCholesky()
+
+
+def _diagonal(matrices):
+    """The diagonals (..., d) of (..., d, d) by a mask and a sum, not the gather of ``jnp.diagonal``."""
+    return jnp.sum(matrices * np.eye(matrices.shape[-1], dtype=matrices.dtype), axis=-1)
+
+
 def _flat_order(values: dict, init_locs: dict) -> np.ndarray:
     """``values`` (site -> array shaped like the site's unconstrained value) laid out as NumPyro lays out
     the latent vector: the sites in the order of ``init_locs`` (the model's order), each raveled.  Not
@@ -123,8 +162,7 @@ class AutoArmBlockNormal(AutoContinuous):
         eye = jnp.broadcast_to(jnp.eye(self._block_size), (self.n_arms, self._block_size, self._block_size))
         return (
             numpyro.param(f"{self.prefix}_block_loc", init_blocks),
-            numpyro.param(f"{self.prefix}_block_scale_tril", self._init_scale * eye,
-                          constraint=constraints.scaled_unit_lower_cholesky),
+            numpyro.param(f"{self.prefix}_block_scale_tril", self._init_scale * eye, constraint=_block_cholesky),
             numpyro.param(f"{self.prefix}_global_loc", init_globals),
             numpyro.param(f"{self.prefix}_global_scale", jnp.full(init_globals.shape, self._init_scale),
                           constraint=constraints.softplus_positive),
@@ -197,7 +235,7 @@ class _BlockAffine(Transform):
         return self.guide._flat(solved, (globals_ - self.global_loc) / self.global_scale)
 
     def log_abs_det_jacobian(self, x, y, intermediates=None):
-        diagonal = jnp.diagonal(self.block_scale_tril, axis1=-2, axis2=-1)
+        diagonal = _diagonal(self.block_scale_tril)
         total = jnp.sum(jnp.log(jnp.abs(diagonal))) + jnp.sum(jnp.log(self.global_scale))
         return jnp.broadcast_to(total, jnp.shape(x)[:-1])
 
@@ -287,8 +325,7 @@ class AutoArmCoupledNormal(AutoArmBlockNormal):
         zeros = jnp.zeros((self.n_arms, d, self._n_coupled), init_blocks.dtype)
         return (
             numpyro.param(f"{self.prefix}_block_loc", init_blocks),
-            numpyro.param(f"{self.prefix}_block_scale_tril", self._init_scale * eye,
-                          constraint=constraints.scaled_unit_lower_cholesky),
+            numpyro.param(f"{self.prefix}_block_scale_tril", self._init_scale * eye, constraint=_block_cholesky),
             numpyro.param(f"{self.prefix}_block_loc_coupling", zeros),
             numpyro.param(f"{self.prefix}_block_scale_coupling", zeros),
             numpyro.param(f"{self.prefix}_global_loc", init_globals),
@@ -369,7 +406,7 @@ class _CoupledAffine(Transform):
         return self.guide._flat(standard, standard_globals)
 
     def log_abs_det_jacobian(self, x, y, intermediates=None):
-        diagonals = (jnp.diagonal(self.block_scale_tril, axis1=-2, axis2=-1), jnp.diagonal(self.global_scale_tril))
+        diagonals = (_diagonal(self.block_scale_tril), jnp.diagonal(self.global_scale_tril))
         constant = sum(jnp.sum(jnp.log(jnp.abs(diagonal))) for diagonal in diagonals)
         _, log_scale = self._conditional(self.guide._blocks(y)[1])
         return constant + jnp.sum(log_scale, axis=(-2, -1))

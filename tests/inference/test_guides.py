@@ -158,33 +158,29 @@ def test_blocks_hold_their_own_arms_coordinates_in_the_models_site_order(name):
     for k in range(globals_.shape[-1]):
         values = guide._unpack_latent(guide.join(jnp.zeros_like(blocks), jnp.zeros_like(globals_).at[k].set(1.0)))
         assert np.count_nonzero(values["mu"]) == 1 and not np.any(values["z"]) and not np.any(values["a_rows"])
-
-
-@pytest.mark.parametrize("name", ["arm_blocks", "coupled"])
-def test_split_is_the_permutation_of_the_block_order(name):
-    """`split` (slices and reshapes of each site's values) against the guide's block order as an index
-    array (`_order`: arm sites' values sorted stably by arm, then the others; a NumPy gather), on a
-    random latent vector with a batch axis, and `join` its exact inverse."""
-    from bayes_rmab.inference.guides import AutoArmCoupledNormal
-
-    n = 5
-
-    def unsorted(groups):
-        with numpyro.plate("arm", n):
-            z = numpyro.sample("z", dist.Normal(0.0, 1.0))
-        mu = numpyro.sample("mu", dist.Normal(0.0, 1.0).expand([2]).to_event(1))
-        rows = numpyro.sample("a_rows", dist.Normal(0.0, 1.0).expand([n, 2, 1]).to_event(3))
-        numpyro.factor("data", -0.5 * jnp.sum((z + rows.sum((-2, -1)) - mu[groups]) ** 2))
-
-    groups = np.arange(n) % 2
-    sites = dict(arm_sites=("z", "a_rows"), n_arms=n)
-    guide = (AutoArmBlockNormal(unsorted, **sites) if name == "arm_blocks"
-             else AutoArmCoupledNormal(unsorted, groups=groups, group_sites=("mu",), **sites))
-    SVI(unsorted, guide, Adam(0.01), Trace_ELBO()).init(jax.random.key(0), groups)
-    flat = np.random.default_rng(0).normal(size=(3, guide._init_latent.shape[-1]))
+    # `split` (slices of each site's values) is the guide's block order as an index array (`_order`: arm
+    # sites' values sorted stably by arm, then the others; a NumPy gather), with a batch axis; `join` its inverse
+    flat = np.random.default_rng(0).normal(size=(2, guide._init_latent.shape[-1]))
     ordered = flat[:, guide._order]
     blocks, globals_ = guide.split(jnp.asarray(flat))
-    assert blocks.shape == (3, n, 3) and globals_.shape == (3, 2)
-    np.testing.assert_array_equal(np.asarray(blocks).reshape(3, -1), ordered[:, :n * 3])
-    np.testing.assert_array_equal(np.asarray(globals_), ordered[:, n * 3:])
+    np.testing.assert_array_equal(np.asarray(blocks).reshape(2, -1), ordered[:, :blocks.shape[-2] * blocks.shape[-1]])
+    np.testing.assert_array_equal(np.asarray(globals_), ordered[:, blocks.shape[-2] * blocks.shape[-1]:])
     np.testing.assert_array_equal(np.asarray(guide.join(blocks, globals_)), flat)
+
+
+def test_sliced_block_cholesky_is_numpyros_map():
+    """The arm blocks' Cholesky factors (`_SlicedUnitCholesky`, slices for NumPyro's scatters) against
+    NumPyro's own ``ScaledUnitLowerCholeskyTransform``: the same numbers and gradients, exactly (each
+    entry is one value times 1 or a softplus, placed); the inverse NumPyro's."""
+    from numpyro.distributions.transforms import ScaledUnitLowerCholeskyTransform, biject_to
+
+    from bayes_rmab.inference.guides import _block_cholesky, _diagonal
+
+    ours, numpyros = biject_to(_block_cholesky), ScaledUnitLowerCholeskyTransform()
+    x = jnp.asarray(np.random.default_rng(1).normal(size=(4, 3, 15)))  # d = 5
+    np.testing.assert_array_equal(ours(x), numpyros(x))
+    loss = lambda transform: jax.grad(lambda v: jnp.sum(jnp.sin(transform(v)) * jnp.arange(25.0).reshape(5, 5)))(x)  # noqa: E731
+    np.testing.assert_array_equal(loss(ours), loss(numpyros))
+    np.testing.assert_allclose(ours.inv(ours(x)), x, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(_diagonal(ours(x)), jnp.diagonal(numpyros(x), axis1=-2, axis2=-1))
+    assert biject_to(dist.constraints.scaled_unit_lower_cholesky).__class__ is ScaledUnitLowerCholeskyTransform
