@@ -33,6 +33,45 @@ from numpyro.infer.initialization import init_to_median
 __all__ = ["AutoArmBlockNormal", "AutoArmCoupledNormal"]
 
 
+class _BlockCholesky(type(constraints.scaled_unit_lower_cholesky)):
+    """NumPyro's ``scaled_unit_lower_cholesky``, mapped by `_SlicedUnitCholesky` (`biject_to` picks the
+    transform by the constraint's exact class, so other users of NumPyro's constraint keep NumPyro's)."""
+
+
+_block_cholesky = _BlockCholesky()
+
+
+class _SlicedUnitCholesky(dist.transforms.ScaledUnitLowerCholeskyTransform):
+    """NumPyro's map of a vector (..., d (d + 1) / 2) to ``(unit lower triangle) * softplus(diagonal)``
+    rows, the same numbers, with the triangle laid out by slices and concatenations.  NumPyro writes it
+    with two scatters (``vec_to_tril_matrix``, ``add_diag``) whose gradients are gathers: at N = 10^6 arm
+    blocks of d = 5 they cost VI's step more than 0.3 s.  Only the forward map differs; the inverse
+    (taken once, at the start) is NumPyro's."""
+
+    codomain = _block_cholesky
+
+    def __call__(self, x):
+        n = round((np.sqrt(1 + 8 * x.shape[-1]) - 1) / 2)
+        below, diag = x[..., :-n], jax.nn.softplus(x[..., -n:])
+        batch = x.shape[:-1]
+        rows = []
+        for i in range(n):  # row i: the i values below the diagonal (NumPy's tril_indices(n, -1) order), 1, zeros
+            start = i * (i - 1) // 2
+            rows.append(jnp.concatenate([below[..., start:start + i], jnp.ones(batch + (1,), x.dtype),
+                                         jnp.zeros(batch + (n - 1 - i,), x.dtype)], axis=-1))
+        return jnp.stack(rows, axis=-2) * diag[..., None]
+
+
+@dist.transforms.biject_to.register(_BlockCholesky)
+def _block_cholesky_transform(constraint):
+    return _SlicedUnitCholesky()
+
+
+def _diagonal(matrices):
+    """The diagonals (..., d) of (..., d, d) by a mask and a sum, not the gather of ``jnp.diagonal``."""
+    return jnp.sum(matrices * np.eye(matrices.shape[-1], dtype=matrices.dtype), axis=-1)
+
+
 def _flat_order(values: dict, init_locs: dict) -> np.ndarray:
     """``values`` (site -> array shaped like the site's unconstrained value) laid out as NumPyro lays out
     the latent vector: the sites in the order of ``init_locs`` (the model's order), each raveled.  Not
@@ -82,24 +121,48 @@ class AutoArmBlockNormal(AutoContinuous):
         self._order = np.concatenate([np.flatnonzero(in_arm)[np.argsort(owner[in_arm], kind="stable")],
                                       np.flatnonzero(~in_arm)])
         self._block_size = int(in_arm.sum() // self.n_arms)
+        # the same layout as slices: (start, size, an arm site) per site in the model's order.  An arm site's
+        # values of one arm are contiguous (its leading axis is N), so `_order` is a reshape and a
+        # concatenation; as a gather and a scatter of N d values it cost more than the model's likelihood
+        # (VI's step at N = 10^5 with uncertain transitions) and put an N d index table into every program
+        sizes = [int(np.size(value)) for value in self._init_locs.values()]
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int)
+        self._segments = tuple((int(start), size, name in self.arm_sites)
+                               for start, size, name in zip(starts, sizes, self._init_locs))
 
     def _blocks(self, flat):
-        """Flat latent (..., L) in the model's order -> (arm blocks (..., N, d), globals (..., G))."""
-        ordered = flat[..., self._order]
-        split = self.n_arms * self._block_size
-        return ordered[..., :split].reshape(flat.shape[:-1] + (self.n_arms, self._block_size)), ordered[..., split:]
+        """Flat latent (..., L) in the model's order -> (arm blocks (..., N, d), globals (..., G)): the
+        values at `_order` (the arm sites' values of each arm, then the others)."""
+        batch = flat.shape[:-1]
+        arm = [flat[..., start:start + size].reshape(batch + (self.n_arms, size // self.n_arms))
+               for start, size, is_arm in self._segments if is_arm]
+        other = [flat[..., start:start + size] for start, size, is_arm in self._segments if not is_arm]
+        blocks = jnp.concatenate(arm, axis=-1) if arm else jnp.zeros(batch + (self.n_arms, 0), flat.dtype)
+        globals_ = jnp.concatenate(other, axis=-1) if other else jnp.zeros(batch + (0,), flat.dtype)
+        return blocks, globals_
 
     def _flat(self, blocks, globals_):
-        ordered = jnp.concatenate([blocks.reshape(blocks.shape[:-2] + (-1,)), globals_], axis=-1)
-        return jnp.zeros_like(ordered).at[..., self._order].set(ordered)
+        """Inverse of `_blocks`."""
+        batch = jnp.broadcast_shapes(blocks.shape[:-2], globals_.shape[:-1])
+        blocks = jnp.broadcast_to(blocks, batch + blocks.shape[-2:])
+        globals_ = jnp.broadcast_to(globals_, batch + globals_.shape[-1:])
+        pieces, column, offset = [], 0, 0
+        for _, size, is_arm in self._segments:
+            if is_arm:
+                width = size // self.n_arms
+                pieces.append(blocks[..., column:column + width].reshape(batch + (size,)))
+                column += width
+            else:
+                pieces.append(globals_[..., offset:offset + size])
+                offset += size
+        return jnp.concatenate(pieces, axis=-1)
 
     def _parameters(self):
         init_blocks, init_globals = self._blocks(self._init_latent)
         eye = jnp.broadcast_to(jnp.eye(self._block_size), (self.n_arms, self._block_size, self._block_size))
         return (
             numpyro.param(f"{self.prefix}_block_loc", init_blocks),
-            numpyro.param(f"{self.prefix}_block_scale_tril", self._init_scale * eye,
-                          constraint=constraints.scaled_unit_lower_cholesky),
+            numpyro.param(f"{self.prefix}_block_scale_tril", self._init_scale * eye, constraint=_block_cholesky),
             numpyro.param(f"{self.prefix}_global_loc", init_globals),
             numpyro.param(f"{self.prefix}_global_scale", jnp.full(init_globals.shape, self._init_scale),
                           constraint=constraints.softplus_positive),
@@ -172,7 +235,7 @@ class _BlockAffine(Transform):
         return self.guide._flat(solved, (globals_ - self.global_loc) / self.global_scale)
 
     def log_abs_det_jacobian(self, x, y, intermediates=None):
-        diagonal = jnp.diagonal(self.block_scale_tril, axis1=-2, axis2=-1)
+        diagonal = _diagonal(self.block_scale_tril)
         total = jnp.sum(jnp.log(jnp.abs(diagonal))) + jnp.sum(jnp.log(self.global_scale))
         return jnp.broadcast_to(total, jnp.shape(x)[:-1])
 
@@ -262,8 +325,7 @@ class AutoArmCoupledNormal(AutoArmBlockNormal):
         zeros = jnp.zeros((self.n_arms, d, self._n_coupled), init_blocks.dtype)
         return (
             numpyro.param(f"{self.prefix}_block_loc", init_blocks),
-            numpyro.param(f"{self.prefix}_block_scale_tril", self._init_scale * eye,
-                          constraint=constraints.scaled_unit_lower_cholesky),
+            numpyro.param(f"{self.prefix}_block_scale_tril", self._init_scale * eye, constraint=_block_cholesky),
             numpyro.param(f"{self.prefix}_block_loc_coupling", zeros),
             numpyro.param(f"{self.prefix}_block_scale_coupling", zeros),
             numpyro.param(f"{self.prefix}_global_loc", init_globals),
@@ -344,7 +406,7 @@ class _CoupledAffine(Transform):
         return self.guide._flat(standard, standard_globals)
 
     def log_abs_det_jacobian(self, x, y, intermediates=None):
-        diagonals = (jnp.diagonal(self.block_scale_tril, axis1=-2, axis2=-1), jnp.diagonal(self.global_scale_tril))
+        diagonals = (_diagonal(self.block_scale_tril), jnp.diagonal(self.global_scale_tril))
         constant = sum(jnp.sum(jnp.log(jnp.abs(diagonal))) for diagonal in diagonals)
         _, log_scale = self._conditional(self.guide._blocks(y)[1])
         return constant + jnp.sum(log_scale, axis=(-2, -1))
