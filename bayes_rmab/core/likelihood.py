@@ -73,6 +73,7 @@ __all__ = [
     "log_likelihood",
     "trajectory_log_likelihood",
     "decision_log_likelihood",
+    "decision_log_likelihood_at",
     "expert_factor",
     "arm_indices",
     "with_transitions",
@@ -233,7 +234,11 @@ def non_indexable_count(rewards: Array, data: ExpertData) -> Array:
 
 def _finite_indices(rewards, data):
     """(indices with NaN rows zeroed, all arms indexable): zeroed so no NaN reaches a gradient."""
-    indices = arm_indices(rewards, data)
+    return _finite(arm_indices(rewards, data))
+
+
+def _finite(indices):
+    """`_finite_indices` of indices already computed."""
     finite = jnp.isfinite(indices)
     return jnp.where(finite, indices, 0), jnp.all(finite)
 
@@ -244,13 +249,14 @@ def policy_probabilities(rewards: Array, data: ExpertData, *, temperature) -> Ar
     return soft_topk(scores, data.budget, temperature=temperature)
 
 
-def _checked(rewards, data, kind):
-    """``rewards`` as an array, after the checks `trajectory_log_likelihood` and `decision_log_likelihood` share."""
+def _checked(rewards, data, kind, name="rewards"):
+    """``rewards`` (or the arms' indices) as an array, after the checks `trajectory_log_likelihood` and
+    `decision_log_likelihood` share."""
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}; got {kind!r}")
     rewards = jnp.asarray(rewards)
     if rewards.shape != data.transitions.shape[:2]:
-        raise ValueError(f"rewards must have shape (N, M) = {data.transitions.shape[:2]}; got {rewards.shape}")
+        raise ValueError(f"{name} must have shape (N, M) = {data.transitions.shape[:2]}; got {rewards.shape}")
     if kind == "exact_k" and not data.exactly_k:
         raise ValueError(
             f"kind='exact_k' needs every step to pull exactly K={data.budget} arms (of a partial review: every "
@@ -302,9 +308,29 @@ def _bound(min_probability) -> float:
     return float(np.log((1 - min_probability) / min_probability))
 
 
+def decision_log_likelihood_at(
+    indices: Array, data: ExpertData, *, temperature, kind: str = "bernoulli", min_probability: float = 1e-10
+) -> Array:
+    """`decision_log_likelihood` from the Whittle indices (N, M) at the rewards (`arm_indices`), computed
+    once for several uses: the same values.  A NaN row of ``indices`` is an arm that is not indexable
+    (every value ``-inf``).  indices: (N, M) -> (J, H, N) or, under ``"exact_k"``, (J, H)."""
+    indices = _checked(indices, data, kind, "indices")
+    return _decision_log_likelihood_at(indices, data, temperature, kind, min_probability)
+
+
 @partial(jax.jit, static_argnums=(3, 4))
 def _decision_log_likelihood(rewards, data, temperature, kind, min_probability):
-    indices, indexable = _finite_indices(rewards, data)
+    return _decision_values(arm_indices(rewards, data), data, temperature, kind, min_probability)
+
+
+@partial(jax.jit, static_argnums=(3, 4))
+def _decision_log_likelihood_at(indices, data, temperature, kind, min_probability):
+    return _decision_values(indices, data, temperature, kind, min_probability)
+
+
+def _decision_values(indices, data, temperature, kind, min_probability):
+    """`decision_log_likelihood`'s values from the indices (N, M) at the rewards."""
+    indices, indexable = _finite(indices)
     scores = index_scores(indices, data.states)  # (J, H, N)
     temperature = jnp.asarray(temperature, scores.dtype)
     if data.budget == scores.shape[-1]:

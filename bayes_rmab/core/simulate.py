@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +27,10 @@ __all__ = [
     "sample_actions_each",
     "sample_k_subset",
     "sample_k_subset_split",
+    "SplitSetup",
+    "split_setup",
+    "split_draw",
+    "uses_split",
     "flat_draws",
     "SAMPLINGS",
 ]
@@ -226,6 +231,12 @@ def sample_actions_each(keys, scores: Array, budget: int, *, temperature, sampli
     return actions.reshape(scores.shape)
 
 
+def uses_split(n_arms: int, budget: int) -> bool:
+    """Whether `sample_actions` draws exact-K rows of ``n_arms`` by `sample_k_subset_split` (``N K`` above
+    ``EXACT_K_RECURSION_MAX``) with ``0 < K < N``, the rows that sampler sets up (`split_setup`)."""
+    return n_arms * budget > EXACT_K_RECURSION_MAX and 0 < budget < n_arms
+
+
 def sample_k_subset(key, logits, k) -> Array:
     """One draw of exactly ``k`` arms with ``P(A) ∝ exp(sum_{i in A} logits_i)``.  logits: (N,) -> (N,).
 
@@ -276,17 +287,43 @@ def sample_k_subset_split(key, logits, k, *, core: int = SPLIT_CORE, max_tries: 
     caller can check.
     """
     n = logits.shape[0]
-    dtype = logits.dtype
     if k <= 0 or k >= n:
         return jnp.full(n, int(k >= n), jnp.int32)
+    return split_draw(key, split_setup(logits, k, core=core), k, max_tries=max_tries)
+
+
+class SplitSetup(NamedTuple):
+    """What `sample_k_subset_split` computes from the logits alone, before any random number: every draw
+    of the same logits (`split_draw`, each with its own key) shares it.  For a row of N arms, a core of C."""
+
+    members: Array  # (C,) int32, the core's arms, most undecided first
+    z_core: Array  # (C,) their logits less the soft top-k threshold
+    before: Array  # (C, C + 1) the core's prefix count law, in logs (`_log_count_tables`)
+    log_accept: Array  # (C + 1,) log of the acceptance probability of each count the core must make up
+    rest: Array  # (N,) the pull probabilities of the arms outside the core (0 on the core)
+
+
+def split_setup(logits, k, *, core: int = SPLIT_CORE) -> SplitSetup:
+    """`sample_k_subset_split`'s set-up of ``logits`` (N,), for ``0 < k < N``: the threshold, the core and its
+    count tables (its docstring).  Drawing again from the same logits needs only `split_draw`: at N =
+    100,000 the set-up is about half of a draw's time (issue 23)."""
+    n = logits.shape[0]
     core = min(int(core), n)
-    z = logits - topk_threshold(logits, k, jnp.asarray(1.0, dtype))
+    z = logits - topk_threshold(logits, k, jnp.asarray(1.0, logits.dtype))
     p = jax.nn.sigmoid(z)
     _, members = jax.lax.top_k(p * (1 - p), core)  # (core,)
     z_core = z[members]
     log_count, before = _log_count_tables(z_core)  # (core + 1,), (core, core + 1)
-    log_accept = log_count - jnp.max(log_count)
-    rest = p.at[members].set(0.0)  # the pull probabilities of R
+    return SplitSetup(members, z_core, before, log_count - jnp.max(log_count), p.at[members].set(0.0))
+
+
+def split_draw(key, setup: SplitSetup, k, *, max_tries: int = SPLIT_MAX_TRIES) -> Array:
+    """One draw of `sample_k_subset_split` from its set-up (`split_setup`, ``0 < k < N``): the rejection
+    of the pulls outside the core, then the core's own.  -> (N,) int32, the same as
+    ``sample_k_subset_split(key, logits, k)``."""
+    members, z_core, before, log_accept, rest = setup
+    n, core = rest.shape[0], members.shape[0]
+    dtype = rest.dtype
     propose_key, core_key = jax.random.split(key)
 
     def propose(state):

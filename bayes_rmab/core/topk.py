@@ -143,12 +143,22 @@ def _check_k(k, n) -> int:
 _WARM_START_MIN_ARMS, _WARM_STRIDE = 2**14, 32
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(1,))
 def topk_threshold(scores: Array, k: int, temperature) -> Array:
     """The ``lam`` with ``sum_i sigmoid((x_i - lam) / temperature) = k``.  scores: (..., N) -> (...,).
 
-    Requires ``0 < k < N``.
+    Requires ``0 < k < N``.  More than one leading axis is solved as one of rows: XLA's CPU reductions
+    over the last axis of a (1, 1, N) array took 5 times as long as over (N,) or (1, N), those of (1, 26,
+    N) twice as long as (26, N), at N = 100,000 (issue 23: the experts' questions, a week at a time).
     """
+    scores = jnp.asarray(scores)
+    if scores.ndim > 2 and jnp.ndim(temperature) == 0:
+        return _topk_threshold(scores.reshape(-1, scores.shape[-1]), k, temperature).reshape(scores.shape[:-1])
+    return _topk_threshold(scores, k, temperature)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _topk_threshold(scores: Array, k: int, temperature) -> Array:
+    """`topk_threshold` of (N,) or (R, N) scores, differentiated implicitly."""
     temperature = jnp.asarray(temperature, scores.dtype)
     return solve_threshold(scores, k, temperature, threshold_guess(scores, k, temperature), threshold_tolerance(scores))
 
@@ -226,11 +236,11 @@ def solve_threshold(scores, k, temperature, guess, tolerance, *, predicted=False
     return lam
 
 
-@topk_threshold.defjvp
+@_topk_threshold.defjvp
 def _topk_threshold_jvp(k, primals, tangents):
     scores, temperature = primals
     d_scores, d_temperature = tangents
-    lam = topk_threshold(scores, k, temperature)
+    lam = _topk_threshold(scores, k, temperature)
     centred = scores - lam[..., None]
     p = jax.nn.sigmoid(centred / temperature)
     weight = p * (1 - p)  # d_i

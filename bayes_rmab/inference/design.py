@@ -56,7 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from bayes_rmab.core.likelihood import arm_indices, decision_log_likelihood, index_scores, with_transitions
+from bayes_rmab.core.likelihood import arm_indices, decision_log_likelihood_at, index_scores, with_transitions
 from bayes_rmab.core.topk import EXACT_K_RECURSION_MAX, log_elementary_symmetric, top_k_mask
 
 __all__ = ["OBJECTIVES", "QueryScores", "Design", "call_probabilities", "next_week_top_k", "group_values",
@@ -103,9 +103,11 @@ def call_probabilities(reward_draws, data, *, temperature, transition_draws=None
     """
     called = _all_called(data, data.states)
     rewards = jnp.asarray(reward_draws)
-    transitions = None if transition_draws is None else jnp.asarray(transition_draws, rewards.dtype)
-    return _call_probabilities(rewards, transitions, called, jnp.asarray(temperature, rewards.dtype),
-                               batch=int(max(1, min(batch, rewards.shape[0]))), exact=_exact(kind, data))
+    batch = int(max(1, min(batch, rewards.shape[0])))
+    indices = _draw_indices(rewards, None if transition_draws is None else jnp.asarray(transition_draws), data,
+                            batch=batch)
+    return _call_probabilities(indices, called, jnp.asarray(temperature, rewards.dtype), batch=batch,
+                               exact=_exact(kind, data))
 
 
 def _all_called(data, states):
@@ -121,24 +123,36 @@ def _exact(kind, data) -> bool:
     return bool(kind == "exact_k" and n_arms * data.budget <= EXACT_K_RECURSION_MAX and data.budget < n_arms)
 
 
-@partial(jax.jit, static_argnames=("batch", "exact"))
-def _call_probabilities(rewards, transitions, data, temperature, *, batch, exact):
+@partial(jax.jit, static_argnames="batch")
+def _draw_indices(rewards, transitions, data, *, batch):
+    """Each draw's Whittle indices at its own transitions (``data``'s when None), in the rewards' dtype.
+    rewards: (D, N, M), transitions: (D, N, M, 2, M) or None -> (D, N, M).  The transitions are cast a
+    draw at a time: all of them in float64 were 0.43 GB at N = 100,000 (67 draws)."""
     def one(inputs):
         reward, transition = inputs
-        at = data if transition is None else with_transitions(data, transition)
-        if exact:
-            logits = index_scores(arm_indices(reward, at), at.states) / temperature
-            return jax.grad(lambda x: jnp.sum(log_elementary_symmetric(x, at.budget)))(logits)
-        return jnp.exp(decision_log_likelihood(reward, at, temperature=temperature, kind="bernoulli"))
+        at = data if transition is None else with_transitions(data, transition.astype(reward.dtype))
+        return arm_indices(reward, at)
 
     return jax.lax.map(one, (rewards, transitions), batch_size=batch)
+
+
+@partial(jax.jit, static_argnames=("batch", "exact"))
+def _call_probabilities(indices, data, temperature, *, batch, exact):
+    """`call_probabilities` from each draw's indices (D, N, M) -> (D, J, H, N)."""
+    def one(index):
+        if exact:
+            logits = index_scores(index, data.states) / temperature
+            return jax.grad(lambda x: jnp.sum(log_elementary_symmetric(x, data.budget)))(logits)
+        return jnp.exp(decision_log_likelihood_at(index, data, temperature=temperature, kind="bernoulli"))
+
+    return jax.lax.map(one, indices, batch_size=batch)
 
 
 def next_week_top_k(reward_draws, data, current_states, *, budget: int, transition_draws=None) -> Array:
     """Whether each draw puts each arm among next week's ``budget`` calls (the plan's rule: the largest
     Whittle indices in the current states).  current_states: (N,) -> (D, N) float 0/1."""
     rewards = jnp.asarray(reward_draws)
-    transitions = None if transition_draws is None else jnp.asarray(transition_draws, rewards.dtype)
+    transitions = None if transition_draws is None else jnp.asarray(transition_draws)
     return _next_week_top_k(rewards, transitions, data, jnp.asarray(current_states, jnp.int32), budget=int(budget))
 
 
@@ -146,7 +160,7 @@ def next_week_top_k(reward_draws, data, current_states, *, budget: int, transiti
 def _next_week_top_k(rewards, transitions, data, states, *, budget):
     def one(inputs):
         reward, transition = inputs
-        at = data if transition is None else with_transitions(data, transition)
+        at = data if transition is None else with_transitions(data, transition.astype(reward.dtype))  # a draw at a time
         return top_k_mask(index_scores(arm_indices(reward, at), states), budget).astype(reward.dtype)
 
     return jax.lax.map(one, (rewards, transitions), batch_size=min(64, rewards.shape[0]))
@@ -347,7 +361,10 @@ def choose_review_queries(reward_draws, data, candidates, in_top_k, *, temperatu
     values = _checked_values(values, n_draws, rewards.dtype, needed=objective == "group_sd")
     key = jax.random.key(seed)
     pool = int(min(max(pool, size), n_candidates))
-    transitions = None if transition_draws is None else jnp.asarray(transition_draws, rewards.dtype)
+    batch = int(min(64, n_draws))
+    # each draw's indices once, for every chunk (each chunk computed them again: 13 s of CPU at N = 100,000)
+    indices = _draw_indices(rewards, None if transition_draws is None else jnp.asarray(transition_draws), data,
+                            batch=batch)
     temperature = jnp.asarray(temperature, rewards.dtype)
     random = np.asarray(_random_scores(key, n_candidates)) if objective == "random" else None
     # fixed-size chunks of steps, the last padded with copies of the first step (never candidates)
@@ -359,7 +376,7 @@ def choose_review_queries(reward_draws, data, candidates, in_top_k, *, temperatu
     mask = np.concatenate([candidates.reshape(n_steps, n_arms), np.zeros((n_chunks * steps - n_steps, n_arms), bool)])
     cells = steps * n_arms
     block = int(max(1, min(cells, chunk_elements // max(1, n_draws * top.shape[1]))))  # the decision's (B, N') product
-    options = dict(batch=int(min(64, n_draws)), exact=_exact(kind, data), objective=objective,
+    options = dict(batch=batch, exact=_exact(kind, data), objective=objective,
                    keep=int(min(pool, cells)), block=block)
     best = None  # (positions, scores, columns (D, P), mean call probabilities) of the pool so far
     seen = 0  # candidates in the chunks before this one
@@ -369,7 +386,7 @@ def choose_review_queries(reward_draws, data, candidates, in_top_k, *, temperatu
         position = seen + np.cumsum(here) - 1  # each cell's position in the candidate axis (where a candidate)
         noise = np.zeros(cells) if random is None else np.where(here, random[np.clip(position, 0, None)], 0)
         called = _all_called(data, jnp.asarray(states[rows][None]))
-        where, score, columns, mean = _chunk_pool(rewards, transitions, called, temperature, jnp.asarray(here),
+        where, score, columns, mean = _chunk_pool(indices, called, temperature, jnp.asarray(here),
                                                   jnp.asarray(noise, rewards.dtype), top, values, **options)
         where = np.asarray(where)
         valid = here[where]
@@ -393,12 +410,11 @@ def _top(best, found, pool):
 
 
 @partial(jax.jit, static_argnames=("batch", "exact", "objective", "keep", "block"))
-def _chunk_pool(rewards, transitions, data, temperature, here, noise, top, values, *, batch, exact, objective, keep,
-                block):
-    """One chunk of steps: its ``keep`` best cells by first-pick score (non-candidates last).  data: the
-    chunk at (1, S, N); here, noise: (S N,); values: (D, G) -> cells (keep,), scores (keep,), columns (D,
-    keep), means (keep,)."""
-    p = _call_probabilities(rewards, transitions, data, temperature, batch=batch, exact=exact)
+def _chunk_pool(indices, data, temperature, here, noise, top, values, *, batch, exact, objective, keep, block):
+    """One chunk of steps: its ``keep`` best cells by first-pick score (non-candidates last).  indices: (D,
+    N, M) each draw's (`_draw_indices`); data: the chunk at (1, S, N); here, noise: (S N,); values: (D, G)
+    -> cells (keep,), scores (keep,), columns (D, keep), means (keep,)."""
+    p = _call_probabilities(indices, data, temperature, batch=batch, exact=exact)
     p = p.reshape(p.shape[0], -1)  # (D, S N)
     log_weights = jnp.zeros(p.shape[0], p.dtype)  # uniform: the posterior itself, as in `choose_queries`
     first = _scores(p, _entropy(p), top, log_weights, values, with_decision=False)

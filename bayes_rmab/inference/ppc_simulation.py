@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bayes_rmab.core.likelihood import ExpertData, arm_indices, index_scores, with_transitions
-from bayes_rmab.core.simulate import sample_actions_each
+from bayes_rmab.core.simulate import sample_actions_each, split_draw, split_setup, uses_split
 from bayes_rmab.inference.tracking import Progress, progress_mode
 
 __all__ = ["CHUNK_ELEMENTS", "MAX_CHUNK", "chunk_size", "decision_cells", "posterior_transitions", "simulate_checks"]
@@ -103,6 +103,8 @@ def simulate_checks(reward_draws, transition_draws, draws, seed: int, data: Expe
     outputs = []
     # no bar on a terminal (the command line's own steps show there); off one, a line a minute
     with Progress(total, "heartbeat" if progress_mode(None) == "heartbeat" else None, "predictive check") as bar:
+        if kind == "exact_k" and uses_split(data.shape[-1], data.budget):
+            return _simulate_by_draw(reward_draws, transition_draws, draws, keys, data, cells, temperature, n_cells, bar)
         for start in range(0, total, chunk):
             mine = np.resize(np.arange(start, min(start + chunk, total)), chunk)  # padded with its own repeats
             rewards = jnp.asarray(reward_draws[draws[mine]])
@@ -116,6 +118,47 @@ def simulate_checks(reward_draws, transition_draws, draws, seed: int, data: Expe
             outputs.append(tuple(np.asarray(part)[:used] for part in out))
             bar.update(used)
     return tuple(np.concatenate([part[k] for part in outputs]) for k in range(3))
+
+
+def _simulate_by_draw(reward_draws, transition_draws, draws, keys, data, cells, temperature, n_cells, bar):
+    """`simulate_checks` for the O(N) exact-K sampler, a posterior draw at a time: the sampler's set-up
+    of each step (`bayes_rmab.core.simulate.split_setup`: the threshold, the core and its count tables)
+    depends on the draw's scores only, so it is computed once for every simulation of that draw (a
+    posterior of 67 draws gives 200 simulations 3 or 2 each), and each simulation draws from it with
+    its own key: the same actions as `_simulate_chunk` (`sample_actions_each`), the same keys."""
+    total = draws.shape[0]
+    counts = np.zeros((total, n_cells), np.int32)
+    pulls = np.zeros((total,) + data.shape[:2], np.int32)
+    finite = np.zeros(total, bool)
+    for draw in np.unique(draws):
+        reward = jnp.asarray(reward_draws[draw])
+        transition = None if transition_draws is None else jnp.asarray(transition_draws[draw], reward.dtype)
+        finite_draw, setup = _draw_setup(reward, transition, data, jnp.asarray(temperature, reward.dtype))
+        for simulation in np.flatnonzero(draws == draw):
+            out = jax.device_get(_draw_simulation(keys[simulation], setup, cells, budget=data.budget,
+                                                  shape=data.shape, n_cells=n_cells))
+            counts[simulation], pulls[simulation] = out
+            finite[simulation] = finite_draw
+            bar.update(1)
+    return counts, pulls, finite
+
+
+@jax.jit
+def _draw_setup(reward, transition, data, temperature):
+    """One posterior draw: whether its indices are finite, and the sampler's set-up of each step's row,
+    (J H) rows of `bayes_rmab.core.simulate.SplitSetup`."""
+    scores = _draw_scores(reward, data if transition is None else with_transitions(data, transition))
+    rows = scores.reshape(-1, scores.shape[-1]) / temperature
+    return jnp.isfinite(scores).all(), jax.lax.map(lambda row: split_setup(row, data.budget), rows)
+
+
+@partial(jax.jit, static_argnames=("budget", "shape", "n_cells"))
+def _draw_simulation(key, setup, cells, *, budget, shape, n_cells):
+    """One simulation from its draw's set-up: calls per cell (n_cells,), calls per step (J, H).  Each row's
+    key is `sample_actions`'s (the simulation's key split over the rows)."""
+    row_keys = jax.random.split(key, setup.rest.shape[0])
+    actions = jax.lax.map(lambda row: split_draw(row[0], row[1], budget), (row_keys, setup)).reshape(shape)
+    return _counts(actions, cells, n_cells), actions.sum(-1)
 
 
 @partial(jax.jit, static_argnames=("kind", "n_cells"))

@@ -280,6 +280,7 @@ def write_outputs(
     from bayes_rmab.workflow.report_html import write_report
 
     say = progress or (lambda message: None)
+    result = _DrawsOnce(result)  # every stage below reads the draws: from the file once, not once a stage
     checked = reviewed_in_full(dataset)
     if checked is None:  # the check compares every decision's call with simulated ones: it needs whole weeks
         say("no posterior predictive check: the experts' own trajectories are only partly reviewed")
@@ -309,3 +310,33 @@ def write_outputs(
         reviews=questions,
     )
     return ReportOutputs(html, csv, ppc, plan)
+
+
+class _DrawsOnce:
+    """``result`` (a `~bayes_rmab.inference.results.FitResult`) whose ``reward_draws()`` and
+    ``transition_draws()`` are read once and then handed out again, read-only; everything else is
+    ``result``'s own.
+
+    A posterior read from its file is loaded lazily, so each call reads and decompresses its draws again:
+    at N = 100,000 (67 draws) the transitions took 1.4 to 1.8 s of CPU a call, and the check, the plan,
+    the questions and the report each made one (issue 23).
+    """
+
+    def __init__(self, result):
+        self._result = result
+        self._draws = {}
+
+    def __getattr__(self, name):
+        value = getattr(self._result, name)  # a result without the attribute raises as it would
+        if name in ("reward_draws", "transition_draws"):
+            return lambda: self._once(name, value)
+        return value
+
+    def _once(self, name, method):
+        if name not in self._draws:
+            values = method()
+            if values is not None:
+                values = np.asarray(values)
+                values.flags.writeable = False  # one array for every stage: none may change it
+            self._draws[name] = values
+        return self._draws[name]

@@ -29,7 +29,7 @@ import numpy as np
 from bayes_rmab.core.csv_files import write_csv
 from bayes_rmab.core.problem import RMAB
 from bayes_rmab.core.topk import top_k_mask
-from bayes_rmab.core.whittle import whittle
+from bayes_rmab.core.whittle import two_state_indices, two_state_tables, whittle
 
 __all__ = ["CHUNK_VALUES", "CallPlan", "plan_calls"]
 
@@ -134,7 +134,7 @@ def plan_calls(
     if not 1 <= budget <= n:
         raise ValueError(f"budget must be between 1 and N={n}; got {budget}")
     if transition_draws is not None:
-        transition_draws = np.asarray(transition_draws, dtype=np.float64)
+        transition_draws = np.asarray(transition_draws)  # cast a chunk at a time: whole in float64, 0.43 GB at N = 1e5
         if transition_draws.shape != (draws.shape[0], *problem.transitions.shape):
             raise ValueError(
                 f"transition_draws must have shape (D, N, M, 2, M) = {(draws.shape[0], *problem.transitions.shape)}, "
@@ -187,7 +187,8 @@ def _scores_by_chunk(problem, draws, transition_draws, states, budget, chunk):
         used = min(chunk, total - start)
         mine = np.resize(np.arange(start, start + used), chunk)
         scores, chosen, indexable = jax.device_get(_chunk_scores(
-            jnp.asarray(draws[mine]), fixed if transition_draws is None else jnp.asarray(transition_draws[mine]),
+            jnp.asarray(draws[mine]),
+            fixed if transition_draws is None else jnp.asarray(np.asarray(transition_draws[mine], np.float64)),
             states, discount=float(problem.discount), budget=budget, per_draw=transition_draws is not None,
         ))
         if not np.asarray(indexable)[:used].all():
@@ -206,6 +207,9 @@ def _chunk_scores(rewards, transitions, states, *, discount, budget, per_draw):
     arms = jnp.arange(rewards.shape[1])
 
     def one(r, p):
+        if r.shape[-1] == 2:  # the closed form (`two_state_tables`): the solver's indices, O(N) with no solve
+            tables = two_state_tables(p, discount)
+            return two_state_indices(tables.indices, r)[arms, states], tables.indexable.all(axis=-1)
         result = whittle(p, r, discount)
         return result.indices[arms, states], result.indexable
 
