@@ -31,6 +31,7 @@ __all__ = [
     "split_setup",
     "split_draw",
     "uses_split",
+    "uniform_numbers",
     "flat_draws",
     "SAMPLINGS",
 ]
@@ -329,7 +330,7 @@ def split_draw(key, setup: SplitSetup, k, *, max_tries: int = SPLIT_MAX_TRIES) -
     def propose(state):
         tries, _, _, _ = state
         pulls_key, accept_key = jax.random.split(jax.random.fold_in(propose_key, tries))
-        pulls = (jax.random.uniform(pulls_key, (n,), dtype) < rest).astype(jnp.int32)
+        pulls = (uniform_numbers(pulls_key, n, dtype) < rest).astype(jnp.int32)
         need = jnp.int32(k) - jnp.sum(pulls, dtype=jnp.int32)
         possible = (need >= 0) & (need <= core)
         accept = possible & (jnp.log(jax.random.uniform(accept_key, (), dtype)) < log_accept[jnp.clip(need, 0, core)])
@@ -345,6 +346,53 @@ def split_draw(key, setup: SplitSetup, k, *, max_tries: int = SPLIT_MAX_TRIES) -
 
     _, taken = jax.lax.scan(_pick, jnp.clip(need, 0, core), (z_core, before, uniforms), reverse=True)
     return pulls.at[members].set(taken)
+
+
+_THREEFRY_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+def uniform_numbers(key, n: int, dtype) -> Array:
+    """``jax.random.uniform(key, (n,), dtype)``, the same numbers bit for bit, about three times faster on CPU.
+
+    On CPU, JAX lowers its Threefry-2x32 hash as a loop of 5 passes over the whole array (4 rounds
+    each), so the numbers cannot fuse with what uses them; here the 20 rounds are written out as
+    elementwise operations (Salmon et al. 2011, as `jax.random` does them: the counter of entry ``i``
+    is the 64-bit ``i``, the two output words XORed for 32 bits, concatenated for 64), which XLA fuses
+    into one pass: at N = 100,000, 0.4 ms instead of 1.1 ms, most of a proposal of
+    `sample_k_subset_split` (issue 23).  Used only where it is `jax.random`'s own stream (a Threefry
+    key, ``jax_threefry_partitionable``, float32 or float64), else `jax.random.uniform` itself;
+    tests/core/test_simulate.py holds the two equal.
+    """
+    dtype = jnp.dtype(dtype)
+    if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.wrap_key_data(key)  # a raw uint32 key: the default implementation's
+    if (str(jax.random.key_impl(key)) != "threefry2x32" or not jax.config.jax_threefry_partitionable
+            or dtype not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)) or n >= 2**32):
+        return jax.random.uniform(key, (n,), dtype)
+    k1, k2 = jax.random.key_data(key)
+    x1 = jax.lax.iota(jnp.uint32, n)  # the counter's low word; its high word is 0
+    x0, x1 = _threefry_2x32(k1, k2, jnp.zeros_like(x1), x1)
+    if dtype == jnp.float32:
+        bits, mantissa, one = x0 ^ x1, 23, np.float32(1.0)
+    else:
+        bits, mantissa, one = (x0.astype(jnp.uint64) << np.uint64(32)) | x1.astype(jnp.uint64), 52, np.float64(1.0)
+    width = np.dtype(bits.dtype).itemsize * 8
+    exponent = bits.dtype.type(one.view(np.dtype(f"uint{width}")))
+    floats = jax.lax.bitcast_convert_type((bits >> bits.dtype.type(width - mantissa)) | exponent, dtype) - one
+    return jnp.maximum(jnp.zeros((), dtype), floats)  # `jax.random.uniform`'s own clamp at minval 0
+
+
+def _threefry_2x32(k1, k2, x0, x1):
+    """The Threefry-2x32 hash of the counters (x0, x1) under the key (k1, k2), 20 rounds written out."""
+    keys = (k1, k2, k1 ^ k2 ^ np.uint32(0x1BD11BDA))
+    x0, x1 = x0 + keys[0], x1 + keys[1]
+    for block in range(5):
+        for rotation in _THREEFRY_ROTATIONS[block % 2]:
+            x0 = x0 + x1
+            x1 = x0 ^ ((x1 << np.uint32(rotation)) | (x1 >> np.uint32(32 - rotation)))
+        x0 = x0 + keys[(block + 1) % 3]
+        x1 = x1 + keys[(block + 2) % 3] + np.uint32(block + 1)
+    return x0, x1
 
 
 def _log_count_tables(z) -> tuple[Array, Array]:

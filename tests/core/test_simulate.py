@@ -393,3 +393,19 @@ def test_split_sampler_count_tables_against_float64():
     np.testing.assert_allclose((np.asarray(log_e_before) - constants[:-1, None])[kept], before[kept], atol=1e-3)
     kept = expected_final > np.log(1e-25)
     np.testing.assert_allclose((np.asarray(log_e_final) - constants[-1])[kept], final[kept], atol=1e-3)
+
+
+def test_uniform_numbers_are_jax_randoms_own():
+    """`uniform_numbers` (the split sampler's proposals, the Threefry rounds written out since issue 23)
+    against `jax.random.uniform` itself: bit for bit, typed and raw keys, split and folded ones, float32
+    and float64, lengths that are odd, even and past 2**16; a key of another implementation falls back."""
+    from bayes_rmab.core.simulate import uniform_numbers
+
+    keys = [jax.random.key(0), jax.random.fold_in(jax.random.key(7), 3), jax.random.split(jax.random.key(2))[1],
+            jax.random.PRNGKey(5), jax.random.key(1, impl="rbg")]
+    for key in keys:
+        for n in (1, 6, 1001, 70_001):
+            for dtype in (jnp.float32, jnp.float64):
+                got = jax.jit(uniform_numbers, static_argnums=(1, 2))(key, n, dtype)
+                assert got.dtype == dtype
+                np.testing.assert_array_equal(got, jax.random.uniform(key, (n,), dtype))
