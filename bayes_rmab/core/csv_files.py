@@ -89,6 +89,11 @@ def write_csv(
 
 
 def _cell(value, float_format: str | None) -> str:
+    kind = type(value)  # the common cells first, by exact type: a report's 1.2 million at N = 100,000 (issue 23)
+    if kind is float:
+        return "" if math.isnan(value) else float_format % value if float_format else str(value)
+    if kind is str:
+        return spreadsheet_safe(value)
     if value is None:
         return ""
     if isinstance(value, (bool, np.bool_)):

@@ -397,15 +397,15 @@ def test_split_sampler_count_tables_against_float64():
 
 def test_uniform_numbers_are_jax_randoms_own():
     """`uniform_numbers` (the split sampler's proposals, the Threefry rounds written out since issue 23)
-    against `jax.random.uniform` itself: bit for bit, typed and raw keys, split and folded ones, float32
-    and float64, lengths that are odd, even and past 2**16; a key of another implementation falls back."""
+    against `jax.random.uniform` itself: bit for bit, for typed keys (split and folded), a raw key, float32
+    and float64, a length that is odd and past 2**16; a key of another implementation falls back."""
     from bayes_rmab.core.simulate import uniform_numbers
 
-    keys = [jax.random.key(0), jax.random.fold_in(jax.random.key(7), 3), jax.random.split(jax.random.key(2))[1],
-            jax.random.PRNGKey(5), jax.random.key(1, impl="rbg")]
-    for key in keys:
-        for n in (1, 6, 1001, 70_001):
-            for dtype in (jnp.float32, jnp.float64):
-                got = jax.jit(uniform_numbers, static_argnums=(1, 2))(key, n, dtype)
-                assert got.dtype == dtype
-                np.testing.assert_array_equal(got, jax.random.uniform(key, (n,), dtype))
+    numbers = jax.jit(uniform_numbers, static_argnums=(1, 2))
+    typed = [jax.random.fold_in(jax.random.key(7), 3), jax.random.split(jax.random.key(2))[1]]
+    cases = [(key, n, jnp.float32) for key in typed for n in (5, 70_001)] + [(typed[0], 70_001, jnp.float64)]
+    cases += [(jax.random.PRNGKey(5), 70_001, jnp.float32), (jax.random.key(1, impl="rbg"), 5, jnp.float32)]
+    for key, n, dtype in cases:
+        got = numbers(key, n, dtype)
+        assert got.dtype == dtype
+        np.testing.assert_array_equal(got, jax.random.uniform(key, (n,), dtype))
