@@ -125,8 +125,11 @@ def _simulate_by_draw(reward_draws, transition_draws, draws, keys, data, cells, 
     of each step (`bayes_rmab.core.simulate.split_setup`: the threshold, the core and its count tables)
     depends on the draw's scores only, so it is computed once for every simulation of that draw (a
     posterior of 67 draws gives 200 simulations 3 or 2 each), and each simulation draws from it with
-    its own key: the same actions as `_simulate_chunk` (`sample_actions_each`), the same keys."""
+    its own key: the same actions as `_simulate_chunk` (`sample_actions_each`), the same keys.  The calls
+    per cell are counted here from the calls made (1% of the decisions at N = 100,000, K = 1,000), not by
+    XLA's CPU scatter-add over every decision of every family of cells (16 ms a simulation there)."""
     total = draws.shape[0]
+    families = np.asarray(cells).reshape(-1, int(np.prod(data.shape)))  # (families, J H N): each decision's cell
     counts = np.zeros((total, n_cells), np.int32)
     pulls = np.zeros((total,) + data.shape[:2], np.int32)
     finite = np.zeros(total, bool)
@@ -135,9 +138,10 @@ def _simulate_by_draw(reward_draws, transition_draws, draws, keys, data, cells, 
         transition = None if transition_draws is None else jnp.asarray(transition_draws[draw], reward.dtype)
         finite_draw, setup = _draw_setup(reward, transition, data, jnp.asarray(temperature, reward.dtype))
         for simulation in np.flatnonzero(draws == draw):
-            out = jax.device_get(_draw_simulation(keys[simulation], setup, cells, budget=data.budget,
-                                                  shape=data.shape, n_cells=n_cells))
-            counts[simulation], pulls[simulation] = out
+            actions, pulls[simulation] = jax.device_get(_draw_simulation(keys[simulation], setup, budget=data.budget,
+                                                                         shape=data.shape))
+            called = np.flatnonzero(actions)
+            counts[simulation] = sum(np.bincount(family[called], minlength=n_cells) for family in families)
             finite[simulation] = finite_draw
             bar.update(1)
     return counts, pulls, finite
@@ -152,13 +156,13 @@ def _draw_setup(reward, transition, data, temperature):
     return jnp.isfinite(scores).all(), jax.lax.map(lambda row: split_setup(row, data.budget), rows)
 
 
-@partial(jax.jit, static_argnames=("budget", "shape", "n_cells"))
-def _draw_simulation(key, setup, cells, *, budget, shape, n_cells):
-    """One simulation from its draw's set-up: calls per cell (n_cells,), calls per step (J, H).  Each row's
-    key is `sample_actions`'s (the simulation's key split over the rows)."""
+@partial(jax.jit, static_argnames=("budget", "shape"))
+def _draw_simulation(key, setup, *, budget, shape):
+    """One simulation from its draw's set-up: its actions (J, H, N) int8 and calls per step (J, H).  Each
+    row's key is `sample_actions`'s (the simulation's key split over the rows)."""
     row_keys = jax.random.split(key, setup.rest.shape[0])
     actions = jax.lax.map(lambda row: split_draw(row[0], row[1], budget), (row_keys, setup)).reshape(shape)
-    return _counts(actions, cells, n_cells), actions.sum(-1)
+    return actions.astype(jnp.int8), actions.sum(-1)
 
 
 @partial(jax.jit, static_argnames=("kind", "n_cells"))
