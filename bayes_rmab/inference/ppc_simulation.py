@@ -15,7 +15,9 @@ Exact-K simulations above ``N K = EXACT_K_RECURSION_MAX`` use the O(N) sampler
 draws' ``vmap`` (`bayes_rmab.core.simulate.sample_actions_each`: each row's rejection loop stops at its
 own acceptance), with the same draws as each simulation alone.  At N = 100,000 (26 weeks, K = 1,000)
 that sampler is the check's time: 200 simulations took 73 s of CPU, 45 s since its core's count table
-is a recursion of probabilities and its rows are not batched (issue 23).
+is a recursion of probabilities and its rows are not batched, 27 s since each posterior draw's set-up
+is made once for all its simulations and a proposal's uniform numbers are fused (issue 23,
+`_simulate_by_draw`).
 """
 
 from __future__ import annotations
@@ -87,7 +89,8 @@ def simulate_checks(reward_draws, transition_draws, draws, seed: int, data: Expe
     temperature : the fit's temperature
     kind : ``"bernoulli"`` or ``"exact_k"``
     n_cells : the number of cells
-    chunk : simulations run together; None: `chunk_size` of the data
+    chunk : simulations run together; None: `chunk_size` of the data (the split sampler's path,
+        `_simulate_by_draw`, runs a posterior draw at a time and does not read it)
 
     Returns
     -------

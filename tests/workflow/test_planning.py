@@ -40,6 +40,23 @@ def test_probabilities_match_a_loop_over_draws(setting):
     assert set(table["id"]) == {f"B{i}" for i in range(6)}
 
 
+def test_each_draws_transitions_give_its_brute_force_indices(setting):
+    """With each draw's own transitions, 2-state arms (whose indices the plan takes in closed form since
+    issue 23, `two_state_tables`) get the indices of the bisection reference at those transitions."""
+    problem, draws, states = setting
+    rng = np.random.default_rng(2)
+    transitions = np.clip(problem.transitions[None] + 0.05 * rng.normal(size=(40, *problem.transitions.shape)), 0.01, 1)
+    transitions /= transitions.sum(-1, keepdims=True)
+    plan = plan_calls(problem, draws, states, transition_draws=transitions)
+    scores = np.array([brute_force_whittle(p, r, 0.9)[np.arange(6), states] for r, p in zip(draws, transitions)])
+    counts = np.zeros(6)
+    for index in scores:
+        counts[np.argsort(-index, kind="stable")[:2]] += 1
+    np.testing.assert_allclose(plan.probability, counts / len(draws), atol=0)
+    np.testing.assert_allclose(plan.index_mean, scores.mean(0), atol=1e-8)
+    np.testing.assert_allclose(plan.index_interval, np.quantile(scores, [0.05, 0.95], axis=0).T, atol=1e-8)
+
+
 def test_chunks_of_draws_do_not_change_the_plan(setting):
     """Indices a chunk of draws at a time (bounded memory): chunks of 7 (the last padded) give the plan of
     one chunk of all 40, number for number, with each draw's own transitions."""
