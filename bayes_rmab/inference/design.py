@@ -362,7 +362,7 @@ def choose_review_queries(reward_draws, data, candidates, in_top_k, *, temperatu
     key = jax.random.key(seed)
     pool = int(min(max(pool, size), n_candidates))
     batch = int(min(64, n_draws))
-    # each draw's indices once, for every chunk (each chunk computed them again: 13 s of CPU at N = 100,000)
+    # each draw's indices once, for every chunk (each chunk computed them again: 8 s of CPU at N = 100,000)
     indices = _draw_indices(rewards, None if transition_draws is None else jnp.asarray(transition_draws), data,
                             batch=batch)
     temperature = jnp.asarray(temperature, rewards.dtype)

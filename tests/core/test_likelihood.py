@@ -26,7 +26,7 @@ from scipy.optimize import brentq
 from scipy.special import expit, logsumexp
 
 from bayes_rmab.core.likelihood import (
-    decision_log_likelihood, expert_data, expert_factor, log_likelihood, trajectory_log_likelihood,
+    decision_log_likelihood, decision_log_likelihood_at, expert_data, expert_factor, log_likelihood, trajectory_log_likelihood,
 )
 from bayes_rmab.core.problem import RMAB, Trajectories
 from bayes_rmab.core.simulate import random_rewards, random_rmab, rollout
@@ -246,6 +246,9 @@ def test_decision_terms_match_brute_force_and_sum_to_the_trajectory_likelihood(r
             assert terms.shape == states.shape[:2]  # the K-subset of a step has no per-arm terms
             want = brute_force_exact_k_steps(case.indices, states, actions, budget, TEMPERATURE)
         np.testing.assert_allclose(terms, want, rtol=1e-10, atol=1e-9)
+        # from the indices computed once (`decision_log_likelihood_at`, the experts' questions since issue 23)
+        at = decision_log_likelihood_at(jnp.asarray(case.indices), data, temperature=TEMPERATURE, kind=kind)
+        np.testing.assert_allclose(np.asarray(at), want, rtol=1e-10, atol=1e-9)
         summed = per_trajectory(rewards, data, TEMPERATURE, kind)
         np.testing.assert_allclose(terms.reshape(terms.shape[0], -1).sum(-1), summed, rtol=1e-12, atol=1e-12)
 
