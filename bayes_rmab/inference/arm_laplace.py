@@ -11,13 +11,13 @@ deviations out they miss each arm's conditional posterior, every ``p(y_i | g)`` 
 and ``f`` is too narrow (README, "And VI?").  Here the proposal of each arm's block is fitted at ``g``
 itself, as in INLA's nested Laplace approximations (Rue, Martino and Chopin 2009):
 
-1. `arm_laplace`: from the guide's conditional mean at ``g``, a few Newton steps on each arm's own log
-   joint terms ``arms_i(g, b_i)`` (`bayes_rmab.inference.arm_terms`) with the steps' soft top-k
-   thresholds held at their value at the start (so that the arms are independent: one gradient of
-   their sum is every arm's gradient); each arm's Hessian by central differences of that gradient,
-   every arm's coordinate j stepped at once (d + d gradients for all N Hessians; the likelihood's
-   custom VJPs have no forward mode), its eigenvalues floored, each step capped and halved where it
-   does not raise the arm's terms;
+1. `arm_laplace`: from the guide's conditional mean at ``g``, damped Newton steps on each arm's own log
+   joint terms ``arms_i(g, b_i)`` (`bayes_rmab.inference.arm_terms`) until every arm has converged,
+   with the steps' soft top-k thresholds held at their value at the start (so that the arms are
+   independent: one gradient of their sum is every arm's gradient); each arm's Hessian by central
+   differences of that gradient, every arm's coordinate j stepped at once (d + d gradients for all N
+   Hessians; the likelihood's custom VJPs have no forward mode), a Levenberg-Marquardt step on its
+   eigenvalues' absolute values, scaled whole and backtracked (`arm_laplace`'s docstring);
 2. `nested_terms`: each arm's ``log p(y_i | g)`` by importance sampling over ``L`` draws of a
    multivariate t (``dof``) at its mode with the inverse negative Hessian as its scale, the draws'
    standard normals and chi-square mixtures the same at every ``g`` (so ``f`` is smooth in ``g``),
@@ -25,12 +25,13 @@ itself, as in INLA's nested Laplace approximations (Rue, Martino and Chopin 2009
 
 Given ``g`` the estimate of each ``p(y_i | g)`` is unbiased for any proposal, and the proposal is now
 as good as a Gaussian (a t) fitted at ``g`` can be, wherever ``g`` lies.  The group level then goes as
-in `group_resample`: its Laplace approximation (BFGS on ``f``; ``f``'s gradient with the arms'
-proposals held fixed, the gradient of an importance estimate), a t proposal, Pareto-smoothed
+in `group_resample`: its Laplace approximation (Newton on ``f``, `group_newton`; ``f``'s gradient with
+the arms' proposals held fixed, the gradient of an importance estimate), a t proposal, Pareto-smoothed
 importance resampling, and each arm's block resampled among its ``L`` draws in proportion to its own
-ratio.  Cost per group value: ``newton_steps`` x (2 d + 1) gradients and 2 evaluations of the arms'
-terms (at fixed thresholds: no exact-K normaliser, a thirtieth of a full model evaluation at N = 999),
-``L`` more evaluations of them and one full evaluation; O(N), vectorised over arms.
+ratio.  Cost per group value: per Newton step of the slowest arm (9 to 42 at N = 45 and 999 on the
+programme study), 2 d + 2 gradients and 8 evaluations of the arms' terms (at fixed thresholds: no
+exact-K normaliser, a thirtieth of a full model evaluation at N = 999), ``L`` more evaluations of
+them and one full evaluation; O(N), vectorised over arms.
 """
 
 from __future__ import annotations
@@ -45,22 +46,83 @@ from jax import Array
 from bayes_rmab.inference.arm_terms import arm_terms
 from bayes_rmab.inference.importance import conditional_blocks, unpack
 
-__all__ = ["ArmLaplace", "block_hessians", "arm_laplace", "arm_t_log_density", "nested_terms", "nested_proposal_terms",
-           "group_newton", "weighted_moments", "HeldProposal", "held_proposal", "held_terms", "held_weights", "ADAPT_ROUNDS", "NEWTON_STEPS", "GROUP_NEWTON_STEPS", "MIN_PRECISION", "MAX_STEP", "DIFFERENCE_STEP"]
+__all__ = ["ArmLaplace", "block_hessians", "symmetric_eigh", "small_cholesky", "arm_laplace", "arm_t_log_density", "nested_terms", "nested_proposal_terms",
+           "group_newton", "weighted_moments", "HeldProposal", "held_proposal", "held_terms", "held_weights", "ADAPT_ROUNDS", "NEWTON_STEPS", "NEWTON_TOLERANCE", "GROUP_NEWTON_STEPS", "GROUP_TOLERANCE", "MIN_PRECISION", "MAX_STEP", "DIFFERENCE_STEP"]
 
-NEWTON_STEPS = 4  # from the guide's conditional mean; each costs 2 d + 1 gradients of the arms' terms
+# Each arm's Newton steps from the guide's conditional mean run until its Newton decrement is below
+# NEWTON_TOLERANCE (at most NEWTON_STEPS; each costs 2 d + 1 gradients of the arms' terms and 8 evaluations).
+# 4 steps with each coordinate clipped to 1 left gradient norms up to 31.6 on programme dataset 2 (N = 999)
+# and made f jump by +-20 nats between neighbouring group values (README, "Why its weights fail at N = 999").
+NEWTON_STEPS = 60
+NEWTON_TOLERANCE = 1e-6  # the Newton decrement g' P^-1 g (twice the predicted rise), nats
 # an arm's block is in standard-normal units of its prior (z-scores): a precision below 0.1 (a standard
 # deviation above 3 prior ones) is a direction the data flatten beyond the prior, not a real one
 MIN_PRECISION = 0.1
 MAX_STEP = 1.0  # a Newton step moves each coordinate at most one prior standard deviation
 DIFFERENCE_STEP = 0.1  # central differences of the gradient, in the guide's conditional standard deviations
-GROUP_NEWTON_STEPS = 4  # the group level's Newton steps, each 2 G + 1 gradients of f
-GROUP_MAX_STEP = 3.0  # a group-level step is at most this long in its own Hessian's metric
+GROUP_NEWTON_STEPS = 40  # at most, the group level's Newton steps, each 2 G + 1 gradients of f
+GROUP_TOLERANCE = 1e-2  # the group level's Newton decrement at which it stops, nats
+GROUP_MAX_STEP = 3.0  # the first trust radius of a group-level step, in its own Hessian's metric
 # After the Laplace proposal's draws, this many rounds of a t refitted to the weighted draws (adaptive
 # importance sampling).  None: on the programme study (N = 45, datasets 0-9, 1,000 x 8) the Laplace
 # proposal alone left 5 to 20 effective draws of 1,000 on 6 datasets, and 2 rounds refitted to those few
 # draws covered less (0.58 of the arms against 0.78; README, "And VI?")
 ADAPT_ROUNDS = 0
+
+
+# Every arm's d x d eigendecomposition and Cholesky factor are computed here with XLA's own operations
+# rather than LAPACK's batched kernels.  jaxlib's batched symmetric eigensolver (``syevd``) splits a
+# batch of 999 matrices over the intra-op thread pool and waits for its pieces (``ParallelBatchMap``);
+# inside the correction's loops two of them ran at once on a 2-core machine, each on one of the pool's
+# two threads, each waiting for pieces no free thread could run: the compiled function hung for good,
+# every thread in a futex wait (programme dataset 0, N = 999; a backtrace by gdb: both "tf_XLAEigen"
+# threads in ``lapack_ssyevd_ffi`` -> ``ParallelBatchMap`` -> ``BlockingCounter::Wait``).
+JACOBI_SWEEPS = 8  # cyclic Jacobi sweeps: quadratic convergence, far below float64 rounding for d <= 8
+
+
+def symmetric_eigh(matrices: Array, sweeps: int = JACOBI_SWEEPS) -> tuple[Array, Array]:
+    """Eigenvalues (..., d) (unsorted) and eigenvectors (..., d, d) (columns) of symmetric matrices
+    (..., d, d), by cyclic Jacobi rotations in XLA's own operations (no LAPACK call: comment above)."""
+    d = matrices.shape[-1]
+    if d == 1:
+        return matrices[..., 0], jnp.ones_like(matrices)
+    pairs = np.array([(p, q) for p in range(d) for q in range(p + 1, d)])
+    eye = jnp.eye(d, dtype=matrices.dtype)
+
+    def rotate(k, carry):
+        a, v = carry
+        p, q = jnp.asarray(pairs[:, 0])[k % len(pairs)], jnp.asarray(pairs[:, 1])[k % len(pairs)]
+        app, aqq, apq = a[..., p, p], a[..., q, q], a[..., p, q]
+        small = jnp.abs(apq) <= 1e-30
+        theta = (aqq - app) / (2.0 * jnp.where(small, 1.0, apq))
+        t = jnp.where(small, 0.0, jnp.sign(theta) / (jnp.abs(theta) + jnp.sqrt(theta**2 + 1.0)))
+        t = jnp.where(small | (theta != 0), t, 1.0)  # theta 0: a rotation by pi/4
+        c = 1.0 / jnp.sqrt(t**2 + 1.0)
+        sn = t * c
+        ep, eq = eye[p], eye[q]  # (d,)
+        rotation = (eye + (c[..., None, None] - 1.0) * (ep[:, None] * ep + eq[:, None] * eq)
+                    + sn[..., None, None] * (ep[:, None] * eq - eq[:, None] * ep))
+        a = jnp.swapaxes(rotation, -1, -2) @ a @ rotation
+        return 0.5 * (a + jnp.swapaxes(a, -1, -2)), v @ rotation
+
+    a, v = jax.lax.fori_loop(0, sweeps * len(pairs), rotate,
+                             (0.5 * (matrices + jnp.swapaxes(matrices, -1, -2)), jnp.broadcast_to(eye, matrices.shape)))
+    return jnp.diagonal(a, axis1=-2, axis2=-1), v
+
+
+def small_cholesky(matrices: Array) -> Array:
+    """Lower Cholesky factors (..., d, d) of positive definite matrices (..., d, d), column by column in
+    XLA's own operations (no LAPACK call: comment above)."""
+    d = matrices.shape[-1]
+    factor = jnp.zeros_like(matrices)
+    for j in range(d):
+        diagonal = jnp.sqrt(jnp.maximum(matrices[..., j, j] - jnp.sum(factor[..., j, :j] ** 2, axis=-1), 1e-30))
+        factor = factor.at[..., j, j].set(diagonal)
+        if j + 1 < d:
+            below = (matrices[..., j + 1:, j] - jnp.einsum("...ik,...k->...i", factor[..., j + 1:, :j],
+                                                             factor[..., j, :j])) / diagonal[..., None]
+            factor = factor.at[..., j + 1:, j].set(below)
+    return factor
 
 
 class ArmLaplace(NamedTuple):
@@ -71,6 +133,8 @@ class ArmLaplace(NamedTuple):
     log_evidence: Array  # (N,) the Laplace approximation of log p(y_i | g), at the thresholds below
     values: Array  # (N,) the arms' terms at the modes
     thresholds: Array  # (J, H) the thresholds the Newton steps held
+    gradient_norm: Array  # (N,) each arm's gradient norm at its mode (0 at a converged one)
+    iterations: Array  # () the Newton steps the slowest arm took
 
 
 def block_hessians(gradient, blocks: Array, steps: Array) -> Array:
@@ -93,43 +157,78 @@ def _precision(hessian: Array, min_precision: float) -> tuple[Array, Array]:
     eigenvalues floored at ``min_precision``.  -> (eigenvalues (N, d), eigenvectors (N, d, d))"""
     d = hessian.shape[-1]
     negative = jnp.where(jnp.isfinite(hessian), -hessian, jnp.eye(d, dtype=hessian.dtype))
-    values, vectors = jnp.linalg.eigh(negative)
+    values, vectors = symmetric_eigh(negative)
     return jnp.maximum(jnp.where(jnp.isfinite(values), values, 1.0), min_precision), vectors
 
 
 def arm_laplace(objective, gradient, start: Array, steps: Array, *, newton_steps: int = NEWTON_STEPS,
-                min_precision: float = MIN_PRECISION, max_step: float = MAX_STEP) -> ArmLaplace:
-    """Every arm's Laplace approximation: ``newton_steps`` Newton steps on ``objective`` ((N, d) ->
-    (N,), one term per arm, each depending on its own block only) from ``start`` (N, d), Hessians by
-    `block_hessians` with ``steps`` (N, d).  Each step is capped at ``max_step`` per coordinate and
-    taken whole or halved, whichever raises the arm's term more, else not taken.  ``thresholds`` of
-    the result is left empty (the caller's).  -> `ArmLaplace`"""
+                min_precision: float = MIN_PRECISION, max_step: float = MAX_STEP,
+                tolerance: float = NEWTON_TOLERANCE) -> ArmLaplace:
+    """Every arm's Laplace approximation: damped Newton steps on ``objective`` ((N, d) -> (N,), one term
+    per arm, each depending on its own block only) from ``start`` (N, d) until every arm has converged
+    (at most ``newton_steps``), Hessians by `block_hessians` with ``steps`` (N, d).
+
+    Each arm's step is a Levenberg-Marquardt one in its Hessian's eigenbasis: precision
+    ``max(|lambda|, min_precision) + mu`` along each eigenvector (the absolute value: uphill also where
+    the arm's terms are not concave), scaled whole (not coordinate by coordinate, which turns it) to at
+    most ``max_step`` in every coordinate, then backtracked (1, 1/2, ..., 1/128 of it) to the longest
+    that raises the arm's term by at least 1e-4 of its predicted rise (Armijo).  A step taken divides
+    the arm's damping ``mu`` by 3; none taken multiplies it by 4 (from 1).  An arm has converged when
+    its Newton decrement ``g' P^-1 g`` (the predicted rise, doubled) is below ``tolerance`` or its damping
+    passes 1e3 (no uphill step left at its precision; `gradient_norm` then says how far it stopped).
+    ``thresholds`` of the result is left empty (the caller's).  -> `ArmLaplace`"""
 
     def finite_gradient(blocks):
         value = gradient(blocks)
         return jnp.where(jnp.isfinite(value), value, 0.0)
 
-    def newton(carry, _):
-        blocks, value = carry
-        values, vectors = _precision(block_hessians(finite_gradient, blocks, steps), min_precision)
-        direction = jnp.einsum("nij,nj,nkj,nk->ni", vectors, 1.0 / values, vectors, finite_gradient(blocks))
-        direction = jnp.clip(direction, -max_step, max_step)
-        full, half = objective(blocks + direction), objective(blocks + 0.5 * direction)
-        full, half = (jnp.where(jnp.isfinite(v), v, -jnp.inf) for v in (full, half))
-        take_full = (full >= half) & (full > value)
-        take_half = ~take_full & (half > value)
-        blocks = blocks + jnp.where(take_full, 1.0, jnp.where(take_half, 0.5, 0.0))[:, None] * direction
-        return (blocks, jnp.where(take_full, full, jnp.where(take_half, half, value))), None
+    def finite(value):
+        return jnp.where(jnp.isfinite(value), value, -jnp.inf)
 
-    start_value = jnp.where(jnp.isfinite(value := objective(start)), value, -jnp.inf)
-    (modes, values), _ = jax.lax.scan(newton, (start, start_value), None, length=newton_steps)
+    fractions = 0.5 ** jnp.arange(8.0, dtype=start.dtype)
+
+    def decrement(values, vectors, slope):
+        return jnp.einsum("nj,nj->n", jnp.einsum("nij,ni->nj", vectors, slope) ** 2, 1.0 / values)
+
+    def newton(carry):
+        blocks, value, damping, done, count = carry
+        slope = finite_gradient(blocks)
+        negative = -block_hessians(finite_gradient, blocks, steps)
+        negative = jnp.where(jnp.isfinite(negative), negative, jnp.eye(blocks.shape[-1], dtype=blocks.dtype))
+        eigenvalues, vectors = symmetric_eigh(negative)
+        eigenvalues = jnp.maximum(jnp.abs(jnp.where(jnp.isfinite(eigenvalues), eigenvalues, 1.0)), min_precision)
+        converged = decrement(eigenvalues, vectors, slope) < tolerance
+        damped = eigenvalues + damping[:, None]
+        direction = jnp.einsum("nij,nj,nkj,nk->ni", vectors, 1.0 / damped, vectors, slope)
+        direction = direction * jnp.minimum(1.0, max_step / jnp.maximum(jnp.max(jnp.abs(direction), axis=-1,
+                                                                                  keepdims=True), 1e-30))
+        rise = jnp.sum(slope * direction, axis=-1)  # the step's predicted first-order rise, >= 0
+        tries = jax.lax.map(lambda t: finite(objective(blocks + t * direction)), fractions)  # (F, N)
+        enough = tries >= value + 1e-4 * fractions[:, None] * rise
+        enough = enough & (tries > value)
+        first = jnp.argmax(enough, axis=0)  # the longest that rises enough
+        taken = jnp.any(enough, axis=0) & ~done & ~converged
+        fraction = jnp.where(taken, fractions[first], 0.0)
+        blocks = blocks + fraction[:, None] * direction
+        value = jnp.where(taken, jnp.take_along_axis(tries, first[None], axis=0)[0], value)
+        damping = jnp.where(taken, damping / 3.0, jnp.where(done | converged, damping, jnp.maximum(4.0 * damping, 1.0)))
+        done = done | converged | (damping > 1e3)
+        return blocks, value, damping, done, count + 1
+
+    def going(carry):
+        return (carry[4] < newton_steps) & ~jnp.all(carry[3])
+
+    n = start.shape[0]
+    start_value = finite(objective(start))
+    modes, values, _, _, count = jax.lax.while_loop(
+        going, newton, (start, start_value, jnp.zeros(n, start.dtype), jnp.zeros(n, bool), jnp.zeros((), jnp.int32)))
     precision_values, vectors = _precision(block_hessians(finite_gradient, modes, steps), min_precision)
     covariance = jnp.einsum("nij,nj,nkj->nik", vectors, 1.0 / precision_values, vectors)
     d = start.shape[-1]
-    scale_tril = jnp.linalg.cholesky(0.5 * (covariance + jnp.swapaxes(covariance, -1, -2))
-                                     + 1e-9 * jnp.eye(d, dtype=start.dtype))
+    scale_tril = small_cholesky(0.5 * (covariance + jnp.swapaxes(covariance, -1, -2)) + 1e-9 * jnp.eye(d, dtype=start.dtype))
     log_evidence = values + 0.5 * d * jnp.log(2 * jnp.pi) - 0.5 * jnp.sum(jnp.log(precision_values), axis=-1)
-    return ArmLaplace(modes, scale_tril, log_evidence, values, jnp.zeros((0, 0), start.dtype))
+    gradient_norm = jnp.sqrt(jnp.sum(finite_gradient(modes) ** 2, axis=-1))
+    return ArmLaplace(modes, scale_tril, log_evidence, values, jnp.zeros((0, 0), start.dtype), gradient_norm, count)
 
 
 def arm_t_log_density(standard: Array, mix: Array, scale_tril: Array, dof: float) -> Array:
@@ -184,52 +283,66 @@ def nested_terms(group_values: Array, standard: Array, mix: Array, guide, params
 
 
 def group_newton(log_density, start: Array, steps: Array, *, fallback: Array, newton_steps: int = GROUP_NEWTON_STEPS,
-                 max_sd: float = 10.0) -> tuple[Array, Array, Array]:
-    """Mode and covariance of a Gaussian fitted to ``log_density`` ((G,) -> ()) by ``newton_steps``
-    Newton steps from ``start`` (G,), each Hessian by central differences of ``jax.grad(log_density)``
-    (`group_resample.fd_hessian`, ``steps`` (G,)), its eigenvalues floored at ``1 / max_sd**2``, entries
-    that are not finite taken from ``fallback`` (G, G), a precision matrix.  Each step is at most
-    `GROUP_MAX_STEP` long in the Hessian's metric and taken whole, halved or quartered, whichever gives
-    the highest density, if higher.
+                 max_sd: float = 10.0, tolerance: float = GROUP_TOLERANCE) -> tuple[Array, Array, Array, Array]:
+    """Mode and covariance of a Gaussian fitted to ``log_density`` ((G,) -> ()) by Newton steps from
+    ``start`` (G,) until its Newton decrement is below ``tolerance`` (at most ``newton_steps``), each
+    Hessian by central differences of ``jax.grad(log_density)`` (`group_resample.fd_hessian`, ``steps``
+    (G,)), entries that are not finite taken from ``fallback`` (G, G), a precision matrix.  A step uses
+    the precision's eigenvalues' absolute values floored at ``1 / max_sd**2`` (uphill where the density
+    is not concave), is at most a trust radius long in that metric (from `GROUP_MAX_STEP`, doubled after
+    a whole step that reached it, quartered after a failed one), and is taken whole, halved or
+    quartered, whichever gives the highest density, if higher.  The covariance is the inverse of the
+    precision at the mode with its eigenvalues floored at ``1 / max_sd**2``.
 
-    Not BFGS (`group_resample.laplace`): the gradient of `nested_terms`' ``f`` holds the arms'
-    proposals fixed, so it is not quite the gradient of its value (a quarter apart on a 12-arm test
-    fit), and BFGS's line search stopped after two iterations there; Newton needs the gradient only to
-    point uphill, and its steps are judged by the value.  -> (mode (G,), covariance (G, G), steps taken ())"""
+    Not BFGS (`group_resample.laplace`): Newton needs the gradient only to point uphill, and its steps
+    are judged by the value.  -> (mode (G,), covariance (G, G), steps taken (), the precision's
+    eigenvalues at the mode that are not positive ())"""
     from bayes_rmab.inference.group_resample import fd_hessian
 
     gradient = jax.grad(log_density)
+    floor = 1.0 / max_sd**2
 
     def precision_at(x):
         precision = -fd_hessian(gradient, x, steps)
         precision = jnp.where(jnp.isfinite(precision), precision, fallback)
         values, vectors = jnp.linalg.eigh(0.5 * (precision + precision.T))
-        return jnp.maximum(jnp.where(jnp.isfinite(values), values, 1.0 / max_sd**2), 1.0 / max_sd**2), vectors
+        return jnp.where(jnp.isfinite(values), values, floor), vectors
 
     def finite(value):
         return jnp.where(jnp.isfinite(value), value, -jnp.inf)
 
-    def newton(carry, _):
-        x, value, taken = carry
+    fractions = jnp.asarray([1.0, 0.5, 0.25], start.dtype)
+
+    def newton(carry):
+        x, value, radius, taken, count, _ = carry
         values, vectors = precision_at(x)
+        values = jnp.maximum(jnp.abs(values), floor)
         slope = gradient(x)
         slope = jnp.where(jnp.isfinite(slope), slope, 0.0)
         step = vectors @ ((vectors.T @ slope) / values)
-        length = jnp.sqrt(jnp.sum(values * (vectors.T @ step) ** 2))
-        step = step * jnp.minimum(1.0, GROUP_MAX_STEP / jnp.maximum(length, 1e-12))
-        fractions = jnp.asarray([1.0, 0.5, 0.25], x.dtype)
+        length = jnp.sqrt(jnp.sum(values * (vectors.T @ step) ** 2))  # sqrt of the Newton decrement
+        converged = length**2 < tolerance
+        capped = length > radius
+        step = step * jnp.minimum(1.0, radius / jnp.maximum(length, 1e-30))
         tries = jax.lax.map(lambda t: finite(log_density(x + t * step)), fractions)  # one copy of f to compile
         best = jnp.argmax(tries)
-        better = tries[best] > value
-        fraction = fractions[best]
-        return (jnp.where(better, x + fraction * step, x), jnp.where(better, tries[best], value),
-                taken + better.astype(jnp.int32)), None
+        better = (tries[best] > value) & ~converged
+        x = jnp.where(better, x + fractions[best] * step, x)
+        radius = jnp.where(better, jnp.where((best == 0) & capped, 2.0 * radius, radius),
+                           jnp.where(converged, radius, radius / 4.0))
+        stop = converged | (radius < 1e-3)
+        return (x, jnp.where(better, tries[best], value), radius, taken + better.astype(jnp.int32), count + 1, stop)
 
-    (mode, _, taken), _ = jax.lax.scan(newton, (start, finite(log_density(start)), jnp.zeros((), jnp.int32)), None,
-                                       length=newton_steps)
+    def going(carry):
+        return (carry[4] < newton_steps) & ~carry[5]
+
+    zero = jnp.zeros((), jnp.int32)
+    mode, _, _, taken, _, _ = jax.lax.while_loop(
+        going, newton, (start, finite(log_density(start)), jnp.asarray(GROUP_MAX_STEP, start.dtype), zero, zero,
+                        jnp.zeros((), bool)))
     values, vectors = precision_at(mode)
-    covariance = (vectors / values) @ vectors.T
-    return mode, 0.5 * (covariance + covariance.T), taken
+    covariance = (vectors / jnp.maximum(values, floor)) @ vectors.T
+    return mode, 0.5 * (covariance + covariance.T), taken, jnp.sum(values <= 0)
 
 
 def weighted_moments(draws: Array, log_weights: Array, fallback_loc: Array, fallback_covariance: Array, *,

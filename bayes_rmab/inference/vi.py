@@ -311,7 +311,9 @@ def vi_laplace_terms(key, state, data, context, *, model, guide: str = "arm_bloc
     fitted to the previous round's weighted draws, `~bayes_rmab.inference.arm_laplace.weighted_moments`),
     the first round's ``first_log_weights`` (S,), the group-level Laplace ``mode`` (G,) and
     ``covariance`` (G, G) (Newton, `~bayes_rmab.inference.arm_laplace.group_newton`), the Newton steps
-    taken ``iterations``, the guide's group mean ``guide_loc`` and standard deviations ``guide_sd`` (G,),
+    taken ``iterations`` and the precision's eigenvalues there that are not positive ``negative``, at the
+    mode every arm's gradient norm ``arm_gradient_norm`` (N,) and the arms' Newton steps ``arm_iterations``,
+    the guide's group mean ``guide_loc`` and standard deviations ``guide_sd`` (G,),
     and at the mode every arm's Laplace ``log_evidence`` and importance estimate ``log_marginal`` (N,) of
     its marginal likelihood."""
     num_draws, num_blocks, dof = grid
@@ -328,8 +330,8 @@ def vi_laplace_terms(key, state, data, context, *, model, guide: str = "arm_bloc
     def log_marginal(group_values):
         return nested_terms(group_values, standard, mix, guide_, params, model, data, context, **terms)[0]
 
-    mode, covariance, iterations = group_newton(log_marginal, loc, CORRECTION_STEP * sd,
-                                                fallback=jax.numpy.linalg.inv(tril @ tril.T))
+    mode, covariance, iterations, negative = group_newton(log_marginal, loc, CORRECTION_STEP * sd,
+                                                          fallback=jax.numpy.linalg.inv(tril @ tril.T))
     fallback_tril = CORRECTION_WIDEN * tril
 
     def one_round(carry, round_key):  # the Laplace t, then `ADAPT_ROUNDS` t's refitted to the weighted draws
@@ -345,7 +347,8 @@ def vi_laplace_terms(key, state, data, context, *, model, guide: str = "arm_bloc
                                                    jax.random.split(draw_key, ADAPT_ROUNDS + 1))
     _, arms, _, at_mode = nested_terms(mode, standard, mix, guide_, params, model, data, context, **terms)
     return dict(draws=draws[-1], log_weights=log_weights[-1], blocks=blocks[-1], first_log_weights=log_weights[0],
-                mode=mode, covariance=covariance, iterations=iterations, guide_loc=loc, guide_sd=sd,
+                mode=mode, covariance=covariance, iterations=iterations, negative=negative, guide_loc=loc, guide_sd=sd,
+                arm_gradient_norm=at_mode.gradient_norm, arm_iterations=at_mode.iterations,
                 log_evidence=at_mode.log_evidence, log_marginal=jax.nn.logsumexp(arms, axis=0) - jax.numpy.log(num_blocks))
 
 
@@ -484,7 +487,9 @@ def _correct_laplace(key, state, data, context, method: VI, static: dict, progre
     gap = np.abs(np.asarray(out["log_evidence"]) - np.asarray(out["log_marginal"]))
     _, first_k, first_ess = resample(u, out["first_log_weights"], method.num_samples)  # the Laplace proposal's own
     attrs = dict(correction="laplace", correction_draws=grid[0], correction_blocks=grid[1], correction_dof=grid[2],
-                 laplace_iterations=int(out["iterations"]),
+                 laplace_iterations=int(out["iterations"]), laplace_negative_eigenvalues=int(out["negative"]),
+                 arm_newton_iterations=int(out["arm_iterations"]),
+                 arm_gradient_norm_max=round(float(np.max(out["arm_gradient_norm"])), 6),
                  laplace_sd_over_guide_median=round(float(np.median(np.sqrt(np.diag(np.asarray(out["covariance"])))
                                                                  / np.asarray(out["guide_sd"]))), 3),
                  arm_laplace_gap_median=round(float(np.median(gap)), 4), arm_laplace_gap_max=round(float(np.max(gap)), 4),

@@ -48,18 +48,43 @@ def test_block_hessians_are_every_arms_own():
 def test_arm_laplace_is_exact_on_gaussian_arms():
     """Per-arm Gaussians: from a start two standard deviations off, the modes to 1e-8, the scales'
     covariance to 1e-6 relative, and the Laplace evidence (exact for a Gaussian) to 1e-6 of
-    ``d/2 log 2 pi - log det P / 2``.  Steps are capped at 1 per coordinate, so 6 Newton steps."""
+    ``d/2 log 2 pi - log det P / 2``.  Steps are scaled to at most 1 in every coordinate; they run to convergence."""
     rng = np.random.default_rng(1)
     precisions, centres = _precisions(rng, 5, 4), jnp.asarray(rng.normal(size=(5, 4)))
     objective = _quadratic(precisions, centres)
     start = centres + 2.0
-    result = arm_laplace(objective, jax.grad(lambda b: jnp.sum(objective(b))), start, jnp.full((5, 4), 1e-2),
-                         newton_steps=6)
+    result = arm_laplace(objective, jax.grad(lambda b: jnp.sum(objective(b))), start, jnp.full((5, 4), 1e-2))
     np.testing.assert_allclose(result.modes, centres, atol=1e-8)
     covariance = result.scale_tril @ np.swapaxes(result.scale_tril, -1, -2)
     np.testing.assert_allclose(covariance, np.linalg.inv(precisions), rtol=1e-6)
     want = 0.5 * 4 * np.log(2 * np.pi) - 0.5 * np.linalg.slogdet(np.asarray(precisions))[1]
     np.testing.assert_allclose(result.log_evidence, want, rtol=1e-6)
+
+
+@pytest.mark.slow  # 7 s at load average 7 on 2 cores, mostly compiling the damped Newton loop
+def test_arm_laplace_converges_where_an_arms_terms_are_not_concave():
+    """Rosenbrock arms ``-(1 - x)^2 - s_i (y - x^2)^2`` (s_i from 2 to 20, mode (1, 1)), from starts with
+    x in [-2.5, -1], where each arm's Hessian has a positive eigenvalue.  The damped steps (absolute
+    eigenvalues, scaled whole, backtracked) run every arm to its mode: to 1e-6 with a Newton decrement
+    below 1e-14 (the analytic mode; the old 4 steps with each coordinate clipped to 1, or 60 of them,
+    ended up to 4.3 away), every gradient norm at most 1e-6, and each arm's covariance within 1e-4
+    relative of the inverse of the analytic negative Hessian at (1, 1), ``[[2 + 8 s, -4 s], [-4 s, 2 s]]``
+    (central differences with step 1e-3 of an exact gradient; the error is of order 1e-6)."""
+    rng = np.random.default_rng(0)
+    scale = jnp.asarray(rng.uniform(2.0, 20.0, 6))
+
+    def objective(blocks):
+        return -(1 - blocks[:, 0]) ** 2 - scale * (blocks[:, 1] - blocks[:, 0] ** 2) ** 2
+
+    start = jnp.asarray(np.c_[rng.uniform(-2.5, -1.0, 6), rng.uniform(-2.0, 3.0, 6)])
+    result = arm_laplace(objective, jax.grad(lambda b: jnp.sum(objective(b))), start, jnp.full((6, 2), 1e-3),
+                         tolerance=1e-14)
+    np.testing.assert_allclose(result.modes, np.ones((6, 2)), atol=1e-6)
+    assert np.all(np.asarray(result.gradient_norm) <= 1e-6), result.gradient_norm
+    s = np.asarray(scale)[:, None, None]
+    negative_hessian = np.concatenate([2 + 8 * s, -4 * s, -4 * s, 2 * s], axis=-1).reshape(6, 2, 2)
+    covariance = result.scale_tril @ np.swapaxes(result.scale_tril, -1, -2)
+    np.testing.assert_allclose(covariance, np.linalg.inv(negative_hessian), rtol=1e-4)
 
 
 def test_arm_t_log_density_is_scipys():
@@ -85,11 +110,29 @@ def test_group_newton_is_exact_on_a_gaussian():
     3 in the metric, so the first is whole) give the mode to 1e-6 and the covariance to 1e-5 relative."""
     a = jnp.asarray([[2.0, 0.3, 0.0], [0.3, 1.0, -0.2], [0.0, -0.2, 0.5]])
     b = jnp.asarray([0.4, -1.0, 0.2])
-    mode, covariance, taken = group_newton(lambda x: -0.5 * x @ a @ x + b @ x, jnp.linalg.solve(a, b) + 1.0,
-                                           jnp.full(3, 1e-2), fallback=jnp.eye(3))
+    mode, covariance, taken, negative = group_newton(lambda x: -0.5 * x @ a @ x + b @ x, jnp.linalg.solve(a, b) + 1.0,
+                                                     jnp.full(3, 1e-2), fallback=jnp.eye(3))
     np.testing.assert_allclose(mode, np.linalg.solve(a, b), atol=1e-6)
     np.testing.assert_allclose(covariance, np.linalg.inv(a), rtol=1e-5)
-    assert int(taken) >= 1
+    assert int(taken) >= 1 and int(negative) == 0
+
+
+def test_group_newton_runs_to_the_mode_of_a_density_that_is_not_concave_at_the_start():
+    """A 3-dimensional Rosenbrock density ``-(1 - x)^2 - 10 (y - x^2)^2 - (z - y)^2``, mode (1, 1, 1), from
+    (-1.5, 2, 0), where its Hessian has a positive eigenvalue: 4 steps of at most 3 in the metric did not
+    get there; run to a Newton decrement below 1e-10 the mode is within 1e-4 and the covariance within
+    1e-3 relative of the inverse of the analytic negative Hessian at (1, 1, 1), none of its eigenvalues
+    negative (steps 1e-3: central differences of an exact gradient, error of order 1e-6)."""
+
+    def log_density(v):
+        return -(1 - v[0]) ** 2 - 10.0 * (v[1] - v[0] ** 2) ** 2 - (v[2] - v[1]) ** 2
+
+    mode, covariance, taken, negative = group_newton(log_density, jnp.asarray([-1.5, 2.0, 0.0]), jnp.full(3, 1e-3),
+                                                     fallback=jnp.eye(3), tolerance=1e-10)
+    precision = np.asarray([[2.0 + 80.0, -40.0, 0.0], [-40.0, 22.0, -2.0], [0.0, -2.0, 2.0]])
+    np.testing.assert_allclose(mode, np.ones(3), atol=1e-4)
+    np.testing.assert_allclose(covariance, np.linalg.inv(precision), rtol=1e-3)
+    assert int(negative) == 0 and int(taken) > 4
 
 
 def test_nested_terms_integrate_each_arm_as_quadrature_does():
@@ -249,3 +292,25 @@ def test_vi_with_the_held_correction_replaces_the_draws_and_says_how_it_went():
     assert len(history.attrs["held_mode_shifts"].split(";")) == HELD_ROUNDS
     with pytest.raises(ValueError, match="laplace_held"):
         br.VI(guide="coupled", correction="laplace_nested")
+
+
+@pytest.mark.slow  # 4 s at load average 7 on 2 cores, mostly compiling the Jacobi sweeps
+def test_small_eigh_and_cholesky_are_numpys():
+    """The arms' d x d eigendecompositions and Cholesky factors in XLA's own operations (no LAPACK call,
+    whose batched eigensolver deadlocked on 2 cores: `arm_laplace`'s comment) against NumPy's, on 200
+    random symmetric 5 x 5 matrices, a diagonal one and one with equal diagonal entries (a rotation by
+    pi/4): eigenvalues to 1e-12, the reconstruction ``V diag(w) V'`` and ``V'V = I`` to 1e-12, the
+    Cholesky factor of ``A A' + I`` to 1e-12 (float64; 8 Jacobi sweeps converge quadratically)."""
+    from bayes_rmab.inference.arm_laplace import small_cholesky, symmetric_eigh
+
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(200, 5, 5))
+    a = a + np.swapaxes(a, -1, -2)
+    a[0] = np.diag([3.0, 1.0, 2.0, 0.5, -1.0])
+    a[1] = np.eye(5) + 2.0 * (np.eye(5, k=1) + np.eye(5, k=-1))
+    values, vectors = symmetric_eigh(jnp.asarray(a))
+    np.testing.assert_allclose(np.sort(values, axis=-1), np.linalg.eigvalsh(a), atol=1e-12)
+    np.testing.assert_allclose(np.einsum("nij,nj,nkj->nik", vectors, values, vectors), a, atol=1e-12)
+    np.testing.assert_allclose(np.swapaxes(vectors, -1, -2) @ vectors, np.broadcast_to(np.eye(5), a.shape), atol=1e-12)
+    positive = a @ np.swapaxes(a, -1, -2) + np.eye(5)
+    np.testing.assert_allclose(small_cholesky(jnp.asarray(positive)), np.linalg.cholesky(positive), atol=1e-12)
