@@ -249,19 +249,25 @@ def test_weighted_moments_are_the_targets():
     np.testing.assert_array_equal(covariance, 3 * np.eye(2))
 
 
+def _corrected_fit(correction, *, num_steps):
+    """fit(VI(guide="coupled", correction=...)) of `test_importance`'s 12 logged arms, hierarchical model:
+    50 draws, the correction's 100 draws of 4 blocks."""
+    import bayes_rmab as br
+    from test_importance import logged as make_logged
+
+    method = br.VI(num_steps=num_steps, guide="coupled", num_samples=50, correction=correction, correction_draws=100,
+                   correction_blocks=4)
+    return br.fit(make_logged.__wrapped__(), model="hierarchical", method=method, temperature=0.1, seed=0,
+                  progress_bar=False)
+
+
 @pytest.mark.slow  # about 3 minutes of compiling
 def test_vi_with_the_laplace_correction_replaces_the_draws_and_says_how_it_went():
     """fit(VI(guide="coupled", correction="laplace")) on 12 arms with hierarchical transitions: num_samples
     draws, the correction's Pareto k judged (``correction_pareto_k``, also in the attributes), its first
     (Laplace) round's k and effective sample size kept, and each arm's Laplace evidence within 1 nat of
     its importance estimate at the group mode (both estimate the same integral)."""
-    import bayes_rmab as br
-    from test_importance import logged as make_logged
-
-    method = br.VI(num_steps=1000, guide="coupled", num_samples=50, correction="laplace", correction_draws=100,
-                   correction_blocks=4)
-    result = br.fit(make_logged.__wrapped__(), model="hierarchical", method=method, temperature=0.1, seed=0,
-                    progress_bar=False)
+    result = _corrected_fit("laplace", num_steps=1000)
     history = result.idata.fit_history
     assert result.reward_draws().shape[0] == 50
     assert history.attrs["correction"] == "laplace" and history.attrs["correction_draws"] == 100
@@ -276,14 +282,9 @@ def test_vi_with_the_held_correction_replaces_the_draws_and_says_how_it_went():
     num_samples draws, the correction's Pareto k in the history and the attributes, one mode shift per
     round, and an unknown correction refused by name."""
     import bayes_rmab as br
-    from test_importance import logged as make_logged
-
     from bayes_rmab.inference.vi import HELD_ROUNDS
 
-    method = br.VI(num_steps=500, guide="coupled", num_samples=50, correction="laplace_held", correction_draws=100,
-                   correction_blocks=4)
-    result = br.fit(make_logged.__wrapped__(), model="hierarchical", method=method, temperature=0.1, seed=0,
-                    progress_bar=False)
+    result = _corrected_fit("laplace_held", num_steps=500)
     history = result.idata.fit_history
     assert result.reward_draws().shape[0] == 50
     assert history.attrs["correction"] == "laplace_held" and history.attrs["held_rounds"] == HELD_ROUNDS
